@@ -1,0 +1,388 @@
+"""Small utilities shared by every experiment script of this repository.
+
+Only what is truly the same for reacher.py, mover.py, flappy.py and mario.py lives
+here: the command line built from an `Args` dataclass, seeding, the psi family of the
+paper's reward r_t = -psi(||s_{t+1} - theta(s_t)||), demo-file I/O and validation,
+sliding-window datasets, a small fit loop, atomic files, metric logging, running the
+(reward, seed) units in parallel with one progress bar, and the figure and summary.
+"""
+
+import argparse
+import ast
+import csv
+import dataclasses
+import hashlib
+import inspect
+import json
+import math
+import multiprocessing as mp
+import os
+import random
+import sys
+import tempfile
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+
+# ---------------------------------------------------------------------------
+# Command line: every `Args` field with its docstring becomes `--field-name`.
+# ---------------------------------------------------------------------------
+def _field_docs(cls):
+    """Docstrings written under dataclass fields (the CleanRL/tyro convention)."""
+    docs, tree = {}, ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = str(nxt.value.value)
+    return docs
+
+
+def parse_args(cls, argv=None):
+    """Build an argparse parser from the dataclass `cls`; bad values exit with one line."""
+    docs = _field_docs(cls)
+    parser = argparse.ArgumentParser(description=(sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(cls):
+        name, help_ = "--" + f.name.replace("_", "-"), docs.get(f.name, "")
+        if f.type in (bool, "bool"):
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(f.type, f.type)
+            parser.add_argument(name, type=kind, default=f.default, help=help_, metavar=kind.__name__.upper())
+    args = cls(**vars(parser.parse_args(argv)))
+    try:
+        args.validate()
+    except ValueError as err:
+        parser.error(str(err))
+    return args
+
+
+def parse_list(text, choices, what):
+    """'a,b' or 'all' -> list, checked against `choices`."""
+    items = list(choices) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in items if t not in choices]
+    if bad or not items:
+        raise ValueError(f"--{what}: unknown {bad or 'empty list'}; choose from {', '.join(choices)} or 'all'")
+    return items
+
+
+def parse_seeds(text):
+    try:
+        seeds = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds must be a comma list of integers, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"--seeds must be non-negative integers, got {text!r}")
+    return seeds
+
+
+def pick_device(name):
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda but no CUDA device is available")
+    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def seed_everything(seed):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def config_hash(*parts):
+    """Short stable hash of settings, used to name cache files: a changed setting retrains."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def file_hash(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+# ---------------------------------------------------------------------------
+# psi: r_t = -psi(e) with e = ||s_{t+1} - theta(s_t)|| (paper, Eq. of Section 3.3)
+# ---------------------------------------------------------------------------
+def psi_linear(e, k=1.0):
+    return k * e
+
+
+def psi_tanh(e, k=1.0, c=1.0):
+    return k * np.tanh(e / c)
+
+
+def psi_gaussian(e, sigma):
+    """The paper writes r = exp(-||.|| / 2 sigma^2) (the norm, not its square): psi = -that."""
+    return -np.exp(-e / (2.0 * sigma ** 2))
+
+
+def psi_hinge(e, zeta):
+    """Mario's thresholded reward r = max(0, -e + zeta), i.e. psi = -max(0, zeta - e)."""
+    return -np.maximum(0.0, zeta - e)
+
+
+# ---------------------------------------------------------------------------
+# Files: atomic writes, demo files (npz, no pickle) and their validation
+# ---------------------------------------------------------------------------
+class DemoError(ValueError):
+    """A demonstration file that cannot be used; the message says why in one line."""
+
+
+def atomic_write(path, write):
+    """Call write(tmp_path) then rename onto `path`: readers never see a half file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_npz(path, **arrays):
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+    atomic_write(path, write)
+
+
+def save_torch(path, obj):
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def load_torch(path):
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def load_demos(path, key="states", dim=None):
+    """Load trajectories from an npz file as a list of float32 arrays (T_i, D).
+
+    Accepted layouts under `key`: (E, T, D) episodes of equal length, optionally with
+    `lengths` (E,) for padded episodes of unequal length, or (T, D) for one episode.
+    Raises DemoError with a one-line reason for anything else.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DemoError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if key not in data.files:
+                raise DemoError(f"{path}: no array named '{key}' (found: {', '.join(data.files) or 'none'})")
+            arr = data[key]
+            lengths = data["lengths"] if "lengths" in data.files else None
+    except DemoError:
+        raise
+    except Exception as err:  # zip, header or pickle errors: all mean "not a usable npz"
+        raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+    if arr.dtype.kind not in "fiu":
+        raise DemoError(f"{path}: '{key}' has dtype {arr.dtype}, expected a numeric array")
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3:
+        raise DemoError(f"{path}: '{key}' has shape {arr.shape}, expected (episodes, steps, {dim or 'dim'})")
+    if dim is not None and arr.shape[2] != dim:
+        raise DemoError(f"{path}: '{key}' has {arr.shape[2]} values per step, this experiment needs {dim}")
+    if lengths is None:
+        lengths = np.full(len(arr), arr.shape[1])
+    if lengths.shape != (len(arr),) or lengths.dtype.kind not in "iu" or (lengths > arr.shape[1]).any():
+        raise DemoError(f"{path}: 'lengths' must be {len(arr)} integers <= {arr.shape[1]}")
+    episodes = [arr[i, :n].astype(np.float32) for i, n in enumerate(lengths)]
+    if not all(np.isfinite(ep).all() for ep in episodes):
+        raise DemoError(f"{path}: '{key}' contains NaN or infinite values")
+    if sum(max(len(ep) - 1, 0) for ep in episodes) < 1:
+        raise DemoError(f"{path}: no transition (every episode has fewer than 2 steps)")
+    return episodes
+
+
+# ---------------------------------------------------------------------------
+# Datasets and a small fit loop for the internal models
+# ---------------------------------------------------------------------------
+def make_windows(episodes, window, inputs=None):
+    """Sliding windows: X[n] = s_{t-window+1..t} (left-padded with s_0), Y[n] = s_{t+1}.
+
+    `inputs` (optional, same shapes' episodes) lets the model read other features than
+    the states it predicts (e.g. state-action pairs)."""
+    xs, ys = [], []
+    for i, ep in enumerate(episodes):
+        src = ep if inputs is None else inputs[i]
+        padded = np.concatenate([np.repeat(src[:1], window - 1, axis=0), src], axis=0)
+        idx = np.arange(len(ep) - 1)[:, None] + np.arange(window)[None, :]
+        xs.append(padded[idx])
+        ys.append(ep[1:])
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
+
+
+def fit(model, x, y, epochs, batch_size=256, lr=1e-3, seed=0, desc="fit"):
+    """Minimise the MSE of model(x) against y (the paper's Gaussian log-likelihood)."""
+    gen = torch.Generator().manual_seed(seed)
+    x, y = torch.as_tensor(x), torch.as_tensor(y)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    model.train()
+    losses = []
+    for _ in tqdm(range(epochs), desc=desc, leave=False, disable=None):
+        perm, total = torch.randperm(len(x), generator=gen), 0.0
+        for i in range(0, len(x), batch_size):
+            idx = perm[i:i + batch_size]
+            loss = ((model(x[idx]) - y[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+        losses.append(total / len(x))
+    model.eval()
+    return losses
+
+
+# ---------------------------------------------------------------------------
+# Metrics: one CSV per (reward, seed) run, renamed into place when the run ends
+# ---------------------------------------------------------------------------
+class MetricsLog:
+    """Rows go to metrics.partial.csv as they come; finish() makes it metrics.csv."""
+
+    def __init__(self, run_dir, columns):
+        self.dir, self.columns = Path(run_dir), columns
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.partial = self.dir / "metrics.partial.csv"
+        with open(self.partial, "w", newline="") as fh:
+            csv.writer(fh).writerow(columns)
+
+    def log(self, **row):
+        with open(self.partial, "a", newline="") as fh:
+            csv.writer(fh).writerow([_fmt(row[c]) for c in self.columns])
+
+    def finish(self):
+        os.replace(self.partial, self.dir / "metrics.csv")
+
+
+def _fmt(v):
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+def read_metrics(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+# ---------------------------------------------------------------------------
+# Running (reward, seed) units: in parallel processes, one progress bar
+# ---------------------------------------------------------------------------
+_progress_queue = None
+
+
+def _init_worker(queue):
+    global _progress_queue
+    _progress_queue = queue
+    torch.set_num_threads(1)  # one core per run: runs, not threads, use the cores
+
+
+def report_progress(steps):
+    """Called by a running unit every few steps; drives the parent's progress bar."""
+    if _progress_queue is not None:
+        _progress_queue.put(steps)
+
+
+def run_units(fn, units, workers, total_steps):
+    """Run fn(unit) for every unit in `workers` processes; returns the results in order.
+
+    Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
+    only a metrics.partial.csv that the next run overwrites."""
+    ctx = mp.get_context("spawn")
+    queue = ctx.Manager().Queue()
+    results = [None] * len(units)
+    bar = tqdm(total=total_steps, desc=f"{len(units)} runs on {workers} workers", unit="step", smoothing=0.05)
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
+        futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
+        try:
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                while not queue.empty():
+                    bar.update(queue.get())
+                for f in done:
+                    results[futures[f]] = f.result()  # re-raises a worker's error here
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            for p in list(pool._processes.values()):
+                p.terminate()
+            raise
+        finally:
+            while not queue.empty():
+                bar.update(queue.get())
+            bar.close()
+    return results
+
+
+# ---------------------------------------------------------------------------
+# Figure and summary
+# ---------------------------------------------------------------------------
+# Two-sided 95 % Student-t quantiles for df = 1..30 (standard table values).
+_T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042]
+
+
+def mean_ci(values, axis=0):
+    """Mean and half-width of the 95 % t-interval across seeds (0 for a single seed)."""
+    values = np.asarray(values, dtype=float)
+    n = values.shape[axis]
+    mean = values.mean(axis=axis)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    t = _T975[min(n - 1, len(_T975)) - 1] if n - 1 <= len(_T975) else 1.96
+    return mean, t * values.std(axis=axis, ddof=1) / math.sqrt(n)
+
+
+def gather_runs(exp_dir, names, column="score"):
+    """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/."""
+    out = {}
+    for name in names:
+        curves = [read_metrics(p) for p in sorted(Path(exp_dir, name).glob("seed*/metrics.csv"))]
+        curves = [c for c in curves if c]
+        if curves:
+            n = min(len(c["step"]) for c in curves)
+            out[name] = (curves[0]["step"][:n], np.stack([c[column][:n] for c in curves]))
+    return out
+
+
+def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note=""):
+    """figure.png: mean learning curve and 95 % band per reward, dashed levels;
+    summary.md: final score per curve, mean +- CI and the seeds it averages."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    exp_dir = Path(exp_dir)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rows = ["| curve | final score (mean ± 95 % CI) | seeds |", "|---|---|---|"]
+    for name, (steps, scores) in runs.items():
+        mean, ci = mean_ci(scores)
+        if len(steps) == 1:  # a level (no learning curve): behaviour cloning
+            line = ax.axhline(mean[0], ls="--", lw=1.5, label=labels.get(name, name))
+            if ci[0] > 0:
+                ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=line.get_color(), alpha=0.1)
+        else:
+            (line,) = ax.plot(steps, mean, lw=1.8, label=labels.get(name, name))
+            ax.fill_between(steps, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} |")
+    for label, value in levels.items():
+        ax.axhline(value, color="gray", ls=":", lw=1)
+        ax.annotate(label, (1.0, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
+                    ha="right", va="bottom")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+    levels_md = "".join(f"\n- {k}: {v:.4f}" for k, v in levels.items())
+    text = f"# {title}\n\n{note}\n\n" + "\n".join(rows) + ("\n\nReference levels:" + levels_md if levels else "") + "\n"
+    atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
+    return text

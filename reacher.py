@@ -1,0 +1,605 @@
+"""Reacher: a 2-DoF arm learns to reach a target from an internal model of expert states (DDPG).
+
+Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for
+Reward Shaping", Section "Reacher" and its figure "Performance of RL for reacher".
+`python reacher.py` trains every curve of that figure and writes
+runs/reacher/figure.png and runs/reacher/summary.md; README.md explains the curves.
+"""
+
+import dataclasses
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import common
+
+CURVES = ["dense", "sparse", "pm", "gm", "proposed", "bc"]
+LABELS = {"dense": "dense (4)", "sparse": "sparse (5)", "pm": "PM, state-action (6)",
+          "gm": "GM, baseline (7)", "proposed": "proposed (8)", "bc": "behaviour cloning"}
+NEEDS_ACTIONS = {"pm", "bc"}  # the only curves that read the expert's actions
+
+
+# ---------------------------------------------------------------------------
+# Args
+# ---------------------------------------------------------------------------
+@dataclass
+class Args:
+    exp_name: str = "reacher"
+    """experiment name: outputs go to <run-dir>/<exp-name>/"""
+    rewards: str = "all"
+    """comma list of curves to train (dense, sparse, pm, gm, proposed, bc) or 'all'"""
+    seeds: str = "1"
+    """comma list of seeds; each (reward, seed) is one independent run"""
+    total_timesteps: int = 30000
+    """environment steps per RL run (the paper does not state its budget)"""
+    run_dir: str = "runs"
+    """folder for runs, cached demos and models"""
+    workers: int = os.cpu_count() or 1
+    """how many runs in parallel (one process and one core each)"""
+    device: str = "auto"
+    """auto, cpu or cuda (the nets here are small: cpu is usually fastest)"""
+    demos: str = ""
+    """npz file of expert state trajectories ('states', (episodes, steps, 7)) to use instead of the generated ones"""
+    plot_only: bool = False
+    """only gather finished runs into figure.png and summary.md"""
+    force: bool = False
+    """rerun runs that already finished with the same settings"""
+    gif: bool = False
+    """save a GIF of each trained greedy policy next to its metrics.csv"""
+    # environment
+    episode_len: int = 400
+    """steps per episode (paper: 400)"""
+    # expert demonstrations
+    n_demos: int = 500
+    """expert episodes to generate (paper: 2000; 500 gives the same model error in a quarter of the time)"""
+    expert_gain: float = 0.3
+    """proportional gain of the analytic expert (fraction of the joint error closed per step)"""
+    # internal models
+    model_window: int = 4
+    """states the LSTM sees: s_{t-3..t} predicts s_{t+1}"""
+    model_epochs: int = 5
+    """training epochs of each internal model"""
+    standardize: bool = True
+    """measure ||s_{t+1} - theta(s_t)|| in units of the expert states' std (paper: raw units)"""
+    # rewards
+    action_cost: float = 0.01
+    """weight w of r_env = -w ||a||_2 (paper: 1, which makes dense RL stand still in our units)"""
+    proposed_scale: float = 10.0
+    """k in the proposed reward -k tanh(e / c) (paper: 10)"""
+    proposed_c: float = 1.0
+    """c in the proposed reward -k tanh(e / c) (paper: 1)"""
+    # DDPG
+    gamma: float = 0.99
+    """discount factor (not stated in the paper; DDPG's 0.99)"""
+    tau: float = 0.005
+    """target network soft-update rate"""
+    actor_lr: float = 1e-4
+    """actor Adam learning rate (DDPG paper)"""
+    critic_lr: float = 1e-3
+    """critic Adam learning rate (DDPG paper)"""
+    batch_size: int = 64
+    """replay minibatch size (DDPG paper)"""
+    buffer_size: int = 1_000_000
+    """replay memory (paper: 1M steps)"""
+    learning_starts: int = 1000
+    """uniformly random actions before learning starts"""
+    ou_theta: float = 0.15
+    """Ornstein-Uhlenbeck mean reversion (DDPG paper)"""
+    ou_sigma: float = 0.2
+    """Ornstein-Uhlenbeck noise scale (DDPG paper)"""
+    # evaluation
+    eval_every: int = 2000
+    """environment steps between greedy evaluations"""
+    eval_episodes: int = 20
+    """fixed-seed episodes per evaluation"""
+
+    def validate(self):
+        self.reward_list = common.parse_list(self.rewards, CURVES, "rewards")
+        self.seed_list = common.parse_seeds(self.seeds)
+        for name in ("total_timesteps", "workers", "episode_len", "n_demos", "model_window", "model_epochs",
+                     "batch_size", "buffer_size", "eval_every", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError("--device must be auto, cpu or cuda")
+        if not 0 <= self.gamma < 1:
+            raise ValueError("--gamma must be in [0, 1)")
+        if self.demos and not Path(self.demos).is_file():
+            raise ValueError(f"--demos {self.demos}: no such file")
+
+
+# Settings that do not change what a run computes (they are left out of its cache key).
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", "force", "gif"}
+
+
+# ---------------------------------------------------------------------------
+# Environment: 2-DoF planar arm, links 0.1 and 0.11, theta_dot = 0.05 a
+# ---------------------------------------------------------------------------
+L1, L2 = 0.1, 0.11
+SPEED = 0.05  # theta_dot = 0.05 a (paper)
+TARGET_RANGE = 0.27  # target x, y ~ U[-0.27, 0.27] (paper)
+
+
+def forward_kinematics(theta1, theta2):
+    """End of the first link p2 and end-effector p_ee."""
+    p2 = np.array([L1 * np.cos(theta1), L1 * np.sin(theta1)])
+    return p2, p2 + L2 * np.array([np.cos(theta1 + theta2), np.sin(theta1 + theta2)])
+
+
+class ReacherEnv(gym.Env):
+    """State s = (p2 x, p2 y, theta2, theta1_dot, theta2_dot, target x, target y).
+
+    The arm is kinematic, as the paper's control law is: theta_dot = 0.05 a exactly, a
+    clipped to [-1, 1], theta2 stopped at the joint limits [-pi, pi]. A physics engine
+    (pymunk motors) would only approximate this law with solver error and add nothing.
+    Targets out of the arm's reach (|p| > 0.21 or < 0.01, about 45 % of the square)
+    are redrawn, so that every episode can be solved.
+    The env's own reward is -||p_ee - p_tgt||; training replaces it by the curve's reward.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, render_mode=None):
+        high = np.array([L1, L1, np.pi, SPEED, SPEED, TARGET_RANGE, TARGET_RANGE], dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.render_mode = render_mode
+
+    def _obs(self):
+        p2, _ = forward_kinematics(self.theta1, self.theta2)
+        return np.array([*p2, self.theta2, *self.theta_dot, *self.target], dtype=np.float32)
+
+    def distance(self):
+        return float(np.linalg.norm(forward_kinematics(self.theta1, self.theta2)[1] - self.target))
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.theta1, self.theta2 = self.np_random.uniform(-np.pi, np.pi, size=2)
+        self.theta_dot = np.zeros(2)
+        while True:
+            self.target = self.np_random.uniform(-TARGET_RANGE, TARGET_RANGE, size=2)
+            if abs(L2 - L1) < np.linalg.norm(self.target) < L1 + L2:
+                break
+        return self._obs(), {"distance": self.distance()}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        theta2 = np.clip(self.theta2 + SPEED * action[1], -np.pi, np.pi)
+        self.theta_dot = np.array([SPEED * action[0], theta2 - self.theta2])
+        self.theta1 = float(np.arctan2(np.sin(self.theta1 + self.theta_dot[0]), np.cos(self.theta1 + self.theta_dot[0])))
+        self.theta2 = float(theta2)
+        d = self.distance()
+        return self._obs(), -d, False, False, {"distance": d}
+
+    def render(self, size=200):
+        """Links blue, end-effector green, target red (as the paper's figure)."""
+        img = np.full((size, size, 3), 255, dtype=np.uint8)
+        scale = size / (2 * TARGET_RANGE)
+        ys, xs = np.mgrid[0:size, 0:size]
+        world = np.stack([(xs + 0.5) / scale - TARGET_RANGE, TARGET_RANGE - (ys + 0.5) / scale], -1)
+        p2, pee = forward_kinematics(self.theta1, self.theta2)
+        for a, b in ((np.zeros(2), p2), (p2, pee)):
+            t = np.clip(((world - a) @ (b - a)) / max((b - a) @ (b - a), 1e-12), 0, 1)
+            img[np.linalg.norm(world - (a + t[..., None] * (b - a)), axis=-1) < 0.008] = (40, 90, 200)
+        for point, color in ((self.target, (220, 30, 30)), (pee, (30, 170, 60))):
+            img[np.linalg.norm(world - point, axis=-1) < 0.012] = color
+        return img
+
+
+gym.register("InternalModelReacher-v0", entry_point=ReacherEnv, max_episode_steps=400)
+
+
+def make_env(args):
+    return gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
+
+
+# ---------------------------------------------------------------------------
+# Expert demonstrations: inverse kinematics + proportional joint control
+# ---------------------------------------------------------------------------
+def expert_action(env, gain):
+    """Drive the joints towards the nearer inverse-kinematics solution for the target."""
+    x, y = env.target
+    cos2 = np.clip((x * x + y * y - L1 * L1 - L2 * L2) / (2 * L1 * L2), -1.0, 1.0)
+    best = None
+    for theta2 in (np.arccos(cos2), -np.arccos(cos2)):
+        theta1 = np.arctan2(y, x) - np.arctan2(L2 * np.sin(theta2), L1 + L2 * np.cos(theta2))
+        err = np.array([np.angle(np.exp(1j * (theta1 - env.theta1))), theta2 - env.theta2])
+        if best is None or np.abs(err).sum() < np.abs(best).sum():
+            best = err
+    return np.clip(gain * best / SPEED, -1.0, 1.0).astype(np.float32)
+
+
+def generate_demos(args, seed=12345):
+    """Expert episodes: states (E, T+1, 7) and, stored apart, actions (E, T, 2)."""
+    env = ReacherEnv()
+    states = np.zeros((args.n_demos, args.episode_len + 1, 7), np.float32)
+    actions = np.zeros((args.n_demos, args.episode_len, 2), np.float32)
+    final = []
+    for i in range(args.n_demos):
+        states[i, 0], _ = env.reset(seed=seed + i)
+        for t in range(args.episode_len):
+            actions[i, t] = expert_action(env, args.expert_gain)
+            states[i, t + 1], *_ = env.step(actions[i, t])
+        final.append(env.distance())
+    return states, actions, np.array(final)
+
+
+# ---------------------------------------------------------------------------
+# Internal models: proposed theta (LSTM), PM theta_{+a}, GM theta_g, and BC
+# ---------------------------------------------------------------------------
+class InternalModel(nn.Module):
+    """theta: two 128-unit LSTM layers (tanh) and a 40-unit ReLU layer (paper).
+
+    Reads a window of standardised inputs and predicts s_{t+1} in standardised units;
+    `mean`/`std` are the expert states' statistics, saved with the weights."""
+
+    def __init__(self, in_dim, out_dim, in_mean, in_std, mean, std):
+        super().__init__()
+        self.lstm = nn.LSTM(in_dim, 128, num_layers=2, batch_first=True)
+        self.head = nn.Sequential(nn.Linear(128, 40), nn.ReLU(), nn.Linear(40, out_dim))
+        for name, value in (("in_mean", in_mean), ("in_std", in_std), ("mean", mean), ("std", std)):
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+
+    def forward(self, x):
+        return self.head(self.lstm((x - self.in_mean) / self.in_std)[0][:, -1])
+
+
+class GenerativeModel(nn.Module):
+    """theta_g: reconstructs a state through a 2-unit code; no temporal order (GM baseline)."""
+
+    def __init__(self, dim, mean, std):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, 64), nn.ReLU(), nn.Linear(64, 2), nn.Linear(2, 64), nn.ReLU(),
+                                 nn.Linear(64, dim))
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, x):  # x: (N, 1, dim), the window of make_windows(window=1)
+        return self.net((x[:, -1] - self.mean) / self.std)
+
+
+def prediction_error(model, x, next_state, standardize):
+    """e = ||s_{t+1} - theta(x)||, in expert-std units or in raw state units."""
+    with torch.no_grad():
+        pred = model(torch.as_tensor(x))
+        target = torch.as_tensor(next_state)
+        if standardize:
+            return torch.linalg.norm((target - model.mean) / model.std - pred, dim=-1).numpy()
+        return torch.linalg.norm(target - (pred * model.std + model.mean), dim=-1).numpy()
+
+
+class Actor(nn.Module):
+    """DDPG actor 400-300 ReLU, tanh output (paper); also the BC policy."""
+
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim, 400), nn.ReLU(), nn.Linear(400, 300), nn.ReLU(),
+                                 nn.Linear(300, act_dim), nn.Tanh())
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, 400), nn.ReLU(), nn.Linear(400, 300), nn.ReLU(),
+                                 nn.Linear(300, 1))
+
+    def forward(self, x, a):
+        return self.net(torch.cat([x, a], 1))
+
+
+def expert_data(args, cache):
+    """Generated (or --demos) expert states, and the actions where there are any."""
+    if args.demos:
+        states = common.load_demos(args.demos, "states", dim=7)
+        try:
+            actions = common.load_demos(args.demos, "actions", dim=2)
+        except common.DemoError:
+            actions = None
+        return states, actions, "file-" + common.file_hash(args.demos)
+    key = common.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
+    states_path, actions_path = cache / f"expert_states_{key}.npz", cache / f"expert_actions_{key}.npz"
+    if not states_path.exists() or not actions_path.exists():
+        states, actions, final = generate_demos(args)
+        print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
+              f"{(final < 0.01).mean():.1%} within 0.01")
+        common.save_npz(actions_path, actions=actions)
+        common.save_npz(states_path, states=states)
+    states = common.load_demos(states_path, "states", dim=7)
+    actions = common.load_demos(actions_path, "actions", dim=2)
+    return states, actions, key
+
+
+def train_models(args, cache, needed):
+    """Train (or load from cache) the models the chosen curves need; returns their paths."""
+    states, actions, demo_key = expert_data(args, cache)
+    if actions is not None and [len(a) for a in actions] != [len(s) - 1 for s in states]:
+        raise common.DemoError("expert actions do not match the states (need one action per transition)")
+    if needed & NEEDS_ACTIONS and actions is None:
+        raise common.DemoError(f"{args.demos}: no 'actions' array; curves {sorted(needed & NEEDS_ACTIONS)} need them")
+    flat = np.concatenate(states)
+    mean, std = flat.mean(0), flat.std(0) + 1e-6
+    sa = None if actions is None else [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
+    paths = {}
+    for name in sorted(needed - {"dense", "sparse"}):
+        key = common.config_hash(name, demo_key, args.model_window, args.model_epochs)
+        path = paths[name] = cache / f"{name}_{key}.pt"
+        if path.exists():
+            continue
+        common.seed_everything(0)
+        if name == "proposed":  # s_{t-3..t} -> s_{t+1}, states only
+            model, (x, y) = InternalModel(7, 7, mean, std, mean, std), common.make_windows(states, args.model_window)
+        elif name == "pm":  # (s, a)_{t-3..t} -> s_{t+1}
+            sa_flat = np.concatenate(sa)
+            model = InternalModel(9, 7, sa_flat.mean(0), sa_flat.std(0) + 1e-6, mean, std)
+            x, y = common.make_windows(states, args.model_window, inputs=[np.vstack([v, v[-1:]]) for v in sa])
+        elif name == "gm":  # s_{t+1} -> s_{t+1}
+            model = GenerativeModel(7, mean, std)
+            x, y = common.make_windows([s[1:] for s in states], 1)
+            x, y = x, x[:, -1]
+        else:  # bc: the actor trained on expert state-action pairs
+            model, x, y = Actor(7, 2), np.concatenate([s[:-1] for s in states]), np.concatenate(actions)
+        target = y if name == "bc" else (y - mean) / std
+        losses = common.fit(model, x, target.astype(np.float32), args.model_epochs, seed=0, desc=f"train {name}")
+        print(f"{name}: trained on {len(x)} samples, final loss {losses[-1]:.5f}")
+        common.save_torch(path, model.state_dict())
+    return paths
+
+
+def load_model(name, path):
+    """Rebuild a cached model; its statistics are buffers restored with the weights."""
+    zeros, ones = np.zeros(7), np.ones(7)
+    model = {"proposed": lambda: InternalModel(7, 7, zeros, ones, zeros, ones),
+             "pm": lambda: InternalModel(9, 7, np.zeros(9), np.ones(9), zeros, ones),
+             "gm": lambda: GenerativeModel(7, zeros, ones), "bc": lambda: Actor(7, 2)}[name]()
+    model.load_state_dict(common.load_torch(path))
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------
+# Reward functions of the figure, r_t(s_t, a_t, s_{t+1}); the paper's equation numbers
+# ---------------------------------------------------------------------------
+class ShapedReward:
+    """Keeps the agent's own recent states (the internal model's window) across an episode."""
+
+    def __init__(self, name, args, model=None):
+        self.name, self.args, self.model = name, args, model
+
+    def reset(self, obs):
+        self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
+        self.sa_history = deque([np.concatenate([obs, np.zeros(2, np.float32)])] * self.args.model_window,
+                                maxlen=self.args.model_window)
+
+    def __call__(self, obs, action, next_obs, distance):
+        a = self.args
+        r_env = -a.action_cost * float(np.linalg.norm(action))  # r_env = -||a_t||_2 (weighted, see Args)
+        self.sa_history.append(np.concatenate([obs, action]).astype(np.float32))
+        window = np.stack(self.history)[None]
+        self.history.append(next_obs)
+        if self.name == "dense":  # (4) r = -||p_ee - p_tgt|| + r_env
+            return -distance + r_env
+        if self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
+            return -100 * float(common.psi_tanh(distance)) + r_env
+        if self.name == "pm":  # (6) r = -10 tanh(||s_{t+1} - theta_{+a}(s_t, a_t)||) + r_env
+            e = prediction_error(self.model, np.stack(self.sa_history)[None], next_obs[None], a.standardize)[0]
+            return -float(common.psi_tanh(e, 10.0)) + r_env
+        if self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
+            e = prediction_error(self.model, next_obs[None, None], next_obs[None], a.standardize)[0]
+            return -float(common.psi_tanh(e, 1.0)) + r_env
+        # proposed, (8) r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env; k, c in Args
+        e = prediction_error(self.model, window, next_obs[None], a.standardize)[0]
+        return -float(common.psi_tanh(e, a.proposed_scale, a.proposed_c)) + r_env
+
+
+# ---------------------------------------------------------------------------
+# RL: DDPG (Lillicrap et al. 2016) with Ornstein-Uhlenbeck exploration
+# ---------------------------------------------------------------------------
+class OUNoise:
+    def __init__(self, size, theta, sigma, rng):
+        self.size, self.theta, self.sigma, self.rng = size, theta, sigma, rng
+        self.reset()
+
+    def reset(self):
+        self.x = np.zeros(self.size)
+
+    def __call__(self):
+        self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal(self.size)
+        return self.x
+
+
+class ReplayBuffer:
+    def __init__(self, size, obs_dim, act_dim):
+        self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
+        self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
+        self.dones, self.size, self.pos, self.full = np.zeros(size, np.float32), size, 0, False
+
+    def add(self, obs, next_obs, action, reward, done):
+        i = self.pos
+        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
+        self.pos, self.full = (i + 1) % self.size, self.full or i + 1 == self.size
+
+    def sample(self, n, rng, device):
+        idx = rng.integers(0, self.size if self.full else self.pos, n)
+        return [torch.as_tensor(v[idx], device=device) for v in (self.obs, self.actions, self.rewards,
+                                                                   self.next_obs, self.dones)]
+
+
+def train_run(unit):
+    """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
+    args, name, seed, model_path, out = unit["args"], unit["reward"], unit["seed"], unit["model"], Path(unit["out"])
+    device = common.pick_device(args.device)
+    common.seed_everything(seed)
+    rng = np.random.default_rng(seed)
+    env = make_env(args)
+    env.action_space.seed(seed)
+    log = common.MetricsLog(out, ["step", "score", "dense_return", "train_return", "sps"])
+
+    if name == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        score, dense_return = evaluate(load_model("bc", model_path), args, device)
+        log.log(step=0, score=score, dense_return=dense_return, train_return=float("nan"), sps=0.0)
+        log.finish()
+        return score
+
+    reward_fn = ShapedReward(name, args, load_model(name, model_path) if model_path else None)
+    actor, critic = Actor(7, 2).to(device), Critic(7, 2).to(device)
+    actor_target, critic_target = Actor(7, 2).to(device), Critic(7, 2).to(device)
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), 7, 2)
+    noise = OUNoise(2, args.ou_theta, args.ou_sigma, rng)
+
+    obs, info = env.reset(seed=seed)
+    reward_fn.reset(obs)
+    episode_return, last_return, start = 0.0, float("nan"), time.time()
+    for global_step in range(args.total_timesteps):
+        if global_step < args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
+            action = np.clip(action + noise(), -1, 1).astype(np.float32)
+        next_obs, _, terminated, truncated, info = env.step(action)
+        reward = reward_fn(obs, action, next_obs, info["distance"])
+        rb.add(obs, next_obs, action, reward, terminated)  # truncation bootstraps: only terminations are "done"
+        episode_return += reward
+        obs = next_obs
+        if terminated or truncated:
+            obs, info = env.reset()
+            reward_fn.reset(obs)
+            noise.reset()
+            last_return, episode_return = episode_return, 0.0
+
+        if global_step >= args.learning_starts:
+            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            with torch.no_grad():
+                next_q = critic_target(b_next, actor_target(b_next)).view(-1)
+                target_q = b_rew + args.gamma * (1 - b_done) * next_q
+            critic_loss = F.mse_loss(critic(b_obs, b_act).view(-1), target_q)
+            critic_opt.zero_grad()
+            critic_loss.backward()
+            critic_opt.step()
+            actor_loss = -critic(b_obs, actor(b_obs)).mean()
+            actor_opt.zero_grad()
+            actor_loss.backward()
+            actor_opt.step()
+            with torch.no_grad():
+                for net, target in ((actor, actor_target), (critic, critic_target)):
+                    for p, tp in zip(net.parameters(), target.parameters()):
+                        tp.lerp_(p, args.tau)
+
+        if (global_step + 1) % args.eval_every == 0:
+            score, dense_return = evaluate(actor, args, device)
+            log.log(step=global_step + 1, score=score, dense_return=dense_return, train_return=last_return,
+                    sps=(global_step + 1) / (time.time() - start))
+            common.report_progress(args.eval_every)
+    if args.gif:
+        save_gif(actor, args, device, out / "policy.gif")
+    log.finish()
+    return score
+
+
+# ---------------------------------------------------------------------------
+# Evaluation and figure
+# ---------------------------------------------------------------------------
+EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
+
+def evaluate(actor, args, device):
+    """Greedy policy on fixed-seed episodes: mean final distance and mean dense return."""
+    envs = [ReacherEnv() for _ in range(args.eval_episodes)]
+    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
+    dense_return = np.zeros(len(envs))
+    for _ in range(args.episode_len):
+        with torch.no_grad():
+            actions = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
+        for i, env in enumerate(envs):
+            obs[i], r, *_ = env.step(actions[i])
+            dense_return[i] += r - args.action_cost * np.linalg.norm(actions[i])
+    return float(np.mean([env.distance() for env in envs])), float(dense_return.mean())
+
+
+def reference_levels(args):
+    """Scores of the analytic expert and of doing nothing, on the evaluation seeds."""
+    levels = {}
+    for label, act in (("expert", lambda env: expert_action(env, args.expert_gain)), ("no action", lambda env: np.zeros(2))):
+        envs = [ReacherEnv() for _ in range(args.eval_episodes)]
+        for i, env in enumerate(envs):
+            env.reset(seed=EVAL_SEED + i)
+            for _ in range(args.episode_len):
+                env.step(act(env))
+        levels[label] = float(np.mean([env.distance() for env in envs]))
+    return levels
+
+
+def save_gif(actor, args, device, path):
+    from PIL import Image  # pillow comes with matplotlib
+
+    env = ReacherEnv()
+    obs, _ = env.reset(seed=EVAL_SEED)
+    frames = []
+    for t in range(args.episode_len):
+        if t % 2 == 0:
+            frames.append(Image.fromarray(env.render()))
+        with torch.no_grad():
+            obs, *_ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
+    common.atomic_write(path, lambda tmp: frames[0].save(tmp, format="GIF", save_all=True,
+                                                        append_images=frames[1:], duration=66, loop=0))
+
+
+# ---------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------
+def main(args):
+    exp_dir = Path(args.run_dir) / args.exp_name
+    if not args.plot_only:
+        torch.set_num_threads(os.cpu_count() or 1)
+        needed = set(args.reward_list)
+        paths = train_models(args, exp_dir / "cache", needed)
+        config = {k: v for k, v in dataclasses.asdict(args).items() if k not in RUN_CONTROL}
+        units = []
+        for name in args.reward_list:
+            for seed in args.seed_list:
+                out = exp_dir / name / f"seed{seed}"
+                cfg = dict(config, reward=name, seed=seed, model=str(paths.get(name, "")))
+                cfg_path = out / "config.json"
+                if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() \
+                        and cfg_path.read_text() == common.json.dumps(cfg, indent=1):
+                    print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
+                    continue
+                out.mkdir(parents=True, exist_ok=True)
+                (out / "metrics.csv").unlink(missing_ok=True)
+                common.atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(common.json.dumps(cfg, indent=1)))
+                units.append(dict(args=args, reward=name, seed=seed, model=paths.get(name), out=str(out)))
+        if units:
+            total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
+            common.run_units(train_run, units, min(args.workers, len(units)), total)
+    runs = common.gather_runs(exp_dir, args.reward_list)
+    if not runs:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    text = common.plot_and_summarise(
+        exp_dir, runs, LABELS, reference_levels(args), "final distance to target",
+        "Reacher: performance of RL with each reward", lower_is_better=True,
+        note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
+             f"evaluation episodes of {args.episode_len} steps, after {args.total_timesteps} training steps.")
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+if __name__ == "__main__":
+    cli_args = common.parse_args(Args)
+    try:
+        main(cli_args)
+    except common.DemoError as err:
+        raise SystemExit(f"error: {err}") from None
