@@ -10,6 +10,7 @@ sliding-window datasets, a small fit loop, atomic files, metric logging, running
 import argparse
 import ast
 import csv
+import ctypes
 import dataclasses
 import hashlib
 import inspect
@@ -18,6 +19,7 @@ import math
 import multiprocessing as mp
 import os
 import random
+import signal
 import sys
 import tempfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -137,6 +139,9 @@ def atomic_write(path, write):
     os.close(fd)
     try:
         write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; give them the usual mode
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -278,6 +283,10 @@ def _init_worker(queue):
     global _progress_queue
     _progress_queue = queue
     torch.set_num_threads(1)  # one core per run: runs, not threads, use the cores
+    try:  # Linux: a worker dies with its parent, even when the parent is killed hard
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def report_progress(steps):
@@ -291,6 +300,7 @@ def run_units(fn, units, workers, total_steps):
 
     Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
     only a metrics.partial.csv that the next run overwrites."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # `kill` cleans up like Ctrl-C
     ctx = mp.get_context("spawn")
     queue = ctx.Manager().Queue()
     results = [None] * len(units)

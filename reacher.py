@@ -63,8 +63,10 @@ class Args:
     expert_gain: float = 0.3
     """proportional gain of the analytic expert (fraction of the joint error closed per step)"""
     # internal models
+    model_input: str = "position"
+    """what theta reads: 'history' = the last model-window full states (paper), 'position' = s_t without its joint velocities"""
     model_window: int = 4
-    """states the LSTM sees: s_{t-3..t} predicts s_{t+1}"""
+    """states the LSTM sees with --model-input history: s_{t-3..t} predicts s_{t+1}"""
     model_epochs: int = 5
     """training epochs of each internal model"""
     standardize: bool = True
@@ -72,13 +74,11 @@ class Args:
     # rewards
     action_cost: float = 0.01
     """weight w of r_env = -w ||a||_2 (paper: 1, which makes dense RL stand still in our units)"""
-    proposed_scale: float = 10.0
-    """k in the proposed reward -k tanh(e / c) (paper: 10)"""
-    proposed_c: float = 1.0
-    """c in the proposed reward -k tanh(e / c) (paper: 1)"""
+    calibrate: bool = True
+    """model-based rewards use tanh(e / c), c = median error of random actions (paper: c = 1)"""
     # DDPG
-    gamma: float = 0.99
-    """discount factor (not stated in the paper; DDPG's 0.99)"""
+    gamma: float = 0.5
+    """discount factor (not stated in the paper; DDPG's 0.99 stops the proposed reward from working: README)"""
     tau: float = 0.005
     """target network soft-update rate"""
     actor_lr: float = 1e-4
@@ -108,6 +108,8 @@ class Args:
                      "batch_size", "buffer_size", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.model_input not in ("history", "position"):
+            raise ValueError("--model-input must be history or position")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError("--device must be auto, cpu or cuda")
         if not 0 <= self.gamma < 1:
@@ -125,6 +127,7 @@ RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", 
 # ---------------------------------------------------------------------------
 L1, L2 = 0.1, 0.11
 SPEED = 0.05  # theta_dot = 0.05 a (paper)
+POSITION = [0, 1, 2, 5, 6]  # s without the joint velocities: p2, theta2, target
 TARGET_RANGE = 0.27  # target x, y ~ U[-0.27, 0.27] (paper)
 
 
@@ -332,13 +335,17 @@ def train_models(args, cache, needed):
     sa = None if actions is None else [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
     paths = {}
     for name in sorted(needed - {"dense", "sparse"}):
-        key = common.config_hash(name, demo_key, args.model_window, args.model_epochs)
+        key = common.config_hash(name, demo_key, args.model_window, args.model_epochs,
+                                 args.model_input if name == "proposed" else "")
         path = paths[name] = cache / f"{name}_{key}.pt"
         if path.exists():
             continue
         common.seed_everything(0)
-        if name == "proposed":  # s_{t-3..t} -> s_{t+1}, states only
+        if name == "proposed" and args.model_input == "history":  # s_{t-3..t} -> s_{t+1}, states only
             model, (x, y) = InternalModel(7, 7, mean, std, mean, std), common.make_windows(states, args.model_window)
+        elif name == "proposed":  # s_t without joint velocities -> s_{t+1}, states only
+            model = InternalModel(5, 7, mean[POSITION], std[POSITION], mean, std)
+            x, y = common.make_windows(states, 1, inputs=[s[:, POSITION] for s in states])
         elif name == "pm":  # (s, a)_{t-3..t} -> s_{t+1}
             sa_flat = np.concatenate(sa)
             model = InternalModel(9, 7, sa_flat.mean(0), sa_flat.std(0) + 1e-6, mean, std)
@@ -359,10 +366,12 @@ def train_models(args, cache, needed):
 def load_model(name, path):
     """Rebuild a cached model; its statistics are buffers restored with the weights."""
     zeros, ones = np.zeros(7), np.ones(7)
-    model = {"proposed": lambda: InternalModel(7, 7, zeros, ones, zeros, ones),
+    state = common.load_torch(path)
+    n_in = len(state["in_mean"]) if "in_mean" in state else 7
+    model = {"proposed": lambda: InternalModel(n_in, 7, np.zeros(n_in), np.ones(n_in), zeros, ones),
              "pm": lambda: InternalModel(9, 7, np.zeros(9), np.ones(9), zeros, ones),
              "gm": lambda: GenerativeModel(7, zeros, ones), "bc": lambda: Actor(7, 2)}[name]()
-    model.load_state_dict(common.load_torch(path))
+    model.load_state_dict(state)
     return model.eval()
 
 
@@ -370,35 +379,63 @@ def load_model(name, path):
 # Reward functions of the figure, r_t(s_t, a_t, s_{t+1}); the paper's equation numbers
 # ---------------------------------------------------------------------------
 class ShapedReward:
-    """Keeps the agent's own recent states (the internal model's window) across an episode."""
+    """r_t for one curve; keeps the agent's own recent states (the model's window) in an episode.
 
-    def __init__(self, name, args, model=None):
-        self.name, self.args, self.model = name, args, model
+    `c` divides the model error inside tanh (paper: c = 1): with --calibrate it is the
+    median error of uniformly random actions, so that tanh does not saturate for every
+    action that is not the expert's (see README, "Deviations")."""
+
+    def __init__(self, name, args, model=None, c=1.0):
+        self.name, self.args, self.model, self.c = name, args, model, c
 
     def reset(self, obs):
         self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
-        self.sa_history = deque([np.concatenate([obs, np.zeros(2, np.float32)])] * self.args.model_window,
-                                maxlen=self.args.model_window)
+        self.sa_history = None  # padded with (s_0, a_0) at the first step, as in training
 
-    def __call__(self, obs, action, next_obs, distance):
-        a = self.args
-        r_env = -a.action_cost * float(np.linalg.norm(action))  # r_env = -||a_t||_2 (weighted, see Args)
-        self.sa_history.append(np.concatenate([obs, action]).astype(np.float32))
+    def error(self, obs, action, next_obs):
+        """e = ||s_{t+1} - model(...)|| for the model-based curves."""
         window = np.stack(self.history)[None]
         self.history.append(next_obs)
+        if self.name == "pm":  # theta_{+a} reads state-action pairs
+            pair = np.concatenate([obs, action]).astype(np.float32)
+            self.sa_history = self.sa_history or deque([pair] * self.args.model_window, maxlen=self.args.model_window)
+            self.sa_history.append(pair)
+            window = np.stack(self.sa_history)[None]
+        elif self.name == "gm":  # theta_g reconstructs s_{t+1} from s_{t+1}
+            window = next_obs[None, None]
+        elif self.model.lstm.input_size == len(POSITION):  # --model-input position
+            window = obs[POSITION][None, None]
+        return float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
+
+    def __call__(self, obs, action, next_obs, distance):
+        r_env = -self.args.action_cost * float(np.linalg.norm(action))  # r_env = -||a_t||_2 (weight: Args)
         if self.name == "dense":  # (4) r = -||p_ee - p_tgt|| + r_env
             return -distance + r_env
         if self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
-            return -100 * float(common.psi_tanh(distance)) + r_env
+            return -float(common.psi_tanh(distance, 100.0)) + r_env
+        e = self.error(obs, action, next_obs)
         if self.name == "pm":  # (6) r = -10 tanh(||s_{t+1} - theta_{+a}(s_t, a_t)||) + r_env
-            e = prediction_error(self.model, np.stack(self.sa_history)[None], next_obs[None], a.standardize)[0]
-            return -float(common.psi_tanh(e, 10.0)) + r_env
+            return -float(common.psi_tanh(e, 10.0, self.c)) + r_env
         if self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
-            e = prediction_error(self.model, next_obs[None, None], next_obs[None], a.standardize)[0]
-            return -float(common.psi_tanh(e, 1.0)) + r_env
-        # proposed, (8) r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env; k, c in Args
-        e = prediction_error(self.model, window, next_obs[None], a.standardize)[0]
-        return -float(common.psi_tanh(e, a.proposed_scale, a.proposed_c)) + r_env
+            return -float(common.psi_tanh(e, 1.0, self.c)) + r_env
+        # proposed, (8) r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env
+        return -float(common.psi_tanh(e, 10.0, self.c)) + r_env
+
+
+def calibrate(name, model, args, episodes=10, seed=20_000):
+    """Median model error of uniformly random actions (the c of ShapedReward)."""
+    rng, errors = np.random.default_rng(seed), []
+    reward = ShapedReward(name, args, model)
+    for i in range(episodes):
+        env = ReacherEnv()
+        obs, _ = env.reset(seed=seed + i)
+        reward.reset(obs)
+        for _ in range(args.episode_len):
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+            next_obs, *_ = env.step(action)
+            errors.append(reward.error(obs, action, next_obs))
+            obs = next_obs
+    return float(np.median(errors))
 
 
 # ---------------------------------------------------------------------------
@@ -450,7 +487,9 @@ def train_run(unit):
         log.finish()
         return score
 
-    reward_fn = ShapedReward(name, args, load_model(name, model_path) if model_path else None)
+    model = load_model(name, model_path) if model_path else None
+    c = calibrate(name, model, args) if model is not None and args.calibrate else 1.0
+    reward_fn = ShapedReward(name, args, model, c)
     actor, critic = Actor(7, 2).to(device), Critic(7, 2).to(device)
     actor_target, critic_target = Actor(7, 2).to(device), Critic(7, 2).to(device)
     actor_target.load_state_dict(actor.state_dict())
@@ -566,7 +605,7 @@ def main(args):
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
         needed = set(args.reward_list)
-        paths = train_models(args, exp_dir / "cache", needed)
+        paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", needed)
         config = {k: v for k, v in dataclasses.asdict(args).items() if k not in RUN_CONTROL}
         units = []
         for name in args.reward_list:

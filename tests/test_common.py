@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+
+import common
+
+
+def test_psi_family():
+    e = np.array([0.0, 0.5, 100.0])
+    assert np.allclose(common.psi_linear(e, 2.0), [0.0, 1.0, 200.0])
+    assert np.allclose(common.psi_tanh(e, 10.0), [0.0, 10 * np.tanh(0.5), 10.0])  # saturates at k
+    assert np.allclose(common.psi_tanh(e, 1.0, c=0.5)[1], np.tanh(1.0))
+    # r = -psi: Gaussian reward is 1 for a perfect prediction and falls towards 0
+    r = -common.psi_gaussian(e, sigma=0.5)
+    assert r[0] == 1.0 and 0 < r[1] < 1 and r[2] < 1e-12
+    # hinge: r = max(0, zeta - e)
+    assert np.allclose(-common.psi_hinge(np.array([0.01, 0.025, 0.5]), 0.025), [0.015, 0.0, 0.0])
+
+
+def test_make_windows_pads_with_first_state():
+    ep = np.arange(12, dtype=np.float32).reshape(4, 3)  # 4 states -> 3 transitions
+    x, y = common.make_windows([ep], window=3)
+    assert x.shape == (3, 3, 3) and y.shape == (3, 3)
+    assert np.array_equal(x[0], np.stack([ep[0], ep[0], ep[0]]))
+    assert np.array_equal(x[2], ep[0:3]) and np.array_equal(y[2], ep[3])
+
+
+def test_load_demos_ragged_with_lengths(tmp_path):
+    states = np.zeros((2, 5, 7), np.float32)
+    common.save_npz(tmp_path / "d.npz", states=states, lengths=np.array([5, 3]))
+    eps = common.load_demos(tmp_path / "d.npz", dim=7)
+    assert [len(e) for e in eps] == [5, 3] and eps[0].dtype == np.float32
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: p.write_text("not a zip"), "not a readable .npz"),
+    (lambda p: np.savez(p, other=np.zeros((3, 7))), "no array named 'states'"),
+    (lambda p: np.savez(p, states=np.zeros((2, 5, 6))), "this experiment needs 7"),
+    (lambda p: np.savez(p, states=np.full((2, 5, 7), np.nan)), "NaN"),
+    (lambda p: np.savez(p, states=np.zeros((3, 1, 7))), "no transition"),
+    (lambda p: np.savez(p, states=np.array([["a"] * 7] * 3)), "dtype"),
+    (lambda p: np.savez(p, states=np.array([{"x": 1}], dtype=object)), "not a readable .npz"),
+    (lambda p: np.savez(p, states=np.zeros(7)), "shape"),
+    (lambda p: np.savez(p, states=np.zeros((2, 5, 7)), lengths=np.array([9, 2])), "lengths"),
+])
+def test_bad_demo_files_are_refused(tmp_path, make, message):
+    path = tmp_path / "bad.npz"
+    make(path)
+    with pytest.raises(common.DemoError, match=message):
+        common.load_demos(path, dim=7)
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path):
+    def failing(tmp):
+        open(tmp, "w").write("half")
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError):
+        common.atomic_write(tmp_path / "f.txt", failing)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mean_ci():
+    mean, ci = common.mean_ci([[1.0], [2.0], [3.0]])
+    assert mean[0] == 2.0 and np.isclose(ci[0], 4.303 * 1.0 / np.sqrt(3))
+    assert common.mean_ci([[5.0, 6.0]])[1].tolist() == [0.0, 0.0]
+
+
+def test_unfinished_runs_are_not_gathered(tmp_path):
+    log = common.MetricsLog(tmp_path / "dense" / "seed1", ["step", "score"])
+    log.log(step=10, score=0.5)
+    assert common.gather_runs(tmp_path, ["dense"]) == {}  # interrupted: only metrics.partial.csv
+    log.finish()
+    steps, scores = common.gather_runs(tmp_path, ["dense"])["dense"]
+    assert steps.tolist() == [10] and scores.tolist() == [[0.5]]

@@ -1,0 +1,146 @@
+import subprocess
+import sys
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import common
+import reacher
+
+
+def test_forward_kinematics_matches_link_lengths():
+    rng = np.random.default_rng(0)
+    for t1, t2 in rng.uniform(-np.pi, np.pi, (20, 2)):
+        p2, pee = reacher.forward_kinematics(t1, t2)
+        assert np.isclose(np.linalg.norm(p2), 0.1) and np.isclose(np.linalg.norm(pee - p2), 0.11)
+    assert np.allclose(reacher.forward_kinematics(0.0, 0.0)[1], [0.21, 0.0])
+    assert np.allclose(reacher.forward_kinematics(np.pi / 2, np.pi)[1], [0.0, -0.01])
+
+
+def test_theta2_stays_within_its_limits_and_actions_are_clipped():
+    env = reacher.ReacherEnv()
+    obs, _ = env.reset(seed=0)
+    for _ in range(200):
+        obs, *_ = env.step(np.array([0.0, 1.0]))
+    assert obs[2] == pytest.approx(np.pi, abs=1e-6) and obs[4] == 0.0  # at the limit, no more motion
+    a, b = reacher.ReacherEnv(), reacher.ReacherEnv()
+    a.reset(seed=1), b.reset(seed=1)
+    oa, *_ = a.step(np.array([5.0, -7.0]))
+    ob, *_ = b.step(np.array([1.0, -1.0]))
+    assert np.array_equal(oa, ob) and np.allclose(oa[3:5], [0.05, -0.05])
+
+
+def test_env_passes_check_env_and_renders():
+    env = gym.make("InternalModelReacher-v0").unwrapped
+    check_env(env, skip_render_check=True)
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (200, 200, 3) and img.dtype == np.uint8 and (img != 255).any()
+    # targets are always reachable
+    for seed in range(200):
+        obs, _ = env.reset(seed=seed)
+        assert 0.01 < np.linalg.norm(obs[5:7]) < 0.21
+
+
+def test_expert_reaches_the_target():
+    args = replace(reacher.Args(), n_demos=100)
+    states, actions, final = reacher.generate_demos(args)
+    assert (final < 0.005).mean() >= 0.98
+    assert states.shape == (100, 401, 7) and actions.shape == (100, 400, 2)
+    assert np.abs(actions).max() <= 1.0
+
+
+@pytest.fixture(scope="module")
+def small_models(tmp_path_factory):
+    cache, out = tmp_path_factory.mktemp("cache"), {}
+    for model_input in ("position", "history"):
+        args = replace(reacher.Args(), n_demos=100, model_epochs=10, model_input=model_input)
+        args.validate()
+        out[model_input] = args, reacher.train_models(args, cache, {"proposed"})
+    return out
+
+
+def model_errors(args, name, model, policy, seeds, steps=60):
+    """The model errors e that ShapedReward sees along fresh episodes of `policy`."""
+    reward, errors = reacher.ShapedReward(name, args, model), []
+    for seed in seeds:
+        env = reacher.ReacherEnv()
+        obs, _ = env.reset(seed=seed)
+        reward.reset(obs)
+        for _ in range(steps):
+            action = np.asarray(policy(env), np.float32)
+            next_obs, *_ = env.step(action)
+            errors.append(reward.error(obs, action, next_obs))
+            obs = next_obs
+    return np.array(errors)
+
+
+@pytest.mark.parametrize("model_input", ["position", "history"])
+def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
+    args, paths = small_models[model_input]
+    model = reacher.load_model("proposed", paths["proposed"])
+    c = reacher.calibrate("proposed", model, args, episodes=2)
+    rng = np.random.default_rng(0)
+    seeds = range(50_000, 50_020)  # held out: the demos use seeds from 12345 on
+    r_expert = -common.psi_tanh(model_errors(args, "proposed", model, lambda env: reacher.expert_action(env, 0.3),
+                                             seeds), 10.0, c)
+    r_random = -common.psi_tanh(model_errors(args, "proposed", model, lambda env: rng.uniform(-1, 1, 2), seeds),
+                                10.0, c)
+    assert r_expert.mean() > r_random.mean() + 2.0  # rewards lie in [-10, 0]
+    assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75  # AUC of the ranking (chance: 0.5)
+
+
+def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
+    states = np.zeros((3, 10, 7), np.float32)
+    common.save_npz(tmp_path / "demos.npz", states=states)
+    args = replace(reacher.Args(), demos=str(tmp_path / "demos.npz"))
+    with pytest.raises(common.DemoError, match="need them"):
+        reacher.train_models(args, tmp_path, {"bc"})
+
+
+def test_same_seed_gives_identical_metrics(tmp_path):
+    args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
+                   episode_len=100)
+    for out in ("a", "b"):
+        reacher.train_run(dict(args=args, reward="dense", seed=3, model=None, out=str(tmp_path / out)))
+    a, b = ((tmp_path / out / "metrics.csv").read_text() for out in ("a", "b"))
+    strip = lambda text: [line.rsplit(",", 1)[0] for line in text.splitlines()]  # sps is wall time
+    assert strip(a) == strip(b) and len(a.splitlines()) == 3
+
+
+def run_cli(*argv, cwd):
+    return subprocess.run([sys.executable, "reacher.py", *argv], cwd=cwd, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_cli_rejects_bad_values(repo_root, tmp_path):
+    for argv, message in ((["--rewards", "dense,nope"], "unknown ['nope']"), (["--seeds", "x"], "--seeds"),
+                          (["--total-timesteps", "0"], "at least 1"), (["--device", "tpu"], "--device")):
+        out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
+        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, states=np.zeros((2, 5, 3)))
+    out = run_cli("--demos", str(bad), "--rewards", "proposed", "--run-dir", str(tmp_path), cwd=repo_root)
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith("error:") and "needs 7" in out.stderr
+
+
+def test_end_to_end_tiny_run(repo_root, tmp_path):
+    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200", "--eval-every", "300",
+            "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20", "--model-epochs", "1", "--workers", "2"]
+    out = run_cli(*argv, cwd=repo_root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "reacher"
+    for name in reacher.CURVES:
+        metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
+    assert (exp / "figure.png").stat().st_size > 10_000
+    assert "proposed (8)" in (exp / "summary.md").read_text()
+    again = run_cli(*argv, "--rewards", "dense", cwd=repo_root)  # finished runs are reused, not retrained
+    assert again.returncode == 0 and "reused" in again.stdout
