@@ -289,6 +289,10 @@ def _init_worker(queue):
         pass
 
 
+def _raise(exc):
+    raise exc
+
+
 def report_progress(steps):
     """Called by a running unit every few steps; drives the parent's progress bar."""
     if _progress_queue is not None:
@@ -300,7 +304,7 @@ def run_units(fn, units, workers, total_steps):
 
     Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
     only a metrics.partial.csv that the next run overwrites."""
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # `kill` cleans up like Ctrl-C
+    signal.signal(signal.SIGTERM, lambda *_: _raise(KeyboardInterrupt))  # `kill` cleans up like Ctrl-C
     ctx = mp.get_context("spawn")
     queue = ctx.Manager().Queue()
     results = [None] * len(units)

@@ -291,6 +291,20 @@ class Actor(nn.Module):
         return self.net(x)
 
 
+class BCPolicy(nn.Module):
+    """Behaviour cloning: the actor network trained on expert state-action pairs, reading
+    the same state features as theta (--model-input: with the velocities it learns to
+    continue its current motion, as theta does, and wanders off)."""
+
+    def __init__(self, features):
+        super().__init__()
+        self.register_buffer("features", torch.as_tensor(features, dtype=torch.long))
+        self.actor = Actor(len(features), 2)
+
+    def forward(self, x):
+        return self.actor(x[..., self.features])
+
+
 class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim):
         super().__init__()
@@ -333,14 +347,17 @@ def train_models(args, cache, needed):
     flat = np.concatenate(states)
     mean, std = flat.mean(0), flat.std(0) + 1e-6
     sa = None if actions is None else [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
-    paths = {}
-    for name in sorted(needed - {"dense", "sparse"}):
-        key = common.config_hash(name, demo_key, args.model_window, args.model_epochs,
-                                 args.model_input if name == "proposed" else "")
-        path = paths[name] = cache / f"{name}_{key}.pt"
+    paths, features = {}, POSITION if args.model_input == "position" else list(range(7))
+    jobs = [(name, 0) for name in sorted(needed - {"dense", "sparse", "bc"})]
+    jobs += [("bc", seed) for seed in args.seed_list if "bc" in needed]  # one BC policy per seed
+    for name, seed in jobs:
+        parts = [name, demo_key, args.model_window, args.model_epochs,
+                 args.model_input if name in ("proposed", "bc") else ""] + ([seed] if name == "bc" else [])
+        key = common.config_hash(*parts)
+        path = paths[name if name != "bc" else ("bc", seed)] = cache / f"{name}_{key}.pt"
         if path.exists():
             continue
-        common.seed_everything(0)
+        common.seed_everything(seed)
         if name == "proposed" and args.model_input == "history":  # s_{t-3..t} -> s_{t+1}, states only
             model, (x, y) = InternalModel(7, 7, mean, std, mean, std), common.make_windows(states, args.model_window)
         elif name == "proposed":  # s_t without joint velocities -> s_{t+1}, states only
@@ -355,9 +372,9 @@ def train_models(args, cache, needed):
             x, y = common.make_windows([s[1:] for s in states], 1)
             x, y = x, x[:, -1]
         else:  # bc: the actor trained on expert state-action pairs
-            model, x, y = Actor(7, 2), np.concatenate([s[:-1] for s in states]), np.concatenate(actions)
+            model, x, y = BCPolicy(features), np.concatenate([s[:-1] for s in states]), np.concatenate(actions)
         target = y if name == "bc" else (y - mean) / std
-        losses = common.fit(model, x, target.astype(np.float32), args.model_epochs, seed=0, desc=f"train {name}")
+        losses = common.fit(model, x, target.astype(np.float32), args.model_epochs, seed=seed, desc=f"train {name}")
         print(f"{name}: trained on {len(x)} samples, final loss {losses[-1]:.5f}")
         common.save_torch(path, model.state_dict())
     return paths
@@ -370,7 +387,8 @@ def load_model(name, path):
     n_in = len(state["in_mean"]) if "in_mean" in state else 7
     model = {"proposed": lambda: InternalModel(n_in, 7, np.zeros(n_in), np.ones(n_in), zeros, ones),
              "pm": lambda: InternalModel(9, 7, np.zeros(9), np.ones(9), zeros, ones),
-             "gm": lambda: GenerativeModel(7, zeros, ones), "bc": lambda: Actor(7, 2)}[name]()
+             "gm": lambda: GenerativeModel(7, zeros, ones),
+             "bc": lambda: BCPolicy(list(range(len(state.get("features", zeros)))))}[name]()
     model.load_state_dict(state)
     return model.eval()
 
@@ -611,7 +629,8 @@ def main(args):
         for name in args.reward_list:
             for seed in args.seed_list:
                 out = exp_dir / name / f"seed{seed}"
-                cfg = dict(config, reward=name, seed=seed, model=str(paths.get(name, "")))
+                model = paths.get(("bc", seed) if name == "bc" else name)
+                cfg = dict(config, reward=name, seed=seed, model=str(model or ""))
                 cfg_path = out / "config.json"
                 if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() \
                         and cfg_path.read_text() == common.json.dumps(cfg, indent=1):
@@ -620,7 +639,7 @@ def main(args):
                 out.mkdir(parents=True, exist_ok=True)
                 (out / "metrics.csv").unlink(missing_ok=True)
                 common.atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(common.json.dumps(cfg, indent=1)))
-                units.append(dict(args=args, reward=name, seed=seed, model=paths.get(name), out=str(out)))
+                units.append(dict(args=args, reward=name, seed=seed, model=model, out=str(out)))
         if units:
             total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
             common.run_units(train_run, units, min(args.workers, len(units)), total)
@@ -642,3 +661,5 @@ if __name__ == "__main__":
         main(cli_args)
     except common.DemoError as err:
         raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: finished runs are kept; the same command redoes the unfinished ones") from None

@@ -1,6 +1,10 @@
+import os
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -93,6 +97,16 @@ def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75  # AUC of the ranking (chance: 0.5)
 
 
+def test_models_are_cached_and_a_changed_setting_retrains(tmp_path):
+    args = replace(reacher.Args(), n_demos=5, model_epochs=1)
+    first = reacher.train_models(args, tmp_path, {"gm"})["gm"]
+    stamp = first.stat().st_mtime_ns
+    assert reacher.train_models(args, tmp_path, {"gm"})["gm"] == first and first.stat().st_mtime_ns == stamp
+    changed = reacher.train_models(replace(args, model_epochs=2), tmp_path, {"gm"})["gm"]
+    assert changed != first and changed.exists()
+    assert reacher.train_models(replace(args, n_demos=6), tmp_path, {"gm"})["gm"] not in (first, changed)
+
+
 def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
     states = np.zeros((3, 10, 7), np.float32)
     common.save_npz(tmp_path / "demos.npz", states=states)
@@ -134,13 +148,47 @@ def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
 def test_end_to_end_tiny_run(repo_root, tmp_path):
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200", "--eval-every", "300",
             "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20", "--model-epochs", "1", "--workers", "2"]
-    out = run_cli(*argv, cwd=repo_root)
+    out = run_cli(*argv, "--gif", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "reacher"
     for name in reacher.CURVES:
         metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert (exp / "figure.png").stat().st_size > 10_000
+    assert (exp / "proposed" / "seed1" / "policy.gif").read_bytes()[:3] == b"GIF"
     assert "proposed (8)" in (exp / "summary.md").read_text()
     again = run_cli(*argv, "--rewards", "dense", cwd=repo_root)  # finished runs are reused, not retrained
     assert again.returncode == 0 and "reused" in again.stdout
+
+
+def session_alive(sid):
+    """Is any process of session `sid` still running (the run's workers included)?"""
+    import os
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            return True
+    return False
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig):
+    argv = ["--run-dir", str(tmp_path), "--rewards", "dense,sparse", "--total-timesteps", "50000", "--eval-every",
+            "200", "--eval-episodes", "1", "--episode-len", "100", "--n-demos", "5", "--workers", "2"]
+    proc = subprocess.Popen([sys.executable, "reacher.py", *argv], cwd=repo_root, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while len(list(tmp_path.glob("reacher/*/seed1/metrics.partial.csv"))) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(proc.pid, sig) if sig == signal.SIGINT else proc.send_signal(sig)  # Ctrl-C hits the whole group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err
+    time.sleep(0.5)
+    assert not session_alive(proc.pid)
+    for name in ("dense", "sparse"):
+        assert not (tmp_path / "reacher" / name / "seed1" / "metrics.csv").exists()
