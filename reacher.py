@@ -101,9 +101,16 @@ class Args:
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
 
+    @property
+    def reward_list(self):
+        return common.parse_list(self.rewards, CURVES, "rewards")
+
+    @property
+    def seed_list(self):
+        return common.parse_seeds(self.seeds)
+
     def validate(self):
-        self.reward_list = common.parse_list(self.rewards, CURVES, "rewards")
-        self.seed_list = common.parse_seeds(self.seeds)
+        _ = self.reward_list, self.seed_list  # parsing them raises ValueError on bad values
         for name in ("total_timesteps", "workers", "episode_len", "n_demos", "model_window", "model_epochs",
                      "batch_size", "buffer_size", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
