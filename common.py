@@ -273,6 +273,26 @@ def read_metrics(path):
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
 
 
+def plan_units(exp_dir, args, run_control, model_for):
+    """One unit per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished
+    with the same settings (config.json) unless --force."""
+    config = {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control}
+    units = []
+    for name in args.reward_list:
+        for seed in args.seed_list:
+            out, model = Path(exp_dir) / name / f"seed{seed}", model_for(name, seed)
+            cfg = json.dumps(dict(config, reward=name, seed=seed, model=str(model or "")), indent=1)
+            cfg_path = out / "config.json"
+            if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg:
+                print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
+                continue
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "metrics.csv").unlink(missing_ok=True)
+            atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(cfg))
+            units.append(dict(args=args, reward=name, seed=seed, model=model, out=str(out)))
+    return units
+
+
 # ---------------------------------------------------------------------------
 # Running (reward, seed) units: in parallel processes, one progress bar
 # ---------------------------------------------------------------------------

@@ -6,7 +6,6 @@ Reward Shaping", Section "Reacher" and its figure "Performance of RL for reacher
 runs/reacher/figure.png and runs/reacher/summary.md; README.md explains the curves.
 """
 
-import dataclasses
 import os
 import time
 from collections import deque
@@ -631,22 +630,8 @@ def main(args):
         torch.set_num_threads(os.cpu_count() or 1)
         needed = set(args.reward_list)
         paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", needed)
-        config = {k: v for k, v in dataclasses.asdict(args).items() if k not in RUN_CONTROL}
-        units = []
-        for name in args.reward_list:
-            for seed in args.seed_list:
-                out = exp_dir / name / f"seed{seed}"
-                model = paths.get(("bc", seed) if name == "bc" else name)
-                cfg = dict(config, reward=name, seed=seed, model=str(model or ""))
-                cfg_path = out / "config.json"
-                if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() \
-                        and cfg_path.read_text() == common.json.dumps(cfg, indent=1):
-                    print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
-                    continue
-                out.mkdir(parents=True, exist_ok=True)
-                (out / "metrics.csv").unlink(missing_ok=True)
-                common.atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(common.json.dumps(cfg, indent=1)))
-                units.append(dict(args=args, reward=name, seed=seed, model=model, out=str(out)))
+        units = common.plan_units(exp_dir, args, RUN_CONTROL,
+                                  lambda name, seed: paths.get(("bc", seed) if name == "bc" else name))
         if units:
             total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
             common.run_units(train_run, units, min(args.workers, len(units)), total)
