@@ -1,0 +1,668 @@
+"""Mover with obstacle: a point agent reaches a target around an obstacle, rewarded by an internal model (DDPG).
+
+Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for
+Reward Shaping", Section "Mover with Obstacle" and its figure "Performance for mover
+with obstacle". `python mover.py` trains every curve of that figure and writes
+runs/mover/figure.png and runs/mover/summary.md; `python mover.py --record-demos FILE`
+records your own demonstrations with the mouse. README.md explains the curves.
+"""
+
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pymunk
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import common
+
+CURVES = ["dense", "proposed", "proposed_pos"]
+LABELS = {"dense": "dense (9)", "proposed": "proposed, next state (10)",
+          "proposed_pos": "proposed, next position (11)"}
+
+
+# ---------------------------------------------------------------------------
+# Args
+# ---------------------------------------------------------------------------
+@dataclass
+class Args:
+    exp_name: str = "mover"
+    """experiment name: outputs go to <run-dir>/<exp-name>/"""
+    rewards: str = "all"
+    """comma list of curves to train (dense, proposed, proposed_pos) or 'all'"""
+    seeds: str = "1"
+    """comma list of seeds; each (reward, seed) is one independent run"""
+    total_timesteps: int = 40000
+    """environment steps per RL run (the paper does not state its budget)"""
+    run_dir: str = "runs"
+    """folder for runs, cached demos and models"""
+    workers: int = os.cpu_count() or 1
+    """how many runs in parallel (one process and one core each)"""
+    device: str = "auto"
+    """auto, cpu or cuda (the nets here are small: cpu is usually fastest)"""
+    demos: str = ""
+    """npz file of state trajectories ('states', (episodes, steps, 12), with 'lengths') instead of the generated ones"""
+    record_demos: str = ""
+    """open a window, record demonstrations guided with the mouse into this npz file, and exit"""
+    plot_only: bool = False
+    """only gather finished runs into figure.png and summary.md"""
+    force: bool = False
+    """rerun runs that already finished with the same settings"""
+    # environment
+    episode_len: int = 500
+    """steps per episode at most (paper: 500)"""
+    # demonstrations
+    n_demos: int = 800
+    """demonstrations made by the human-like demonstrator (paper: 800 human-guided)"""
+    # internal models
+    model_input: str = "position"
+    """what theta reads: 'history' = the last model-window full states (paper), 'position' = s_t without the velocity"""
+    model_window: int = 4
+    """states the LSTM sees with --model-input history"""
+    model_epochs: int = 5
+    """training epochs of each internal model"""
+    # rewards
+    sigma_quantile: float = 0.5
+    """sigma of the Gaussian reward: the held-out expert error at this quantile gets reward 0.5 (paper: sigma fixed)"""
+    # DDPG
+    gamma: float = 0.9
+    """discount factor (not stated in the paper)"""
+    tau: float = 0.005
+    """target network soft-update rate"""
+    actor_lr: float = 1e-4
+    """actor Adam learning rate (DDPG paper)"""
+    critic_lr: float = 1e-3
+    """critic Adam learning rate (DDPG paper)"""
+    batch_size: int = 64
+    """replay minibatch size (DDPG paper)"""
+    buffer_size: int = 500_000
+    """replay memory (paper: 500k steps)"""
+    learning_starts: int = 1000
+    """uniformly random actions before learning starts"""
+    ou_theta: float = 0.15
+    """Ornstein-Uhlenbeck mean reversion (DDPG paper)"""
+    ou_sigma: float = 0.2
+    """Ornstein-Uhlenbeck noise scale (DDPG paper)"""
+    # evaluation
+    eval_every: int = 2000
+    """environment steps between greedy evaluations"""
+    eval_episodes: int = 20
+    """fixed-seed episodes per evaluation"""
+
+    @property
+    def reward_list(self):
+        return common.parse_list(self.rewards, CURVES, "rewards")
+
+    @property
+    def seed_list(self):
+        return common.parse_seeds(self.seeds)
+
+    def validate(self):
+        _ = self.reward_list, self.seed_list  # parsing them raises ValueError on bad values
+        for name in ("total_timesteps", "workers", "episode_len", "n_demos", "model_window", "model_epochs",
+                     "batch_size", "buffer_size", "eval_every", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.model_input not in ("history", "position"):
+            raise ValueError("--model-input must be history or position")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError("--device must be auto, cpu or cuda")
+        if not 0 <= self.gamma < 1 or not 0 < self.sigma_quantile < 1:
+            raise ValueError("--gamma must be in [0, 1) and --sigma-quantile in (0, 1)")
+        if self.demos and not Path(self.demos).is_file():
+            raise ValueError(f"--demos {self.demos}: no such file")
+
+
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", "force", "record_demos"}
+
+
+# ---------------------------------------------------------------------------
+# Environment: a point agent in a walled arena, a target and a circular obstacle (pymunk)
+# ---------------------------------------------------------------------------
+ARENA = 100.0  # pymunk units; the state is in arena units (divided by ARENA)
+AGENT_R, TARGET_R, OBSTACLE_R = 2.0, 3.0, 12.0
+DT, MAX_SPEED, GAIN = 0.1, 20.0, 5.0  # 2 units per step at most
+AGENT, OBSTACLE, TARGET = 1, 2, 3  # pymunk collision types
+POSITION = [0, 1, 4, 5, 6, 7, 8, 9, 10, 11]  # s without the velocity
+
+
+class MoverEnv(gym.Env):
+    """State s = (p, p_dot, p_tgt, p_obs, p - p_tgt, p - p_obs) in arena units.
+
+    Action a in [-1, 1]^2 is a position command (a point of the arena, as a mouse pointer
+    is): the agent's velocity is set towards it, at most 2 units per step, and pymunk
+    moves it, stops it at the walls and reports the contacts. Touching the obstacle
+    ends the episode as a failure, touching the target as a success.
+    The env's own reward is the paper's dense reward; training replaces it by the curve's.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode=None):
+        self.observation_space = gym.spaces.Box(-2.0, 2.0, (12,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.render_mode = render_mode
+
+    def _build(self, agent, target, obstacle):
+        self.space = space = pymunk.Space()
+        corners = [(0, 0), (ARENA, 0), (ARENA, ARENA), (0, ARENA)]
+        space.add(*[pymunk.Segment(space.static_body, a, b, 1.0) for a, b in zip(corners, corners[1:] + corners[:1])])
+        self.body = pymunk.Body(1.0, float("inf"))
+        self.body.position = tuple(agent)
+        shape = pymunk.Circle(self.body, AGENT_R)
+        shape.collision_type = AGENT
+        obstacle_shape = pymunk.Circle(space.static_body, OBSTACLE_R, tuple(obstacle))
+        obstacle_shape.collision_type = OBSTACLE
+        target_shape = pymunk.Circle(space.static_body, TARGET_R, tuple(target))
+        target_shape.collision_type, target_shape.sensor = TARGET, True
+        space.add(self.body, shape, obstacle_shape, target_shape)
+        self.events = set()
+        space.on_collision(AGENT, OBSTACLE, begin=lambda *_: self.events.add("collision"))
+        space.on_collision(AGENT, TARGET, begin=lambda *_: self.events.add("success"))
+        self.target, self.obstacle = np.array(target), np.array(obstacle)
+
+    def _obs(self):
+        p, v = np.array(self.body.position), np.array(self.body.velocity) * DT
+        return (np.concatenate([p, v, self.target, self.obstacle, p - self.target, p - self.obstacle]) / ARENA
+                ).astype(np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        rng, margin = self.np_random, 5.0
+        while True:  # three places that do not overlap, the obstacle away from the walls
+            obstacle = rng.uniform(30, 70, 2)
+            agent, target = rng.uniform(8, ARENA - 8, (2, 2))
+            if (np.linalg.norm(agent - obstacle) > OBSTACLE_R + AGENT_R + margin
+                    and np.linalg.norm(target - obstacle) > OBSTACLE_R + TARGET_R + margin
+                    and np.linalg.norm(agent - target) > 30):
+                break
+        self._build(agent, target, obstacle)
+        return self._obs(), self._info()
+
+    def _info(self):
+        p = np.array(self.body.position)
+        return {"success": "success" in self.events, "collision": "collision" in self.events,
+                "distance": float(np.linalg.norm(p - self.target)) / ARENA}
+
+    def step(self, action):
+        command = (np.clip(np.asarray(action, dtype=np.float64), -1, 1) + 1) * ARENA / 2
+        velocity = GAIN * (command - np.array(self.body.position))
+        speed = np.linalg.norm(velocity)
+        self.body.velocity = tuple(velocity * min(1.0, MAX_SPEED / max(speed, 1e-9)))
+        self.space.step(DT)
+        obs, info = self._obs(), self._info()
+        reward = dense_reward(obs)
+        return obs, reward, info["success"] or info["collision"], False, info
+
+    def render(self, size=200):
+        """Agent blue, target red, obstacle yellow (as the paper's figure)."""
+        img = np.full((size, size, 3), 255, dtype=np.uint8)
+        ys, xs = np.mgrid[0:size, 0:size]
+        world = np.stack([(xs + 0.5), (size - ys - 0.5)], -1) * ARENA / size
+        for center, radius, color in ((self.obstacle, OBSTACLE_R, (230, 190, 30)), (self.target, TARGET_R, (220, 30, 30)),
+                                      (np.array(self.body.position), AGENT_R, (40, 90, 200))):
+            img[np.linalg.norm(world - center, axis=-1) < radius] = color
+        return img
+
+
+gym.register("InternalModelMover-v0", entry_point=MoverEnv, max_episode_steps=500)
+
+
+def make_env(args):
+    return gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
+
+
+# ---------------------------------------------------------------------------
+# Human-guided demonstrations: a human-like demonstrator, and a mouse recorder
+# ---------------------------------------------------------------------------
+class HumanLikeDemonstrator:
+    """Moves a pointer the way a person guiding the agent does: towards the target, around
+    the obstacle on a side chosen at random, at a speed that drifts, wobbling sideways and
+    now and then pausing. The agent follows the pointer (the position command)."""
+
+    def __init__(self, env, rng):
+        self.env, self.rng = env, rng
+        self.pointer = np.array(env.body.position)
+        self.speed = rng.uniform(0.8, 1.8)  # units per step: slower than the agent's top speed
+        d, r = env.target - self.pointer, env.obstacle - self.pointer
+        shorter = -np.sign(d[0] * r[1] - d[1] * r[0]) or 1.0  # the side of the obstacle nearer the line
+        self.side = shorter if rng.random() < 0.8 else -shorter
+        self.clearance = OBSTACLE_R + AGENT_R + rng.uniform(4.0, 8.0)
+        self.wobble, self.pause = np.zeros(2), 0
+
+    def heading(self):
+        """Unit direction: at the target, or past the obstacle along a tangent of a circle
+        of radius `clearance` around it while the straight line would come too close."""
+        p, tgt, obs = self.pointer, self.env.target, self.env.obstacle
+        d, r = tgt - p, obs - p
+        t = np.clip(r @ d / max(d @ d, 1e-9), 0, 1)
+        if np.linalg.norm(p + t * d - obs) > self.clearance:
+            return d / max(np.linalg.norm(d), 1e-9)
+        dist = np.linalg.norm(r)
+        turn = np.arcsin(min(1.0, self.clearance / dist)) + 0.1 if dist > self.clearance else np.pi / 2 + 0.3
+        angle = np.arctan2(r[1], r[0]) - self.side * turn
+        return np.array([np.cos(angle), np.sin(angle)])
+
+    def __call__(self):
+        if self.pause > 0:
+            self.pause -= 1
+        elif self.rng.random() < 0.01:
+            self.pause = int(self.rng.integers(3, 15))  # hesitation
+        else:
+            self.speed = float(np.clip(self.speed + 0.1 * self.rng.standard_normal(), 0.6, 2.0))
+            self.wobble = 0.8 * self.wobble + 0.1 * self.rng.standard_normal(2)
+            step = self.heading() * min(self.speed, np.linalg.norm(self.env.target - self.pointer))
+            self.pointer = np.clip(self.pointer + step + self.wobble, 1, ARENA - 1)
+        return (self.pointer / (ARENA / 2) - 1).astype(np.float32)
+
+
+def generate_demos(args, seed=12345):
+    """Demonstrations, states only: (E, T_max, 12) padded, and lengths (E,)."""
+    env, rng = MoverEnv(), np.random.default_rng(seed)
+    episodes, outcomes = [], []
+    for i in range(args.n_demos):
+        states = [env.reset(seed=seed + i)[0]]
+        demonstrator = HumanLikeDemonstrator(env, rng)
+        for _ in range(args.episode_len):
+            obs, _, done, _, info = env.step(demonstrator())
+            states.append(obs)
+            if done:
+                break
+        episodes.append(np.stack(states))
+        outcomes.append(info["success"])
+    return pad(episodes), np.array(outcomes)
+
+
+def pad(episodes):
+    lengths = np.array([len(e) for e in episodes])
+    states = np.zeros((len(episodes), lengths.max(), episodes[0].shape[1]), np.float32)
+    for i, e in enumerate(episodes):
+        states[i, :len(e)] = e
+    return states, lengths
+
+
+class DemoRecorder:
+    """`--record-demos FILE`: guide the agent with the mouse pointer, episode after episode.
+
+    Every tick steps the env with the pointer as the position command; a finished episode
+    (success, collision or time limit) is appended to FILE at once (atomically) and a new
+    one starts; an existing FILE is continued. Close the window to stop. Tests drive on_move and tick with synthetic events."""
+
+    def __init__(self, path, args, figure=None, seed=0):
+        import matplotlib.pyplot as plt
+
+        self.path, self.args, self.env = Path(path), args, MoverEnv()
+        self.fig = figure or plt.figure(figsize=(5, 5))
+        self.ax = self.fig.add_axes([0, 0, 1, 1], xlim=(0, ARENA), ylim=(0, ARENA), aspect="equal")
+        self.ax.set_axis_off()
+        # an existing file is continued, never overwritten
+        self.episodes = common.load_demos(self.path, dim=12) if self.path.exists() else []
+        self.seed, self.pointer = seed, None
+        self.fig.canvas.mpl_connect("motion_notify_event", self.on_move)
+        self.new_episode()
+
+    def new_episode(self):
+        obs, _ = self.env.reset(seed=self.seed + len(self.episodes))
+        self.states, self.pointer = [obs], np.array(self.env.body.position)
+        self.ax.clear()
+        self.ax.set_xlim(0, ARENA), self.ax.set_ylim(0, ARENA), self.ax.set_axis_off()
+        import matplotlib.patches as patches
+
+        self.ax.add_patch(patches.Circle(self.env.obstacle, OBSTACLE_R, color="gold"))
+        self.ax.add_patch(patches.Circle(self.env.target, TARGET_R, color="red"))
+        self.agent = self.ax.add_patch(patches.Circle(self.env.body.position, AGENT_R, color="blue"))
+        self.ax.set_title(f"episode {len(self.episodes) + 1}: guide blue to red", fontsize=9)
+
+    def on_move(self, event):
+        if event.inaxes is self.ax and event.xdata is not None:
+            self.pointer = np.array([event.xdata, event.ydata])
+
+    def tick(self):
+        obs, _, done, _, info = self.env.step(self.pointer / (ARENA / 2) - 1)
+        self.states.append(obs)
+        self.agent.center = tuple(self.env.body.position)
+        if done or len(self.states) > self.args.episode_len:
+            self.episodes.append(np.stack(self.states))
+            states, lengths = pad(self.episodes)
+            common.save_npz(self.path, states=states, lengths=lengths)
+            print(f"episode {len(self.episodes)}: {'success' if info['success'] else 'failure'}, "
+                  f"{len(self.states) - 1} steps; saved {len(self.episodes)} to {self.path}")
+            self.new_episode()
+        self.fig.canvas.draw_idle()
+
+    def run(self):
+        import matplotlib.pyplot as plt
+
+        if plt.get_backend().lower() in ("agg", "pdf", "svg", "ps", "cairo", "template"):
+            raise SystemExit(f"error: --record-demos needs a window, and matplotlib has no interactive backend "
+                             f"here ({plt.get_backend()}); run it on a desktop (or set MPLBACKEND=TkAgg)")
+        timer = self.fig.canvas.new_timer(interval=int(DT * 1000))
+        timer.add_callback(self.tick)
+        timer.start()
+        plt.show()
+
+
+# ---------------------------------------------------------------------------
+# Internal models: theta (next state) and theta' (next position), LSTM 2 x 256
+# ---------------------------------------------------------------------------
+class InternalModel(nn.Module):
+    """Two 256-unit LSTM layers with ReLU on their output (paper), then a linear layer.
+
+    Reads a window of standardised inputs; predicts the standardised next state (theta)
+    or next agent position (theta'); the statistics are buffers saved with the weights."""
+
+    def __init__(self, in_dim, out_dim, in_mean, in_std, mean, std):
+        super().__init__()
+        self.lstm = nn.LSTM(in_dim, 256, num_layers=2, batch_first=True)
+        self.head = nn.Sequential(nn.ReLU(), nn.Linear(256, out_dim))
+        for name, value in (("in_mean", in_mean), ("in_std", in_std), ("mean", mean), ("std", std)):
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+
+    def forward(self, x):
+        return self.head(self.lstm((x - self.in_mean) / self.in_std)[0][:, -1])
+
+
+def prediction_error(model, x, target):
+    """e = ||s'_{t+1} - theta(x)|| in units of the expert data's std."""
+    with torch.no_grad():
+        pred = model(torch.as_tensor(x))
+        return torch.linalg.norm((torch.as_tensor(target) - model.mean) / model.std - pred, dim=-1).numpy()
+
+
+OUTPUTS = {"proposed": list(range(12)), "proposed_pos": [0, 1]}  # what each model predicts
+
+
+def model_inputs(args, episodes):
+    """Per-episode inputs and window length of the models (--model-input)."""
+    if args.model_input == "history":
+        return episodes, args.model_window
+    return [e[:, POSITION] for e in episodes], 1
+
+
+def expert_data(args, cache):
+    if args.demos:
+        return common.load_demos(args.demos, "states", dim=12), "file-" + common.file_hash(args.demos)
+    key = common.config_hash("demos", args.n_demos, args.episode_len)
+    path = cache / f"demos_{key}.npz"
+    if not path.exists():
+        (states, lengths), outcomes = generate_demos(args)
+        print(f"demonstrator: {args.n_demos} episodes, {outcomes.mean():.1%} reach the target, "
+              f"median {np.median(lengths) - 1:.0f} steps")
+        common.save_npz(path, states=states, lengths=lengths)
+    return common.load_demos(path, "states", dim=12), key
+
+
+def train_models(args, cache, needed):
+    """Train (or load) theta and theta'; returns {name: (path, sigma)}."""
+    episodes, demo_key = expert_data(args, cache)
+    held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
+    train, test = episodes[:-held_out] or episodes, episodes[-held_out:]
+    out = {}
+    for name in sorted(needed - {"dense"}):
+        key = common.config_hash(name, demo_key, args.model_input, args.model_window, args.model_epochs)
+        path = cache / f"{name}_{key}.pt"
+        if not path.exists():
+            common.seed_everything(0)
+            inputs, window = model_inputs(args, train)
+            x, y = common.make_windows(train, window, inputs=inputs)
+            flat_in, flat_out = np.concatenate(inputs), np.concatenate(train)[:, OUTPUTS[name]]
+            mean, std = flat_out.mean(0), flat_out.std(0) + 1e-6
+            model = InternalModel(flat_in.shape[1], len(OUTPUTS[name]), flat_in.mean(0), flat_in.std(0) + 1e-6, mean, std)
+            losses = common.fit(model, x, ((y[:, OUTPUTS[name]] - mean) / std).astype(np.float32), args.model_epochs,
+                                desc=f"train {name}")
+            print(f"{name}: trained on {len(x)} transitions, final loss {losses[-1]:.4f}")
+            common.save_torch(path, model.state_dict())
+        model = load_model(path)
+        inputs, window = model_inputs(args, test)
+        x, y = common.make_windows(test, window, inputs=inputs)
+        e = prediction_error(model, x, y[:, OUTPUTS[name]])
+        # Gaussian reward exp(-e / 2 sigma^2) = 0.5 at the chosen quantile of held-out expert errors
+        sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
+        print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
+        out[name] = (path, sigma)
+    return out
+
+
+def load_model(path):
+    state = common.load_torch(path)
+    n_in, n_out = len(state["in_mean"]), len(state["mean"])
+    model = InternalModel(n_in, n_out, np.zeros(n_in), np.ones(n_in), np.zeros(n_out), np.ones(n_out))
+    model.load_state_dict(state)
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------
+# Reward functions of the figure, r_t(s_t, a_t, s_{t+1}); the paper's equation numbers
+# ---------------------------------------------------------------------------
+def dense_reward(next_obs):
+    """(9) r = -||p - p_tgt|| + ||p - p_obs||, p at t+1, in arena units."""
+    return -float(np.linalg.norm(next_obs[8:10])) + float(np.linalg.norm(next_obs[10:12]))
+
+
+class ShapedReward:
+    """(10) r = exp(-||s_{t+1} - theta(s_t)|| / 2 sigma1^2) and (11) the same with theta',
+    the next position; keeps the agent's own recent states (the model's window)."""
+
+    def __init__(self, name, args, model=None, sigma=1.0):
+        self.name, self.args, self.model, self.sigma = name, args, model, sigma
+
+    def reset(self, obs):
+        self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
+
+    def error(self, obs, next_obs):
+        window = np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
+        self.history.append(next_obs)
+        return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
+
+    def __call__(self, obs, action, next_obs):
+        if self.name == "dense":
+            return dense_reward(next_obs)
+        return -float(common.psi_gaussian(self.error(obs, next_obs), self.sigma))
+
+
+# ---------------------------------------------------------------------------
+# RL: DDPG (Lillicrap et al. 2016) with Ornstein-Uhlenbeck exploration
+# ---------------------------------------------------------------------------
+class Actor(nn.Module):
+    """DDPG actor 64-64 ReLU (paper), tanh output."""
+
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(),
+                                 nn.Linear(64, act_dim), nn.Tanh())
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(),
+                                 nn.Linear(64, 1))
+
+    def forward(self, x, a):
+        return self.net(torch.cat([x, a], 1))
+
+
+class OUNoise:
+    def __init__(self, size, theta, sigma, rng):
+        self.size, self.theta, self.sigma, self.rng = size, theta, sigma, rng
+        self.reset()
+
+    def reset(self):
+        self.x = np.zeros(self.size)
+
+    def __call__(self):
+        self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal(self.size)
+        return self.x
+
+
+class ReplayBuffer:
+    def __init__(self, size, obs_dim, act_dim):
+        self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
+        self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
+        self.dones, self.size, self.pos, self.full = np.zeros(size, np.float32), size, 0, False
+
+    def add(self, obs, next_obs, action, reward, done):
+        i = self.pos
+        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
+        self.pos, self.full = (i + 1) % self.size, self.full or i + 1 == self.size
+
+    def sample(self, n, rng, device):
+        idx = rng.integers(0, self.size if self.full else self.pos, n)
+        return [torch.as_tensor(v[idx], device=device) for v in (self.obs, self.actions, self.rewards,
+                                                                   self.next_obs, self.dones)]
+
+
+def train_run(unit):
+    """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
+    args, name, seed, model, out = unit["args"], unit["reward"], unit["seed"], unit["model"], Path(unit["out"])
+    device = common.pick_device(args.device)
+    common.seed_everything(seed)
+    rng = np.random.default_rng(seed)
+    env = make_env(args)
+    env.action_space.seed(seed)
+    log = common.MetricsLog(out, ["step", "score", "steps_to_target", "collisions", "train_return", "sps"])
+
+    reward_fn = ShapedReward(name, args, load_model(model[0]), model[1]) if model else ShapedReward(name, args)
+    actor, critic = Actor(12, 2).to(device), Critic(12, 2).to(device)
+    actor_target, critic_target = Actor(12, 2).to(device), Critic(12, 2).to(device)
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), 12, 2)
+    noise = OUNoise(2, args.ou_theta, args.ou_sigma, rng)
+
+    obs, info = env.reset(seed=seed)
+    reward_fn.reset(obs)
+    episode_return, last_return, start = 0.0, float("nan"), time.time()
+    for global_step in range(args.total_timesteps):
+        if global_step < args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
+            action = np.clip(action + noise(), -1, 1).astype(np.float32)
+        next_obs, _, terminated, truncated, info = env.step(action)
+        reward = reward_fn(obs, action, next_obs)
+        rb.add(obs, next_obs, action, reward, terminated)  # truncation bootstraps: only terminations are "done"
+        episode_return += reward
+        obs = next_obs
+        if terminated or truncated:
+            obs, info = env.reset()
+            reward_fn.reset(obs)
+            noise.reset()
+            last_return, episode_return = episode_return, 0.0
+
+        if global_step >= args.learning_starts:
+            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            with torch.no_grad():
+                next_q = critic_target(b_next, actor_target(b_next)).view(-1)
+                target_q = b_rew + args.gamma * (1 - b_done) * next_q
+            critic_loss = F.mse_loss(critic(b_obs, b_act).view(-1), target_q)
+            critic_opt.zero_grad()
+            critic_loss.backward()
+            critic_opt.step()
+            actor_loss = -critic(b_obs, actor(b_obs)).mean()
+            actor_opt.zero_grad()
+            actor_loss.backward()
+            actor_opt.step()
+            with torch.no_grad():
+                for net, target in ((actor, actor_target), (critic, critic_target)):
+                    for p, tp in zip(net.parameters(), target.parameters()):
+                        tp.lerp_(p, args.tau)
+
+        if (global_step + 1) % args.eval_every == 0:
+            score, steps, collisions = evaluate(actor, args, device)
+            log.log(step=global_step + 1, score=score, steps_to_target=steps, collisions=collisions,
+                    train_return=last_return, sps=(global_step + 1) / (time.time() - start))
+            common.report_progress(args.eval_every)
+    log.finish()
+    return score
+
+
+# ---------------------------------------------------------------------------
+# Evaluation and figure
+# ---------------------------------------------------------------------------
+EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
+
+def evaluate(policy, args, device, episodes=None):
+    """Greedy policy on fixed-seed episodes: success rate, mean steps (episode_len when the
+    target is not reached) and collision rate. `policy` maps a batch of states to actions."""
+    n = episodes or args.eval_episodes
+    envs = [MoverEnv() for _ in range(n)]
+    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
+    steps, result = np.full(n, args.episode_len), np.zeros((n, 2), bool)
+    active = np.ones(n, bool)
+    for t in range(args.episode_len):
+        with torch.no_grad():
+            actions = policy(torch.as_tensor(obs, device=device)).cpu().numpy()
+        for i in np.flatnonzero(active):
+            obs[i], _, done, _, info = envs[i].step(actions[i])
+            if done:
+                active[i], result[i] = False, (info["success"], info["collision"])
+                steps[i] = t + 1 if info["success"] else args.episode_len
+        if not active.any():
+            break
+    return float(result[:, 0].mean()), float(steps.mean()), float(result[:, 1].mean())
+
+
+def demonstrator_level(args):
+    """Success rate of the human-like demonstrator on the evaluation seeds."""
+    wins = []
+    for i in range(args.eval_episodes):
+        env = MoverEnv()
+        env.reset(seed=EVAL_SEED + i)
+        demonstrator = HumanLikeDemonstrator(env, np.random.default_rng(i))
+        for _ in range(args.episode_len):
+            *_, done, _, info = env.step(demonstrator())
+            if done:
+                break
+        wins.append(info["success"])
+    return float(np.mean(wins))
+
+
+# ---------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------
+def main(args):
+    if args.record_demos:
+        return DemoRecorder(args.record_demos, args).run()
+    exp_dir = Path(args.run_dir) / args.exp_name
+    if not args.plot_only:
+        torch.set_num_threads(os.cpu_count() or 1)
+        models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.reward_list))
+        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
+        if units:
+            total = len(units) * (args.total_timesteps // args.eval_every * args.eval_every)
+            common.run_units(train_run, units, min(args.workers, len(units)), total)
+    runs = common.gather_runs(exp_dir, args.reward_list)
+    if not runs:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    text = common.plot_and_summarise(
+        exp_dir, runs, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
+        "Mover with obstacle: performance of RL with each reward", lower_is_better=False,
+        note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most {args.episode_len} "
+             f"steps) that reach the target, after {args.total_timesteps} training steps; "
+             f"metrics.csv also holds steps_to_target and collisions.")
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+if __name__ == "__main__":
+    cli_args = common.parse_args(Args)
+    try:
+        main(cli_args)
+    except common.DemoError as err:
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: finished runs are kept; the same command redoes the unfinished ones") from None
