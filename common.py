@@ -384,9 +384,11 @@ def gather_runs(exp_dir, names, column="score"):
     return out
 
 
-def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note=""):
+def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
+                       bounds=(-np.inf, np.inf)):
     """figure.png: mean learning curve and 95 % band per reward, dashed levels;
-    summary.md: final score per curve, mean +- CI and the seeds it averages."""
+    summary.md: final score per curve, mean +- CI and the seeds it averages. The bands
+    are clipped to the score's `bounds` (a distance is never negative)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -402,17 +404,18 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
                 ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=line.get_color(), alpha=0.1)
         else:
             (line,) = ax.plot(steps, mean, lw=1.8, label=labels.get(name, name))
-            ax.fill_between(steps, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+            ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
+                            color=line.get_color(), alpha=0.2)
         rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} |")
     for label, value in levels.items():
         ax.axhline(value, color="gray", ls=":", lw=1)
-        ax.annotate(label, (1.0, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
-                    ha="right", va="bottom")
+        ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
+                    ha="left", va="bottom")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="best", framealpha=0.8)
     fig.tight_layout()
     atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)

@@ -650,7 +650,7 @@ def main(args):
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(
         exp_dir, runs, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
-        "Mover with obstacle: performance of RL with each reward", lower_is_better=False,
+        "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
         note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most {args.episode_len} "
              f"steps) that reach the target, after {args.total_timesteps} training steps; "
              f"metrics.csv also holds steps_to_target and collisions.")

@@ -640,7 +640,7 @@ def main(args):
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(
         exp_dir, runs, LABELS, reference_levels(args), "final distance to target",
-        "Reacher: performance of RL with each reward", lower_is_better=True,
+        "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
         note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
              f"evaluation episodes of {args.episode_len} steps, after {args.total_timesteps} training steps.")
     print(text)
