@@ -324,11 +324,10 @@ class Critic(nn.Module):
 def expert_data(args, cache):
     """Generated (or --demos) expert states, and the actions where there are any."""
     if args.demos:
-        states = common.load_demos(args.demos, "states", dim=7)
-        try:
-            actions = common.load_demos(args.demos, "actions", dim=2)
-        except common.DemoError:
-            actions = None
+        states = common.load_demos(args.demos, "states", dim=7)  # raises first on a file it cannot read
+        with np.load(args.demos, allow_pickle=False) as data:
+            has_actions = "actions" in data.files
+        actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
         return states, actions, "file-" + common.file_hash(args.demos)
     key = common.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
     states_path, actions_path = cache / f"expert_states_{key}.npz", cache / f"expert_actions_{key}.npz"
@@ -375,8 +374,8 @@ def train_models(args, cache, needed):
             x, y = common.make_windows(states, args.model_window, inputs=[np.vstack([v, v[-1:]]) for v in sa])
         elif name == "gm":  # s_{t+1} -> s_{t+1}
             model = GenerativeModel(7, mean, std)
-            x, y = common.make_windows([s[1:] for s in states], 1)
-            x, y = x, x[:, -1]
+            x = common.make_windows([s[1:] for s in states], 1)[0]
+            y = x[:, -1]
         else:  # bc: the actor trained on expert state-action pairs
             model, x, y = BCPolicy(features), np.concatenate([s[:-1] for s in states]), np.concatenate(actions)
         target = y if name == "bc" else (y - mean) / std

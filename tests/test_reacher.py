@@ -192,3 +192,14 @@ def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tm
     assert not session_alive(proc.pid)
     for name in ("dense", "sparse"):
         assert not (tmp_path / "reacher" / name / "seed1" / "metrics.csv").exists()
+
+
+def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_path):
+    args = replace(reacher.Args(), n_demos=10, episode_len=50)
+    states, actions, _ = reacher.generate_demos(args)
+    common.save_npz(tmp_path / "demos.npz", states=states, actions=actions)
+    paths = reacher.train_models(replace(args, demos=str(tmp_path / "demos.npz"), model_epochs=1), tmp_path, {"bc"})
+    assert paths[("bc", 1)].exists()
+    common.save_npz(tmp_path / "nan.npz", states=states, actions=np.full_like(actions, np.nan))
+    with pytest.raises(common.DemoError, match="NaN"):
+        reacher.train_models(replace(args, demos=str(tmp_path / "nan.npz")), tmp_path, {"bc"})
