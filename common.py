@@ -50,17 +50,43 @@ def parse_args(cls, argv=None):
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(cls):
         name, help_ = "--" + f.name.replace("_", "-"), docs.get(f.name, "")
-        if f.type in (bool, "bool"):
+        if f.type is bool:
             parser.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
         else:
-            kind = {"int": int, "float": float, "str": str}.get(f.type, f.type)
-            parser.add_argument(name, type=kind, default=f.default, help=help_, metavar=kind.__name__.upper())
+            parser.add_argument(name, type=f.type, default=f.default, help=help_, metavar=f.type.__name__.upper())
     args = cls(**vars(parser.parse_args(argv)))
     try:
+        check_contract(args)
         args.validate()
     except ValueError as err:
         parser.error(str(err))
     return args
+
+
+def check_contract(args):
+    """The options every script shares (see README): bad values raise ValueError."""
+    _ = args.reward_list, args.seed_list  # parsing them raises on bad values
+    for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
+                 "eval_episodes"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+    if args.device not in ("auto", "cpu", "cuda"):
+        raise ValueError("--device must be auto, cpu or cuda")
+    if not 0 <= args.gamma < 1:
+        raise ValueError("--gamma must be in [0, 1)")
+    if args.demos and not Path(args.demos).is_file():
+        raise ValueError(f"--demos {args.demos}: no such file")
+
+
+def run_main(cls, main):
+    """`python script.py ...`: parse Args, run main; a bad demo file or Ctrl-C ends in one line."""
+    args = parse_args(cls)
+    try:
+        main(args)
+    except DemoError as err:
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit("interrupted: finished runs are kept; the same command redoes the unfinished ones") from None
 
 
 def parse_list(text, choices, what):
@@ -309,8 +335,8 @@ def _init_worker(queue):
         pass
 
 
-def _raise(exc):
-    raise exc
+def _sigterm(*_):
+    raise KeyboardInterrupt
 
 
 def report_progress(steps):
@@ -324,7 +350,7 @@ def run_units(fn, units, workers, total_steps):
 
     Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
     only a metrics.partial.csv that the next run overwrites."""
-    signal.signal(signal.SIGTERM, lambda *_: _raise(KeyboardInterrupt))  # `kill` cleans up like Ctrl-C
+    signal.signal(signal.SIGTERM, _sigterm)  # `kill` cleans up like Ctrl-C
     ctx = mp.get_context("spawn")
     queue = ctx.Manager().Queue()
     results = [None] * len(units)

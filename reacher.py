@@ -109,19 +109,12 @@ class Args:
         return common.parse_seeds(self.seeds)
 
     def validate(self):
-        _ = self.reward_list, self.seed_list  # parsing them raises ValueError on bad values
-        for name in ("total_timesteps", "workers", "episode_len", "n_demos", "model_window", "model_epochs",
-                     "batch_size", "buffer_size", "eval_every", "eval_episodes"):
+        """Checks of this script's own options; common.check_contract checks the shared ones."""
+        for name in ("n_demos", "model_window", "model_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
         if self.model_input not in ("history", "position"):
             raise ValueError("--model-input must be history or position")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError("--device must be auto, cpu or cuda")
-        if not 0 <= self.gamma < 1:
-            raise ValueError("--gamma must be in [0, 1)")
-        if self.demos and not Path(self.demos).is_file():
-            raise ValueError(f"--demos {self.demos}: no such file")
 
 
 # Settings that do not change what a run computes (they are left out of its cache key).
@@ -647,10 +640,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    cli_args = common.parse_args(Args)
-    try:
-        main(cli_args)
-    except common.DemoError as err:
-        raise SystemExit(f"error: {err}") from None
-    except KeyboardInterrupt:
-        raise SystemExit("interrupted: finished runs are kept; the same command redoes the unfinished ones") from None
+    common.run_main(Args, main)
