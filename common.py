@@ -12,6 +12,7 @@ import ast
 import csv
 import ctypes
 import dataclasses
+import functools
 import hashlib
 import inspect
 import json
@@ -64,15 +65,15 @@ def parse_args(cls, argv=None):
 
 
 def check_contract(args):
-    """The options every script shares (see README): bad values raise ValueError."""
+    """The options the scripts share (see README), where a script has them: bad values raise ValueError."""
     _ = args.reward_list, args.seed_list  # parsing them raises on bad values
     for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
                  "eval_episodes"):
-        if getattr(args, name) < 1:
+        if getattr(args, name, 1) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
     if args.device not in ("auto", "cpu", "cuda"):
         raise ValueError("--device must be auto, cpu or cuda")
-    if not 0 <= args.gamma < 1:
+    if not 0 <= getattr(args, "gamma", 0) < 1:
         raise ValueError("--gamma must be in [0, 1)")
     if args.demos and not Path(args.demos).is_file():
         raise ValueError(f"--demos {args.demos}: no such file")
@@ -229,6 +230,23 @@ def load_demos(path, key="states", dim=None):
     return episodes
 
 
+def gray_resize(rgb, size):
+    """RGB (H, W, 3) of any size, or gray (H, W) -> gray (size, size) uint8, by area averaging."""
+    img = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) if rgb.ndim == 3 else rgb.astype(np.float32)
+    rows, cols = _area_matrix(img.shape[0], size), _area_matrix(img.shape[1], size)
+    return np.clip(rows @ img @ cols.T + 0.5, 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=16)
+def _area_matrix(n, out):
+    """(out, n) weights: output pixel i averages input pixels [i n/out, (i+1) n/out)."""
+    edges = np.arange(out + 1) * n / out
+    lo, hi = edges[:-1, None], edges[1:, None]
+    j = np.arange(n)[None]
+    overlap = np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0, None)
+    return (overlap / (n / out)).astype(np.float32)
+
+
 # ---------------------------------------------------------------------------
 # Datasets and a small fit loop for the internal models
 # ---------------------------------------------------------------------------
@@ -351,6 +369,8 @@ def run_units(fn, units, workers, total_steps):
     Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
     only a metrics.partial.csv that the next run overwrites."""
     signal.signal(signal.SIGTERM, _sigterm)  # `kill` cleans up like Ctrl-C
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # read by numpy in each new worker:
+        os.environ.setdefault(name, "1")  # BLAS threads of several workers would fight over the cores
     ctx = mp.get_context("spawn")
     queue = ctx.Manager().Queue()
     results = [None] * len(units)
@@ -422,14 +442,14 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
     exp_dir = Path(exp_dir)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     rows = ["| curve | final score (mean ± 95 % CI) | seeds |", "|---|---|---|"]
-    for name, (steps, scores) in runs.items():
+    for k, (name, (steps, scores)) in enumerate(runs.items()):
         mean, ci = mean_ci(scores)
         if len(steps) == 1:  # a level (no learning curve): behaviour cloning
-            line = ax.axhline(mean[0], ls="--", lw=1.5, label=labels.get(name, name))
+            line = ax.axhline(mean[0], ls="--", lw=1.5, color=f"C{k}", label=labels.get(name, name))
             if ci[0] > 0:
                 ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=line.get_color(), alpha=0.1)
         else:
-            (line,) = ax.plot(steps, mean, lw=1.8, label=labels.get(name, name))
+            (line,) = ax.plot(steps, mean, lw=1.8, color=f"C{k}", label=labels.get(name, name))
             ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
                             color=line.get_color(), alpha=0.2)
         rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} |")
@@ -449,3 +469,55 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
     text = f"# {title}\n\n{note}\n\n" + "\n".join(rows) + ("\n\nReference levels:" + levels_md if levels else "") + "\n"
     atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
     return text
+
+
+def load_videos(path):
+    """Gameplay videos as a list of uint8 frame arrays (T_i, H, W, 3), frames only.
+
+    An .npz holds 'frames' (E, T, H, W, 3), (T, H, W, 3) or gray (E, T, H, W) / (T, H, W),
+    uint8, with optional 'lengths' (E,); a .gif or .mp4 (one episode) needs the optional
+    imageio package. Raises DemoError with a one-line reason for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise DemoError(f"{path}: no such file")
+    if path.suffix.lower() in (".gif", ".mp4", ".avi", ".mov", ".webm"):
+        try:
+            import imageio.v3 as iio
+        except ImportError:
+            raise DemoError(f"{path}: reading {path.suffix} videos needs imageio (pip install imageio imageio-ffmpeg), "
+                            "or save the frames as an .npz array") from None
+        try:
+            frames, lengths = np.asarray(iio.imread(path, index=None))[None], None
+        except Exception as err:
+            raise DemoError(f"{path}: not a readable video ({type(err).__name__}: {err})") from None
+    else:
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if "frames" not in data.files:
+                    raise DemoError(f"{path}: no array named 'frames' (found: {', '.join(data.files) or 'none'})")
+                frames = data["frames"]
+                lengths = data["lengths"] if "lengths" in data.files else None
+        except DemoError:
+            raise
+        except Exception as err:
+            raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+    if frames.dtype != np.uint8:
+        raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
+    rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
+    if frames.ndim == (4 if rgb else 3):  # one episode
+        frames = frames[None]
+    if not rgb and frames.ndim == 4:
+        frames = np.repeat(frames[..., None], 3, axis=-1)
+    frames = frames[..., :3]  # RGBA (GIF): drop alpha
+    if frames.ndim != 5 or frames.shape[-1] != 3:
+        raise DemoError(f"{path}: frames have shape {frames.shape}, expected (episodes, steps, height, width, 3)")
+    if min(frames.shape[2:4]) < 16:
+        raise DemoError(f"{path}: frames of {frames.shape[2]}x{frames.shape[3]} pixels are too small to be a video")
+    if lengths is None:
+        lengths = np.full(len(frames), frames.shape[1])
+    if lengths.shape != (len(frames),) or lengths.dtype.kind not in "iu" or (lengths > frames.shape[1]).any():
+        raise DemoError(f"{path}: 'lengths' must be {len(frames)} integers <= {frames.shape[1]}")
+    episodes = [frames[i, :n] for i, n in enumerate(lengths) if n > 0]
+    if sum(max(len(ep) - 1, 0) for ep in episodes) < 1:
+        raise DemoError(f"{path}: no transition (every video has fewer than 2 frames)")
+    return episodes

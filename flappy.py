@@ -1,0 +1,680 @@
+"""Flappy Bird from pixels: DQN rewarded by an internal model of the bird's next position.
+
+Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for
+Reward Shaping", Section "Flappy Bird" and its figure "Performance for Flappy Bird".
+`python flappy.py` generates 10 expert videos, trains the internal model on them, then
+trains DQN on the game reward and on the proposed reward, and behaviour cloning, and
+writes runs/flappy/figure.png and runs/flappy/summary.md. README.md explains the curves.
+"""
+
+import functools
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import common
+
+CURVES = ["bc", "game", "proposed"]
+LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position (13)",
+          "bc": "behaviour cloning, 10 demos"}
+
+
+# ---------------------------------------------------------------------------
+# Args
+# ---------------------------------------------------------------------------
+@dataclass
+class Args:
+    exp_name: str = "flappy"
+    """experiment name: outputs go to <run-dir>/<exp-name>/"""
+    rewards: str = "all"
+    """comma list of curves to train (bc, game, proposed) or 'all'"""
+    seeds: str = "1"
+    """comma list of seeds; each (reward, seed) is one independent run"""
+    total_timesteps: int = 100_000
+    """environment steps per DQN run (the paper's budget is not stated; see README)"""
+    run_dir: str = "runs"
+    """folder for runs, cached demos and models"""
+    workers: int = os.cpu_count() or 1
+    """how many runs in parallel (one process and one core each)"""
+    device: str = "auto"
+    """auto, cpu or cuda"""
+    demos: str = ""
+    """gameplay videos instead of the generated ones: .npz with 'frames' (episodes, steps, H, W, 3) uint8 of any size (optional 'lengths', and 'actions' for bc), or a .gif/.mp4 (imageio)"""
+    plot_only: bool = False
+    """only gather finished runs into figure.png and summary.md"""
+    force: bool = False
+    """rerun runs that already finished with the same settings"""
+    # environment
+    episode_len: int = 1000
+    """steps per episode at most (paper: 1000)"""
+    # demonstrations
+    n_demos: int = 10
+    """expert episodes (paper: 10)"""
+    # internal model
+    model_epochs: int = 30
+    """training epochs of the internal model"""
+    sigma: float = 0.02
+    """sigma of the Gaussian reward, in fractions of the screen height (paper: 0.02)"""
+    squared_error: bool = True
+    """Gaussian of the squared error, exp(-e^2 / 2 sigma^2); --no-squared-error: the paper's printed exp(-e / 2 sigma^2)"""
+    # behaviour cloning
+    bc_epochs: int = 10
+    """training epochs of behaviour cloning"""
+    # DQN
+    gamma: float = 0.99
+    """discount factor (Keras-FlappyBird: 0.99)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate (Keras-FlappyBird: 1e-4)"""
+    batch_size: int = 32
+    """replay minibatch (paper: 256, at 0.26 s an update on one core; see README)"""
+    train_frequency: int = 4
+    """environment steps between updates (paper: 1)"""
+    buffer_size: int = 200_000
+    """replay memory in steps; frames are stored once, uint8: 6.4 kB a step (paper: 2M steps)"""
+    target_update: int = 100
+    """steps between copies of the Q-network into the target network (paper: 100)"""
+    learning_starts: int = 3200
+    """steps before learning starts (Keras-FlappyBird: 3200)"""
+    start_e: float = 0.1
+    """initial exploration epsilon (Keras-FlappyBird: 0.1)"""
+    end_e: float = 0.0001
+    """final exploration epsilon (Keras-FlappyBird: 0.0001)"""
+    exploration_fraction: float = 0.5
+    """fraction of total-timesteps over which epsilon decays (Keras-FlappyBird: 3M frames)"""
+    # evaluation
+    eval_every: int = 10_000
+    """environment steps between greedy evaluations"""
+    eval_episodes: int = 10
+    """fixed-seed episodes per evaluation"""
+
+    @property
+    def reward_list(self):
+        return common.parse_list(self.rewards, CURVES, "rewards")
+
+    @property
+    def seed_list(self):
+        return common.parse_seeds(self.seeds)
+
+    def validate(self):
+        """Checks of this script's own options; common.check_contract checks the shared ones."""
+        for name in ("n_demos", "model_epochs", "bc_epochs", "train_frequency", "target_update"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.learning_starts < 0:
+            raise ValueError("--learning-starts must be at least 0")
+        if not self.sigma > 0 or not self.learning_rate > 0:
+            raise ValueError("--sigma and --learning-rate must be positive")
+        if not (0 <= self.end_e <= 1 and 0 <= self.start_e <= 1 and 0 < self.exploration_fraction <= 1):
+            raise ValueError("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
+
+
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", "force"}
+
+
+# ---------------------------------------------------------------------------
+# Environment: Flappy Bird with the original game's physics, drawn with numpy
+# ---------------------------------------------------------------------------
+# Constants of the original game (FlapPyBird, as wrapped by Keras-FlappyBird): pixels and steps.
+WIDTH, HEIGHT, GROUND_Y = 288, 512, 0.79 * 512
+BIRD_X, BIRD_W, BIRD_H, PIPE_W, PIPE_H, GAP = 57, 34, 24, 52, 320, 100
+PIPE_SPEED, GRAVITY, FLAP_SPEED, MAX_FALL = 4, 1, -9, 10
+GAP_TOPS = [20 + 10 * k + int(GROUND_Y * 0.2) for k in range(8)]  # the upper pipe ends at one of these
+OBS_SIZE, STACK = 80, 4
+PIPE_RGB, BIRD_RGB, GROUND_RGB = (84, 192, 44), (250, 200, 40), (222, 216, 149)  # on black
+
+
+def bird_step(y, vel, flap):
+    """The bird's (y, speed) one step later: the game's own update."""
+    if flap and y > -2 * BIRD_H:
+        vel = FLAP_SPEED
+    elif vel < MAX_FALL:
+        vel += GRAVITY
+    return max(0.0, y + min(vel, GROUND_Y - y - BIRD_H)), vel
+
+
+def collides(y, pipes, t):
+    """The ground, or a pipe's rectangle overlapping the bird's (the original also checks the
+    sprites' masks), with the pipes moved on t steps (t > 0: the expert's look-ahead)."""
+    if y + BIRD_H >= GROUND_Y - 1:
+        return True
+    for x, gap_top in pipes:
+        x -= PIPE_SPEED * t
+        if x < BIRD_X + BIRD_W and BIRD_X < x + PIPE_W and not gap_top <= y <= gap_top + GAP - BIRD_H:
+            return True
+    return False
+
+
+class FlappyBirdEnv(gym.Env):
+    """Observation: the last 4 frames, gray 80x80 uint8 (a reset repeats the first frame).
+
+    Action 1 flaps (vertical speed -9), 0 lets gravity act. The env's own reward is the
+    paper's game reward (12); info has the bird's true position (for tests and the
+    scores, never for the proposed reward) and the pipes passed. The frame is the
+    288x512 RGB screen of the original game, black background as in Keras-FlappyBird."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, render_mode="rgb_array"):
+        self.observation_space = gym.spaces.Box(0, 255, (STACK, OBS_SIZE, OBS_SIZE), dtype=np.uint8)
+        self.action_space = gym.spaces.Discrete(2)
+        self.render_mode = render_mode
+        self._background = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+        self._background[int(GROUND_Y):] = GROUND_RGB
+
+    def _new_pipe(self, x):
+        return [float(x), GAP_TOPS[self.np_random.integers(len(GAP_TOPS))]]
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.y, self.vel, self.pipes_passed, self.steps = float(int((HEIGHT - BIRD_H) / 2)), 0.0, 0, 0
+        self.pipes = [self._new_pipe(WIDTH), self._new_pipe(WIDTH * 1.5)]
+        frame = common.gray_resize(self._draw(), OBS_SIZE)
+        self.frames = deque([frame] * STACK, maxlen=STACK)
+        return np.stack(self.frames), self._info()
+
+    def _info(self):
+        return {"bird_y": self.y, "pipes_passed": self.pipes_passed, "pipes": [tuple(p) for p in self.pipes]}
+
+    def step(self, action):
+        """One frame of the original game loop: flap, score, gravity, move, collide."""
+        reward = 0.1
+        for x, _ in self.pipes:
+            if x + PIPE_W / 2 <= BIRD_X + BIRD_W / 2 < x + PIPE_W / 2 + PIPE_SPEED:
+                self.pipes_passed, reward = self.pipes_passed + 1, 1.0
+        self.y, self.vel = bird_step(self.y, self.vel, action)
+        for pipe in self.pipes:
+            pipe[0] -= PIPE_SPEED
+        if 0 < self.pipes[0][0] < 5:
+            self.pipes.append(self._new_pipe(WIDTH + 10))
+        if self.pipes[0][0] < -PIPE_W:
+            self.pipes.pop(0)
+        crashed = collides(self.y, self.pipes, 0)
+        self.steps += 1
+        self.frames.append(common.gray_resize(self._draw(), OBS_SIZE))
+        return np.stack(self.frames), -1.0 if crashed else reward, crashed, False, self._info()
+
+    def _draw(self):
+        frame = self._background.copy()
+        ground = int(GROUND_Y)
+        for x, gap_top in self.pipes:
+            x0, x1 = max(int(round(x)), 0), min(int(round(x)) + PIPE_W, WIDTH)
+            if x1 > x0:
+                frame[max(gap_top - PIPE_H, 0):gap_top, x0:x1] = PIPE_RGB
+                frame[gap_top + GAP:ground, x0:x1] = PIPE_RGB
+        y = int(round(self.y))
+        frame[y:y + BIRD_H, BIRD_X:BIRD_X + BIRD_W] = BIRD_RGB
+        self.frame = frame
+        return frame
+
+    def render(self):
+        return self.frame
+
+
+def bird_position(rgb):
+    """The bird's centre height as a fraction of the screen height, found by image processing:
+    the mean row of yellow pixels (red and green high, blue low: no pipe, sky or ground is)
+    in the column band where the bird flies, above the ground. NaN where none are seen."""
+    h, w = rgb.shape[:2]
+    band = rgb[:int(h * GROUND_Y / HEIGHT), int(w * 0.15):int(w * 0.36)].astype(np.int16)
+    r, g, b = band[..., 0], band[..., 1], band[..., 2]
+    rows = np.nonzero((r > 170) & (g > 120) & (b < 110) & (r - b > 100))[0]
+    return (rows.mean() + 0.5) / h if len(rows) else float("nan")
+
+
+gym.register("InternalModelFlappyBird-v0", entry_point=FlappyBirdEnv, max_episode_steps=1000)
+
+
+def make_env(args):
+    return gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
+
+
+# ---------------------------------------------------------------------------
+# Expert demonstrations: a look-ahead player, recorded as videos (frames only)
+# ---------------------------------------------------------------------------
+class LookAheadExpert:
+    """Flaps when the bird would sink below the next gap's bottom minus `margin`, unless a
+    depth-first search over the next `horizon` steps (the game's physics, visible pipes)
+    finds that this leads to a crash that the other action avoids."""
+
+    def __init__(self, margin=12, horizon=40):
+        self.margin, self.horizon = margin, horizon
+
+    def preferred(self, y, vel, pipes, t):
+        gap_top = next((g for x, g in pipes if x - PIPE_SPEED * t + PIPE_W > BIRD_X), pipes[-1][1])
+        return int(y + BIRD_H + min(vel + GRAVITY, MAX_FALL) > gap_top + GAP - self.margin)
+
+    def __call__(self, env):
+        pipes = tuple(tuple(p) for p in env.pipes)
+
+        @functools.lru_cache(maxsize=None)
+        def survives(t, y, vel):
+            if t == self.horizon:
+                return True
+            first = self.preferred(y, vel, pipes, t)
+            return any(not collides(ny, pipes, t + 1) and survives(t + 1, ny, nv)
+                       for ny, nv in (bird_step(y, vel, a) for a in (first, 1 - first)))
+
+        first = self.preferred(env.y, env.vel, pipes, 0)
+        for action in (first, 1 - first):
+            y, vel = bird_step(env.y, env.vel, action)
+            if not collides(y, pipes, 1) and survives(1, y, vel):
+                return action
+        return first
+
+
+VIDEO_SCALE = 2  # the generated videos are the 288x512 screen at half size (144x256), RGB
+
+
+def generate_demos(args, seed=12345):
+    """Expert videos: frames (E, T+1, 256, 144, 3) uint8, lengths (E,), and the actions
+    (E, T) that only behaviour cloning reads."""
+    env, expert, T = FlappyBirdEnv(), LookAheadExpert(), args.episode_len
+    h, w = HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE
+    frames = np.zeros((args.n_demos, T + 1, h, w, 3), np.uint8)
+    actions, lengths, steps = np.zeros((args.n_demos, T), np.int64), np.zeros(args.n_demos, np.int64), []
+    shrink = lambda f: f.reshape(h, VIDEO_SCALE, w, VIDEO_SCALE, 3).mean((1, 3)).round().astype(np.uint8)
+    for i in range(args.n_demos):
+        env.reset(seed=seed + i)
+        frames[i, 0] = shrink(env.render())
+        for t in range(T):
+            actions[i, t] = expert(env)
+            *_, crashed, _, _ = env.step(actions[i, t])
+            frames[i, t + 1] = shrink(env.render())
+            if crashed:
+                break
+        lengths[i] = t + 2
+        steps.append((t + 1, env.pipes_passed, crashed))
+    return frames, lengths, actions, steps
+
+
+def process_videos(episodes, actions=None, source="demos"):
+    """Videos -> what the method reads: gray 80x80 frames and the bird's height per frame,
+    found by image processing (bird_position), gaps up to 5 % of frames filled in."""
+    gray, heights = [], []
+    for k, video in enumerate(episodes):
+        y = np.array([bird_position(f) for f in video])
+        missing = np.isnan(y)
+        if missing.mean() > 0.05:
+            raise common.DemoError(f"{source}: video {k}: no bird found in {missing.sum()} of {len(y)} frames "
+                                   "(yellow pixels where the bird flies): is it a Flappy Bird video?")
+        if missing.any():
+            y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
+        gray.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in video]))
+        heights.append(y.astype(np.float32))
+    if actions is not None:
+        if actions.ndim != 2 or len(actions) != len(episodes) or any(actions.shape[1] < len(v) - 1 for v in episodes):
+            raise common.DemoError(f"{source}: 'actions' must be (episodes, steps - 1), got {actions.shape}")
+        if actions.dtype.kind not in "iub" or not np.isin(actions, (0, 1)).all():
+            raise common.DemoError(f"{source}: 'actions' must be 0 (no flap) or 1 (flap)")
+        actions = [actions[k, :len(v) - 1].astype(np.int64) for k, v in enumerate(episodes)]
+    return gray, heights, actions
+
+
+def expert_data(args, cache):
+    """The demos as gray frames, heights and (if known) actions, cached: {name: list of arrays}."""
+    if args.demos:
+        key = "file-" + common.file_hash(args.demos)
+    else:
+        key = common.config_hash("demos", args.n_demos, args.episode_len)
+    path = cache / f"demos80_{key}.npz"
+    if not path.exists():
+        if args.demos:
+            videos, actions = common.load_videos(args.demos), None
+            if Path(args.demos).suffix == ".npz":
+                with np.load(args.demos, allow_pickle=False) as data:
+                    actions = data["actions"] if "actions" in data.files else None
+            source = args.demos
+        else:
+            frames, lengths, actions, steps = generate_demos(args)
+            videos_path = cache / f"expert_videos_{key}.npz"  # the videos, as a user's would be
+            common.save_npz(videos_path, frames=frames, lengths=lengths)
+            print(f"expert: {len(steps)} videos, steps survived {[s for s, _, _ in steps]}, "
+                  f"pipes {[p for _, p, _ in steps]}; saved {videos_path}")
+            videos, source = [frames[k, :m] for k, m in enumerate(lengths)], str(videos_path)
+        gray, heights, acts = process_videos(videos, actions, source)
+        lengths = np.array([len(g) for g in gray])
+        pad = lambda arrays, n, dtype: np.stack([np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1)).astype(dtype)
+                                                 for a in arrays])
+        extra = {"actions": pad(acts, lengths.max() - 1, np.int64)} if acts is not None else {}
+        common.save_npz(path, frames=pad(gray, lengths.max(), np.uint8),
+                        heights=pad(heights, lengths.max(), np.float32), lengths=lengths, **extra)
+    with np.load(path, allow_pickle=False) as data:
+        n = data["lengths"]
+        out = {"frames": [data["frames"][k, :m] for k, m in enumerate(n)],
+               "heights": [data["heights"][k, :m] for k, m in enumerate(n)]}
+        if "actions" in data.files:
+            out["actions"] = [data["actions"][k, :m - 1] for k, m in enumerate(n)]
+    return out, key
+
+
+def stack(frames):
+    """(T, 80, 80) frames of one episode -> (T, 4, 80, 80) observations, as the env stacks them."""
+    idx = np.maximum(np.arange(len(frames))[:, None] + np.arange(-STACK + 1, 1)[None], 0)
+    return frames[idx]
+
+
+# ---------------------------------------------------------------------------
+# Internal model theta' (LSTM over the frames -> the bird's next height), and BC
+# ---------------------------------------------------------------------------
+class FrameEncoder(nn.Module):
+    """A small conv net per 80x80 gray frame (uint8 in, features out)."""
+
+    def __init__(self, features=128):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(1, 16, 8, 4), nn.ReLU(), nn.Conv2d(16, 32, 4, 2), nn.ReLU(), nn.Flatten(),
+                                 nn.Linear(32 * 8 * 8, features), nn.ReLU())
+
+    def forward(self, frames):  # (N, 80, 80) uint8
+        return self.net(frames[:, None].float() / 255.0)
+
+
+class InternalModel(nn.Module):
+    """theta': encodes each of the 4 frames of s_t, runs an LSTM over them and predicts
+    the bird's height in the next frame (fraction of the screen height). It reads frames
+    only: no action, no simulator state."""
+
+    def __init__(self, mean=0.0, std=1.0):
+        super().__init__()
+        self.encoder, self.lstm, self.head = FrameEncoder(), nn.LSTM(128, 128, batch_first=True), nn.Linear(128, 1)
+        self.register_buffer("mean", torch.tensor(float(mean)))
+        self.register_buffer("std", torch.tensor(float(std)))
+
+    def forward(self, obs):  # (N, 4, 80, 80) uint8 -> standardised height (N,)
+        n = obs.shape[0]
+        z = self.encoder(obs.reshape(n * STACK, OBS_SIZE, OBS_SIZE)).view(n, STACK, -1)
+        return self.head(self.lstm(z)[0][:, -1])[:, 0]
+
+    def predict(self, obs):
+        with torch.no_grad():
+            return (self(torch.as_tensor(obs)) * self.std + self.mean).numpy()
+
+
+def train_internal_model(args, cache, demos, demo_key):
+    """Train theta' (or load it) on all demo videos but the last, which measures its error."""
+    key = common.config_hash("model", demo_key, args.model_epochs)
+    path = cache / f"internal_model_{key}.pt"
+    held_out = 1 if len(demos["frames"]) > 1 else 0
+    train = slice(0, len(demos["frames"]) - held_out)
+    if not path.exists():
+        common.seed_everything(0)
+        x = np.concatenate([stack(f)[:-1] for f in demos["frames"][train]])
+        y = np.concatenate([h[1:] for h in demos["heights"][train]])
+        model = InternalModel(y.mean(), y.std() + 1e-6)
+        losses = common.fit(model, x, ((y - y.mean()) / (y.std() + 1e-6)).astype(np.float32), args.model_epochs,
+                            batch_size=64, desc="train internal model")
+        print(f"internal model: trained on {len(x)} transitions, final loss {losses[-1]:.4f}")
+        common.save_torch(path, model.state_dict())
+    model = load_internal_model(path)
+    test = slice(-1, None) if held_out else train
+    x = np.concatenate([stack(f)[:-1] for f in demos["frames"][test]])
+    e = np.abs(model.predict(x) - np.concatenate([h[1:] for h in demos["heights"][test]]))
+    print(f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % {np.quantile(e, 0.9) * HEIGHT:.2f} px "
+          f"(sigma = {args.sigma * HEIGHT:.1f} px)")
+    return path
+
+
+def load_internal_model(path):
+    model = InternalModel()
+    model.load_state_dict(common.load_torch(path))
+    return model.eval()
+
+
+class QNetwork(nn.Module):
+    """Three conv and two FC layers, ReLU (paper; the sizes of Keras-FlappyBird's network).
+    Also the behaviour-cloning classifier (its two outputs are then the action logits)."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(STACK, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
+                                 nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * 6 * 6, 512),
+                                 nn.ReLU(), nn.Linear(512, 2))
+
+    def forward(self, obs):  # uint8 (N, 4, 80, 80): frames stay uint8 until here
+        return self.net(obs.float() / 255.0)
+
+
+def train_bc(demos, args, seed):
+    """Behaviour cloning: the Q-network's layers as a flap/no-flap classifier on the demos' (frames, action) pairs."""
+    if "actions" not in demos:
+        raise common.DemoError(f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's actions")
+    common.seed_everything(seed)
+    x = torch.as_tensor(np.concatenate([stack(f)[:-1] for f in demos["frames"]]))
+    y = torch.as_tensor(np.concatenate(demos["actions"]))
+    policy, gen = QNetwork(), torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(policy.parameters(), lr=args.learning_rate)
+    for _ in range(args.bc_epochs):
+        perm = torch.randperm(len(x), generator=gen)
+        for i in range(0, len(x), 64):
+            idx = perm[i:i + 64]
+            loss = F.cross_entropy(policy(x[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return policy.eval()
+
+
+# ---------------------------------------------------------------------------
+# Reward functions of the figure; the paper's equation numbers
+# ---------------------------------------------------------------------------
+def game_reward(env_reward):
+    """(12) +0.1 alive, +1 through a pipe, -1 on collision: the env's own reward."""
+    return env_reward
+
+
+class ProposedReward:
+    """(13) r = exp(-||s'_{t+1} - theta'(s_t)|| / 2 sigma^2), s' the bird's height found in
+    the next frame by image processing (never the simulator's). With --squared-error
+    (default) the exponent is the squared error, the usual Gaussian: see README."""
+
+    def __init__(self, model, args):
+        self.model, self.sigma, self.squared = model, args.sigma, args.squared_error
+
+    def error(self, obs, next_frame):
+        return abs(bird_position(next_frame) - float(self.model.predict(obs[None])[0]))
+
+    def __call__(self, obs, next_frame):
+        e = self.error(obs, next_frame)
+        if np.isnan(e):  # no bird in the frame: no reward
+            return 0.0
+        return -float(common.psi_gaussian(e ** 2 if self.squared else e, self.sigma))
+
+
+# ---------------------------------------------------------------------------
+# RL: DQN (Mnih et al. 2015) with a target network and epsilon-greedy exploration
+# ---------------------------------------------------------------------------
+class FrameReplay:
+    """Replay memory that stores each 80x80 frame once, uint8 (6.4 kB a step, not 4 x 2 x 6.4):
+    slot i holds a frame, its step in the episode, and the transition that leaves it.
+    A stack is rebuilt from the slots before it, repeating an episode's first frame."""
+
+    def __init__(self, size):
+        self.frames = np.zeros((size, OBS_SIZE, OBS_SIZE), np.uint8)
+        self.t = np.zeros(size, np.int64)  # step of the frame in its episode
+        self.actions, self.rewards = np.zeros(size, np.int64), np.zeros(size, np.float32)
+        self.dones, self.has_next = np.zeros(size, np.float32), np.zeros(size, bool)
+        self.size, self.pos, self.count = size, 0, 0
+
+    def _write(self, frame, t):
+        i = self.pos
+        self.frames[i], self.t[i], self.has_next[i] = frame, t, False
+        self.pos, self.count = (i + 1) % self.size, min(self.count + 1, self.size)
+        return i
+
+    def start(self, obs):
+        self._write(obs[-1], 0)
+
+    def add(self, action, reward, next_obs, done):
+        """The transition from the last frame written to next_obs's newest frame."""
+        i = (self.pos - 1) % self.size
+        self.actions[i], self.rewards[i], self.dones[i] = action, reward, done
+        self._write(next_obs[-1], self.t[i] + 1)
+        self.has_next[i] = True
+
+    def _stack(self, idx):
+        back = np.minimum(np.arange(STACK - 1, -1, -1)[None], self.t[idx][:, None])
+        return self.frames[(idx[:, None] - back) % self.size]
+
+    def sample(self, n, rng, device):
+        oldest = (self.pos - self.count) % self.size  # its predecessors are gone: skip the first STACK slots
+        idx = np.empty(0, np.int64)
+        while len(idx) < n:
+            cand = (oldest + STACK + rng.integers(0, self.count - STACK - 1, 2 * n)) % self.size
+            idx = np.concatenate([idx, cand[self.has_next[cand]]])[:n]
+        nxt = (idx + 1) % self.size
+        return [torch.as_tensor(v, device=device) for v in (self._stack(idx), self.actions[idx], self.rewards[idx],
+                                                             self._stack(nxt), self.dones[idx])]
+
+
+def epsilon(args, step):
+    span = args.exploration_fraction * args.total_timesteps
+    return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
+
+
+def train_run(unit):
+    """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
+    args, name, seed, out = unit["args"], unit["reward"], unit["seed"], Path(unit["out"])
+    device = common.pick_device(args.device)
+    common.seed_everything(seed)
+    rng = np.random.default_rng(seed)
+    log = common.MetricsLog(out, ["step", "score", "pipes", "train_return", "epsilon", "sps"])
+    if name == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        with np.load(unit["model"], allow_pickle=False) as data:
+            n = data["lengths"]
+            demos = {k: [data[k][i, :m - (k == "actions")] for i, m in enumerate(n)] for k in data.files if k != "lengths"}
+        policy = train_bc(demos, args, seed).to(device)
+        score, pipes = evaluate(policy, args, device)
+        log.log(step=0, score=score, pipes=pipes, train_return=float("nan"), epsilon=0.0, sps=0.0)
+        log.finish()
+        return score
+
+    env = make_env(args)
+    env.action_space.seed(seed)
+    reward_fn = ProposedReward(load_internal_model(unit["model"]), args) if name == "proposed" else None
+    q_network, target_network = QNetwork().to(device), QNetwork().to(device)
+    target_network.load_state_dict(q_network.state_dict())
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
+
+    obs, _ = env.reset(seed=seed)
+    rb.start(obs)
+    episode_return, last_return, start = 0.0, float("nan"), time.time()
+    for global_step in range(args.total_timesteps):
+        eps = epsilon(args, global_step)
+        if rng.random() < eps:
+            action = int(env.action_space.sample())
+        else:
+            with torch.no_grad():
+                action = int(q_network(torch.as_tensor(obs, device=device)[None]).argmax(1)[0])
+        next_obs, env_reward, terminated, truncated, _ = env.step(action)
+        reward = reward_fn(obs, env.render()) if reward_fn else game_reward(env_reward)
+        rb.add(action, reward, next_obs, terminated)  # truncation bootstraps: only terminations are "done"
+        episode_return += reward
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+            rb.start(obs)
+            last_return, episode_return = episode_return, 0.0
+
+        if global_step >= max(args.learning_starts, 4 * STACK) and global_step % args.train_frequency == 0:
+            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            with torch.no_grad():
+                target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).max(1).values
+            q = q_network(b_obs).gather(1, b_act[:, None])[:, 0]
+            loss = F.mse_loss(q, target)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        if global_step % args.target_update == 0:
+            target_network.load_state_dict(q_network.state_dict())
+
+        if (global_step + 1) % args.eval_every == 0:
+            score, pipes = evaluate(q_network, args, device)
+            log.log(step=global_step + 1, score=score, pipes=pipes, train_return=last_return, epsilon=eps,
+                    sps=(global_step + 1) / (time.time() - start))
+            common.report_progress(args.eval_every)
+    log.finish()
+    return score
+
+
+# ---------------------------------------------------------------------------
+# Evaluation and figure
+# ---------------------------------------------------------------------------
+EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
+
+def evaluate(policy, args, device, episodes=None):
+    """Greedy policy on fixed-seed episodes, all stepped together: mean steps survived
+    (episode_len at most) and mean pipes passed. `policy` maps observations to action scores."""
+    envs = [FlappyBirdEnv() for _ in range(episodes or args.eval_episodes)]
+    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
+    steps, active = np.full(len(envs), args.episode_len), np.ones(len(envs), bool)
+    for t in range(args.episode_len):
+        with torch.no_grad():
+            actions = policy(torch.as_tensor(obs[active], device=device)).argmax(1).cpu().numpy()
+        for i, a in zip(np.flatnonzero(active), actions):
+            obs[i], _, crashed, _, _ = envs[i].step(a)
+            if crashed:
+                active[i], steps[i] = False, t + 1
+        if not active.any():
+            break
+    return float(steps.mean()), float(np.mean([env.pipes_passed for env in envs]))
+
+
+def reference_levels(args):
+    """Scores of the expert and of never / always flapping, on the evaluation seeds."""
+    levels = {}
+    for label, act in (("expert", LookAheadExpert()), ("never flap", lambda env: 0)):
+        steps = []
+        for i in range(args.eval_episodes):
+            env = FlappyBirdEnv()
+            env.reset(seed=EVAL_SEED + i)
+            for t in range(args.episode_len):
+                if env.step(act(env))[2]:
+                    break
+            steps.append(t + 1)
+        levels[label] = float(np.mean(steps))
+    return levels
+
+
+# ---------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------
+def main(args):
+    exp_dir = Path(args.run_dir) / args.exp_name
+    if not args.plot_only:
+        torch.set_num_threads(os.cpu_count() or 1)
+        cache = Path(args.run_dir) / "cache" / "flappy"
+        demos, demo_key = expert_data(args, cache)
+        if "bc" in args.reward_list and "actions" not in demos:
+            raise common.DemoError(f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
+                                   "actions (leave it out with --rewards game,proposed)")
+        model = train_internal_model(args, cache, demos, demo_key) if "proposed" in args.reward_list else None
+        demo_file = cache / f"demos80_{demo_key}.npz"
+        units = common.plan_units(exp_dir, args, RUN_CONTROL,
+                                  lambda name, seed: {"proposed": model, "bc": demo_file}.get(name))
+        if units:
+            total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
+            common.run_units(train_run, units, min(args.workers, len(units)), total)
+    runs = common.gather_runs(exp_dir, args.reward_list)
+    if not runs:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    text = common.plot_and_summarise(
+        exp_dir, runs, LABELS, reference_levels(args), f"steps survived (of {args.episode_len})",
+        "Flappy Bird: performance of DQN with each reward", lower_is_better=False, bounds=(0.0, args.episode_len),
+        note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
+             f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also holds "
+             f"the pipes passed.")
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+if __name__ == "__main__":
+    common.run_main(Args, main)

@@ -1,0 +1,245 @@
+import copy
+import subprocess
+import sys
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import common
+import flappy
+
+
+def test_env_passes_check_env():
+    env = gym.make("InternalModelFlappyBird-v0").unwrapped
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (4, 80, 80) and obs.dtype == np.uint8 and (obs[0] == obs[3]).all()
+    assert env.render().shape == (flappy.HEIGHT, flappy.WIDTH, 3)
+    assert set(info) >= {"bird_y", "pipes_passed", "pipes"}
+
+
+def test_a_flap_sets_the_speed_then_gravity_pulls():
+    env = flappy.FlappyBirdEnv()
+    env.reset(seed=0)
+    ys = [env.y]
+    for action in [1] + [0] * 14:
+        env.step(action)
+        ys.append(env.y)
+    # speed -9 on the flap, +1 a step after it, never more than 10
+    assert np.diff(ys).tolist() == [-9, -8, -7, -6, -5, -4, -3, -2, -1, 0, 1, 2, 3, 4, 5]
+    for _ in range(15):
+        env.step(0)
+    assert env.vel == flappy.MAX_FALL
+
+
+def test_pipes_move_four_pixels_and_come_at_a_fixed_spacing():
+    env = flappy.FlappyBirdEnv()
+    env.reset(seed=1)
+    x0 = env.pipes[0][0]
+    env.y = 200.0
+    env.step(0)
+    assert env.pipes[0][0] == x0 - flappy.PIPE_SPEED
+    spawned = []
+    for _ in range(300):  # keep the bird in the air, away from the pipes' test
+        env.y, env.vel = 150.0, 0
+        n = len(env.pipes)
+        env.pipes = [[x, 150] for x, _ in env.pipes]  # gaps at the bird's height
+        env.step(0)
+        if len(env.pipes) > n:
+            spawned.append(env.pipes[-1][0] - env.pipes[-2][0])
+    assert len(spawned) >= 6 and all(140 <= d <= 160 for d in spawned)
+    assert {env._new_pipe(0)[1] for _ in range(300)} == set(flappy.GAP_TOPS)  # gaps drawn at random
+
+
+def test_collisions_end_the_episode_with_minus_one():
+    env = flappy.FlappyBirdEnv()
+    env.reset(seed=2)
+    for t in range(200):  # never flapping: the ground
+        _, reward, terminated, *_ = env.step(0)
+        if terminated:
+            break
+    assert terminated and reward == -1.0 and env.y + flappy.BIRD_H >= flappy.GROUND_Y - 1
+    env.reset(seed=2)
+    env.pipes[0] = [flappy.BIRD_X + 10, 250]  # the bird (y = 244) inside the upper pipe's column, above the gap
+    _, reward, terminated, *_ = env.step(1)
+    assert terminated and reward == -1.0
+    env.reset(seed=2)
+    env.pipes[0] = [flappy.BIRD_X + 10, 200]  # a gap 200..300 around the bird: no crash
+    _, reward, terminated, *_ = env.step(0)
+    assert not terminated and reward == 0.1
+
+
+def test_passing_a_pipe_scores_one():
+    env = flappy.FlappyBirdEnv()
+    env.reset(seed=3)
+    expert = flappy.LookAheadExpert()
+    rewards = []
+    for _ in range(120):
+        _, r, terminated, _, info = env.step(expert(env))
+        rewards.append(r)
+    assert not terminated and rewards.count(1.0) == info["pipes_passed"] >= 2
+    assert set(rewards) == {0.1, 1.0}
+
+
+@pytest.mark.parametrize("scale", [1, 2, 3])
+def test_bird_is_found_in_frames_within_a_pixel(scale):
+    env, rng, errors = flappy.FlappyBirdEnv(), np.random.default_rng(0), []
+    for seed in range(30):
+        env.reset(seed=seed)
+        for _ in range(int(rng.integers(0, 60))):
+            if env.step(int(rng.random() < 0.15))[2]:
+                break
+        frame = env.render()
+        if scale == 2:  # the generated videos' half size
+            frame = frame.reshape(256, 2, 144, 2, 3).mean((1, 3)).round().astype(np.uint8)
+        elif scale == 3:  # a larger video, 864 x 1536
+            frame = frame.repeat(3, 0).repeat(3, 1)
+        errors.append(abs(flappy.bird_position(frame) - (env.y + flappy.BIRD_H / 2) / flappy.HEIGHT) * flappy.HEIGHT)
+    assert max(errors) <= 1.0, errors
+
+
+def test_no_bird_is_nan():
+    assert np.isnan(flappy.bird_position(np.zeros((512, 288, 3), np.uint8)))
+
+
+def test_expert_survives_1000_steps():
+    for seed in (100, 101):
+        env, expert = flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
+        env.reset(seed=seed)
+        for _ in range(1000):
+            _, _, terminated, _, info = env.step(expert(env))
+            assert not terminated
+        assert info["pipes_passed"] >= 25
+
+
+def test_replay_rebuilds_the_env_observations_across_episodes_and_wraparound():
+    env, rng = flappy.FlappyBirdEnv(), np.random.default_rng(0)
+    rb, seen = flappy.FrameReplay(150), {}
+    obs, _ = env.reset(seed=0)
+    rb.start(obs)
+    for step in range(400):
+        nxt, r, terminated, *_ = env.step(int(rng.random() < 0.1))
+        truncated = step % 90 == 89
+        i = (rb.pos - 1) % rb.size
+        rb.add(1, r, nxt, terminated)
+        seen[i] = (obs, nxt, terminated)
+        obs = nxt
+        if terminated or truncated:
+            obs, _ = env.reset()
+            rb.start(obs)
+    b_obs, _, _, b_next, b_done = rb.sample(500, np.random.default_rng(1), "cpu")
+    oldest = (rb.pos - rb.count) % rb.size
+    valid = [i for i in range(rb.size) if rb.has_next[i] and (i - oldest) % rb.size >= flappy.STACK]
+    stacks = {i: (rb._stack(np.array([i]))[0], rb._stack(np.array([(i + 1) % rb.size]))[0]) for i in valid}
+    for i, (o, n) in stacks.items():
+        assert (o == seen[i][0]).all() and (n == seen[i][1]).all()
+    assert rb.dones[valid].sum() >= 1  # some terminations are in there
+    sampled = {(bytes(o.numpy()), bytes(n.numpy())) for o, n in zip(b_obs, b_next)}
+    assert sampled <= {(bytes(o), bytes(n)) for o, n in stacks.values()}
+
+
+def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
+    env, expert = flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
+    env.reset(seed=5)
+    frames, heights = [env.render()], [env.y]
+    for _ in range(30):
+        env.step(expert(env))
+        frames.append(env.render())
+        heights.append(env.y)
+    big = np.stack(frames).repeat(2, 1).repeat(2, 2)  # one RGB episode at 576 x 1024
+    common.save_npz(tmp_path / "video.npz", frames=big)
+    (video,) = common.load_videos(tmp_path / "video.npz")
+    gray, found, _ = flappy.process_videos([video])
+    assert gray[0].shape == (31, 80, 80)
+    env.reset(seed=5)
+    assert np.abs(gray[0][0].astype(int) - env.reset(seed=5)[0][-1]).max() <= 1  # the same 80x80 frame as the env's
+    assert np.abs(found[0] * flappy.HEIGHT - (np.array(heights) + flappy.BIRD_H / 2)).max() <= 1.0
+    for name, arrays, message in (("float.npz", {"frames": big.astype(np.float32)}, "uint8"),
+                                  ("key.npz", {"video": big}, "no array named 'frames'"),
+                                  ("shape.npz", {"frames": big[0, :, :, 0]}, "shape"),
+                                  ("small.npz", {"frames": big[:, :8, :8]}, "too small")):
+        common.save_npz(tmp_path / name, **arrays)
+        with pytest.raises(common.DemoError, match=message):
+            common.load_videos(tmp_path / name)
+    (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 not really")
+    with pytest.raises(common.DemoError, match="not a readable"):
+        common.load_videos(tmp_path / "broken.npz")
+    with pytest.raises(common.DemoError, match="no bird found"):
+        flappy.process_videos([np.zeros((10, 512, 288, 3), np.uint8)])
+    with pytest.raises(common.DemoError, match="0 .no flap. or 1"):
+        flappy.process_videos([video], np.full((1, 30), 2))
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")
+    args = replace(flappy.Args(), n_demos=5, episode_len=500, model_epochs=10)
+    demos, key = flappy.expert_data(args, cache)
+    return args, demos, flappy.load_internal_model(flappy.train_internal_model(args, cache, demos, key))
+
+
+def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
+    """From the same states of fresh expert episodes: the reward of the expert's action
+    against the reward of the other action (the counterfactual next frame)."""
+    args, _, model = small_model
+    reward, env, expert = flappy.ProposedReward(model, args), flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
+    good, bad = [], []
+    for seed in (50_000, 50_001):  # held out: the demos use seeds from 12345 on
+        obs, _ = env.reset(seed=seed)
+        for _ in range(300):
+            action = expert(env)
+            other = copy.deepcopy(env)
+            other.step(1 - action)
+            bad.append(reward(obs, other.render()))
+            next_obs, *_ = env.step(action)
+            good.append(reward(obs, env.render()))
+            obs = next_obs
+    good, bad = np.array(good), np.array(bad)
+    print(f"reward of the expert's move {good.mean():.3f}, of the other move {bad.mean():.3f}, "
+          f"expert's higher in {(good > bad).mean():.1%}")
+    assert good.mean() > bad.mean() + 0.1  # rewards lie in [0, 1]
+    assert (good > bad).mean() > 0.7
+
+
+def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
+    env = flappy.FlappyBirdEnv()
+    env.reset(seed=0)
+    frames = [env.render()]
+    for _ in range(5):
+        env.step(0)
+        frames.append(env.render())
+    frames = np.stack(frames)
+    common.save_npz(tmp_path / "video.npz", frames=frames)
+    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), run_dir=str(tmp_path))
+    with pytest.raises(common.DemoError, match="needs the expert's actions"):
+        flappy.main(args)
+
+
+def run_cli(*argv, cwd):
+    return subprocess.run([sys.executable, "flappy.py", *argv], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def test_cli_rejects_bad_values(repo_root, tmp_path):
+    for argv, message in ((["--rewards", "game,nope"], "unknown ['nope']"), (["--sigma", "0"], "--sigma"),
+                          (["--train-frequency", "0"], "at least 1"), (["--demos", "missing.npz"], "no such file")):
+        out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
+        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_end_to_end_tiny_run(repo_root, tmp_path):
+    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200", "--eval-every", "300",
+            "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2", "--model-epochs", "1", "--bc-epochs", "1",
+            "--workers", "2", "--batch-size", "8"]
+    out = run_cli(*argv, cwd=repo_root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "flappy"
+    for name in flappy.CURVES:
+        metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
+    assert (exp / "figure.png").stat().st_size > 10_000
+    assert "proposed, next bird position (13)" in (exp / "summary.md").read_text()
+    again = run_cli(*argv, "--rewards", "game", cwd=repo_root)
+    assert again.returncode == 0 and "reused" in again.stdout
