@@ -672,6 +672,13 @@ def main(args):
         note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
              f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also holds "
              f"the pipes passed.")
+    half = args.episode_len / 2  # how fast each curve converges: the first evaluation where it survives half the episode
+    first = lambda s, steps: str(int(steps[np.argmax(s >= half)])) if (s >= half).any() else "never"
+    speed = [f"| {LABELS[name]} | {first(scores.mean(0), steps)} | {', '.join(first(s, steps) for s in scores)} |"
+             for name, (steps, scores) in runs.items() if len(steps) > 1]
+    text += (f"\nFirst evaluation step at which the greedy policy survives {half:.0f} steps or more:\n\n"
+             "| curve | mean of seeds | each seed |\n|---|---|---|\n" + "\n".join(speed) + "\n")
+    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
