@@ -82,6 +82,8 @@ def check_contract(args):
 def run_main(cls, main):
     """`python script.py ...`: parse Args, run main; a bad demo file or Ctrl-C ends in one line."""
     args = parse_args(cls)
+    # a job started in the background of a shell inherits SIGINT ignored: `kill -INT` must still stop it
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         main(args)
     except DemoError as err:
@@ -372,29 +374,32 @@ def run_units(fn, units, workers, total_steps):
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # read by numpy in each new worker:
         os.environ.setdefault(name, "1")  # BLAS threads of several workers would fight over the cores
     ctx = mp.get_context("spawn")
-    queue = ctx.Manager().Queue()
-    results = [None] * len(units)
+    manager = ctx.Manager()
+    queue, results = manager.Queue(), [None] * len(units)
     bar = tqdm(total=total_steps, desc=f"{len(units)} runs on {workers} workers", unit="step", smoothing=0.05)
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,)) as pool:
-        futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
-        try:
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                while not queue.empty():
-                    bar.update(queue.get())
-                for f in done:
-                    results[futures[f]] = f.result()  # re-raises a worker's error here
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            for p in list(pool._processes.values()):
-                p.terminate()
-            raise
-        finally:
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,))
+    futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
+    try:
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
             while not queue.empty():
                 bar.update(queue.get())
-            bar.close()
+            for f in done:
+                results[futures[f]] = f.result()  # re-raises a worker's error here
+    except BaseException:
+        # Ctrl-C or an error: stop the workers at once; the queue is not read again and nothing waits on the pool
+        for p in list(pool._processes.values()):
+            p.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    else:
+        pool.shutdown(wait=True)
+        while not queue.empty():
+            bar.update(queue.get())
+    finally:
+        bar.close()
+        manager.shutdown()
     return results
 
 

@@ -243,3 +243,26 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert "proposed, next bird position (13)" in (exp / "summary.md").read_text()
     again = run_cli(*argv, "--rewards", "game", cwd=repo_root)
     assert again.returncode == 0 and "reused" in again.stdout
+
+
+def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
+    from PIL import Image  # pillow comes with matplotlib
+
+    env = flappy.FlappyBirdEnv()
+    env.reset(seed=4)
+    frames = [env.render()]
+    for _ in range(5):
+        env.step(0)
+        frames.append(env.render())
+    Image.fromarray(frames[0]).save(tmp_path / "v.gif", save_all=True, append_images=[Image.fromarray(f) for f in frames[1:]],
+                                    duration=33)
+    try:
+        import imageio  # noqa: F401
+    except ImportError:
+        with pytest.raises(common.DemoError, match="needs imageio"):
+            common.load_videos(tmp_path / "v.gif")
+        return
+    (video,) = common.load_videos(tmp_path / "v.gif")
+    assert video.shape == (6, flappy.HEIGHT, flappy.WIDTH, 3) and video.dtype == np.uint8
+    _, heights, _ = flappy.process_videos([video])  # GIF colours are quantised: the bird is still found
+    assert np.isfinite(heights[0]).all()
