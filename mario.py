@@ -428,10 +428,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    args = common.parse_args(Args)
-    try:
-        main(args)
-    except common.DemoError as err:
-        raise SystemExit(f"error: {err}") from None
-    except KeyboardInterrupt:
-        raise SystemExit("interrupted: cached videos and models are kept; the same command goes on from them") from None
+    common.run_main(Args, main)

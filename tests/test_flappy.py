@@ -204,14 +204,19 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
     assert (good > bad).mean() > 0.7
 
 
-def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
+def never_flap_video(seed, steps=5):
+    """RGB frames of an episode in which the bird never flaps."""
     env = flappy.FlappyBirdEnv()
-    env.reset(seed=0)
+    env.reset(seed=seed)
     frames = [env.render()]
-    for _ in range(5):
+    for _ in range(steps):
         env.step(0)
         frames.append(env.render())
-    frames = np.stack(frames)
+    return np.stack(frames)
+
+
+def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
+    frames = never_flap_video(0)
     common.save_npz(tmp_path / "video.npz", frames=frames)
     args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), run_dir=str(tmp_path))
     with pytest.raises(common.DemoError, match="needs the expert's actions"):
@@ -248,12 +253,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
 def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
     from PIL import Image  # pillow comes with matplotlib
 
-    env = flappy.FlappyBirdEnv()
-    env.reset(seed=4)
-    frames = [env.render()]
-    for _ in range(5):
-        env.step(0)
-        frames.append(env.render())
+    frames = never_flap_video(4)
     Image.fromarray(frames[0]).save(tmp_path / "v.gif", save_all=True, append_images=[Image.fromarray(f) for f in frames[1:]],
                                     duration=33)
     try:
