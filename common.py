@@ -327,7 +327,8 @@ def plan_units(exp_dir, args, run_control, model_for):
     for name in args.reward_list:
         for seed in args.seed_list:
             out, model = Path(exp_dir) / name / f"seed{seed}", model_for(name, seed)
-            cfg = json.dumps(dict(config, reward=name, seed=seed, model=str(model or "")), indent=1)
+            model_name = Path(model).name if model else ""  # its name holds its settings hash; the folder may move
+            cfg = json.dumps(dict(config, reward=name, seed=seed, model=model_name), indent=1)
             cfg_path = out / "config.json"
             if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
@@ -345,7 +346,8 @@ def plan_units(exp_dir, args, run_control, model_for):
 _progress_queue = None
 
 
-def _init_worker(queue):
+def init_worker(queue=None):
+    """A worker process: one thread, progress to `queue`, and it dies with its parent."""
     global _progress_queue
     _progress_queue = queue
     torch.set_num_threads(1)  # one core per run: runs, not threads, use the cores
@@ -355,8 +357,16 @@ def _init_worker(queue):
         pass
 
 
-def _sigterm(*_):
+def sigterm_as_interrupt(*_):
+    """`kill` cleans up like Ctrl-C."""
     raise KeyboardInterrupt
+
+
+def one_blas_thread_per_child():
+    """numpy's BLAS threads (read when a new process imports numpy) of several workers would fight
+    over the cores, busy-waiting: each child process gets one."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
 
 
 def report_progress(steps):
@@ -370,14 +380,13 @@ def run_units(fn, units, workers, total_steps):
 
     Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
     only a metrics.partial.csv that the next run overwrites."""
-    signal.signal(signal.SIGTERM, _sigterm)  # `kill` cleans up like Ctrl-C
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # read by numpy in each new worker:
-        os.environ.setdefault(name, "1")  # BLAS threads of several workers would fight over the cores
+    signal.signal(signal.SIGTERM, sigterm_as_interrupt)
+    one_blas_thread_per_child()
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
     queue, results = manager.Queue(), [None] * len(units)
     bar = tqdm(total=total_steps, desc=f"{len(units)} runs on {workers} workers", unit="step", smoothing=0.05)
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue,))
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
     futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
     try:
         pending = set(futures)

@@ -1,18 +1,19 @@
 """Super Mario Bros. 1-1 from gameplay videos: a 3D-CNN internal model of the next frame as the reward.
 
-Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for
-Reward Shaping", Section "Super Mario Bros.". `python mario.py` records 15 expert videos
-of stage 1-1 (five search-based "players"), trains the internal model on the videos
-only, calibrates the threshold zeta of the proposed reward from standing still at the
-start, and writes runs/mario/summary.md: how the reward ranks expert play above random
-play. The real NES game comes from gym-super-mario-bros (Python 3.13 or newer).
-README.md explains the choices.
+Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for Reward
+Shaping", Section "Super Mario Bros.". `python mario.py` records 15 expert videos of 1-1 (five
+search-based "players"), trains the internal model on the videos only, calibrates zeta from
+standing still, analyses the reward (reward_analysis.md), then trains A3C with four rewards
+(Δposition, Δscore, curiosity, proposed) and draws the paper's Mario figure. The real NES game
+comes from gym-super-mario-bros (Python 3.13 or newer). README.md explains the choices.
 """
 
 import json
 import os
+import signal
 import sys
 import time
+import traceback
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 import common
 
@@ -33,15 +35,23 @@ class Args:
     exp_name: str = "mario"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: str = "all"
-    """comma list of rewards to analyse (proposed, naive) or 'all'"""
-    seeds: str = "1"
-    """comma list of seeds (of the random-play episodes the reward is measured on)"""
+    """comma list of curves to train (position, score, curiosity, proposed) or 'all'"""
+    seeds: str = "1,2"
+    """comma list of seeds; each (reward, seed) is one A3C run"""
+    total_timesteps: int = 40_000
+    """agent steps per A3C run, all workers together (paper: millions; see README)"""
     run_dir: str = "runs"
     """folder for runs, cached videos and models"""
+    workers: int = os.cpu_count() or 1
+    """A3C worker processes per run (one thread each); runs go one after another"""
     device: str = "auto"
-    """auto, cpu or cuda (for the internal model)"""
+    """auto, cpu or cuda (for the internal model's reward in the workers)"""
     demos: str = ""
     """gameplay videos of 1-1 instead of the generated ones: .npz with 'frames' (videos, frames, H, W, 3) uint8 of any size (optional 'lengths'), or a .gif/.mp4 (imageio)"""
+    plot_only: bool = False
+    """only gather finished runs into figure.png and summary.md"""
+    force: bool = False
+    """rerun runs that already finished with the same settings"""
     # environment
     episode_len: int = 2000
     """agent steps per episode at most (the game's own timer ends 1-1 after about 1600)"""
@@ -59,23 +69,50 @@ class Args:
     """filters of each 3-D conv layer (paper: 32)"""
     model_epochs: int = 10
     """training epochs of the internal model"""
-    # evaluation of the reward
-    eval_episodes: int = 5
-    """random-play episodes per seed that the reward is compared on"""
+    random_episodes: int = 5
+    """random-play episodes that the reward analysis compares held-out expert play with"""
+    # A3C (constants of the curiosity paper's implementation, noreward-rl)
+    rollout_len: int = 20
+    """agent steps per A3C update (noreward-rl: 20)"""
+    learning_rate: float = 1e-4
+    """shared Adam's learning rate (noreward-rl: 1e-4)"""
+    gamma: float = 0.99
+    """discount factor (noreward-rl: 0.99)"""
+    entropy_coef: float = 0.01
+    """entropy bonus weight (noreward-rl: 0.01)"""
+    # curiosity (ICM)
+    icm_eta: float = 0.01
+    """curiosity reward scale: r = eta * 0.5 ||phi_hat - phi||^2 (noreward-rl PREDICTION_BETA: 0.01)"""
+    icm_beta: float = 0.2
+    """forward-loss weight against the inverse loss (Pathak et al.: 0.2)"""
+    icm_loss_scale: float = 10.0
+    """ICM loss weight against the policy loss (noreward-rl PREDICTION_LR_SCALE: 10)"""
+    # evaluation
+    eval_every: int = 4_000
+    """agent steps between greedy evaluations of the shared model (a separate process)"""
 
     @property
     def reward_list(self):
-        return common.parse_list(self.rewards, ["proposed", "naive"], "rewards")
+        return common.parse_list(self.rewards, CURVES, "rewards")
 
     @property
     def seed_list(self):
         return common.parse_seeds(self.seeds)
 
     def validate(self):
-        for name in ("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
-                     "model_epochs", "eval_episodes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
+                                  "model_epochs", "random_episodes", "rollout_len"), 1)
+        for name, low in dict(at_least, learning_rate=0, entropy_coef=0, icm_eta=0, icm_loss_scale=0).items():
+            if getattr(self, name) < low:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least {low}")
+        if not 0 <= self.icm_beta <= 1:
+            raise ValueError("--icm-beta must be in [0, 1]")
+
+
+CURVES = ["position", "score", "curiosity", "proposed"]
+LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
+          "proposed": "proposed (videos only)"}
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "device", "plot_only", "force", "random_episodes"}  # not workers
 
 
 # ---------------------------------------------------------------------------
@@ -102,9 +139,8 @@ def require_mario():
 
 
 class ActionRepeat(gym.Wrapper):
-    """Each action held for `repeat` emulator frames (paper: 6); rewards summed; stops at a
-    termination. The observation is the last frame, copied: the emulator returns a view
-    of its screen buffer, which the next frame overwrites."""
+    """Each action held for `repeat` emulator frames (paper: 6), rewards summed. The observation is the
+    last frame, copied: the emulator returns a view of its screen buffer, which the next frame overwrites."""
 
     def __init__(self, env, repeat):
         super().__init__(env)
@@ -188,16 +224,12 @@ def search_play(env, player, rng, budget, stuck_steps=40):
     while steps < budget:
         trail.append((nes.dump_state(), len(actions)))
         action, hold = player.next_move(rng)
+        moves = [action] * hold
         if action in (RIGHT_A, RIGHT_A_B) and actions and actions[-1] in (RIGHT_A, RIGHT_A_B):
-            actions.append(RIGHT_B if action == RIGHT_A_B else RIGHT)  # release A: a new jump needs a new press
-            _, _, terminated, _, info = env.step(actions[-1])
-            xs.append(info["x_pos"])
-            steps += 1
-        else:
-            terminated, info = False, None
-        for _ in range(hold if not terminated else 0):
-            _, _, terminated, truncated, info = env.step(action)
-            actions.append(action)
+            moves.insert(0, RIGHT_B if action == RIGHT_A_B else RIGHT)  # release A: a new jump needs a new press
+        for move in moves:
+            _, _, terminated, truncated, info = env.step(move)
+            actions.append(move)
             xs.append(info["x_pos"])
             steps += 1
             if terminated or truncated:
@@ -256,10 +288,8 @@ def expert_data(args, cache):
         path = cache / f"expert_videos_{key}.npz"
         if not path.exists():
             videos, report = generate_videos(args)
-            lengths = np.array([len(v) for v in videos])
-            frames = np.zeros((len(videos), lengths.max()) + videos[0].shape[1:], np.uint8)
-            for i, v in enumerate(videos):
-                frames[i, :len(v)] = v
+            lengths = np.array([len(v) for v in videos])  # padded to the longest: frames (videos, T, H, W, 3)
+            frames = np.stack([np.pad(v, [(0, lengths.max() - len(v))] + [(0, 0)] * 3) for v in videos])
             common.save_npz(path, frames=frames, lengths=lengths)
             common.atomic_write(path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(report)))
         videos, report = common.load_videos(path), json.loads(path.with_suffix(".json").read_text())
@@ -324,7 +354,11 @@ def train_internal_model(args, cache, demos, demo_key):
 
 def load_internal_model(path, filters):
     model = InternalModel(filters)
-    model.load_state_dict(common.load_torch(path))
+    try:
+        model.load_state_dict(common.load_torch(path))
+    except Exception as err:
+        raise common.DemoError(f"internal model {path}: not a readable model file ({type(err).__name__}); delete it "
+                               "and it is trained again") from None
     return model.eval()
 
 
@@ -341,90 +375,331 @@ def naive_reward(e):
     return 1.0 - common.psi_linear(e)
 
 
+def game_reward(name, info, prev):
+    """(15) Δposition, x_t - x_{t-1}, or (16) Δscore, score_t - score_{t-1}, from the emulator's
+    info; clipped to [-1, 1] as noreward-rl's A3C clips every game reward."""
+    key = {"position": "x_pos", "score": "score"}[name]
+    return float(np.clip(info[key] - prev[key], -1.0, 1.0))
+
+
 def play_errors(env, model, policy, episodes=1, steps=None, seed=0):
-    """Model errors along episodes of `policy` (obs -> action), and the x positions reached."""
+    """Model errors along episodes of `policy` (obs, rng -> action), and the x positions reached."""
     rng, errors, xs = np.random.default_rng(seed), [], []
     for _ in range(episodes):
-        obs, info = env.reset()
+        states = [env.reset()[0]]
         for _ in range(steps or 10 ** 9):
-            next_obs, _, terminated, truncated, info = env.step(policy(obs, rng))
-            errors.append(float(prediction_error(model, obs[None], next_obs[-1][None])[0]))
-            obs = next_obs
+            obs, _, terminated, truncated, info = env.step(policy(states[-1], rng))
+            states.append(obs)
             if terminated or truncated:
                 break
+        obs_t, next_frame = np.stack(states[:-1]), np.stack(states[1:])[:, -1]
+        errors += [prediction_error(model, obs_t[i:i + 256], next_frame[i:i + 256]) for i in range(0, len(obs_t), 256)]
         xs.append(info["x_pos"])
-    return np.array(errors), xs
+    return np.concatenate(errors), xs
 
 
-def calibrate_zeta(env, model, steps=100):
-    """zeta: the error of standing still at the start (paper). The smallest error over
-    `steps` NOOP steps, so that standing still earns no proposed reward."""
-    errors, _ = play_errors(env, model, lambda obs, rng: NOOP, steps=steps)
-    return float(errors.min())
-
-
-# ---------------------------------------------------------------------------
-# The reward's analysis (held-out expert play against random play) and main
-# ---------------------------------------------------------------------------
 def analyse_reward(args, model, demos):
-    """The rewards on held-out expert transitions, random play, standing still and running right."""
+    """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
+    so that standing still earns nothing; then the rewards on held-out expert transitions, random
+    play and 300 steps of standing still."""
     env = make_env(args)
-    zeta = calibrate_zeta(env, model)
+    still, _ = play_errors(env, model, lambda obs, rng: NOOP, steps=300)
+    zeta = float(still[:100].min())
     held_out = demos[-1]
     expert = prediction_error(model, stack(held_out)[:-1], held_out[1:])
-    random_play, random_x = [], []
-    for seed in args.seed_list:
-        e, xs = play_errors(env, model, lambda obs, rng: int(rng.integers(len(ACTIONS))), args.eval_episodes, seed=seed)
-        random_play.append(e)
-        random_x += xs
-    random_play = np.concatenate(random_play)
-    still, _ = play_errors(env, model, lambda obs, rng: NOOP, steps=100)
-    right, right_x = play_errors(env, model, lambda obs, rng: RIGHT_B, steps=100)
+    random_play, random_x = play_errors(env, model, lambda obs, rng: int(rng.integers(len(ACTIONS))),
+                                        args.random_episodes)
     env.close()
+    copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))  # "nothing moves"
     out = {"zeta": zeta, "expert_error_median": float(np.median(expert)), "random_error_median": float(np.median(random_play)),
+           "still_error_median": float(np.median(still)), "expert_copy_last_median": float(np.median(copy_last)),
            "random_play_x_mean": float(np.mean(random_x)), "random_play_x_max": int(np.max(random_x))}
-    rewards = {"proposed": lambda e: proposed_reward(e, zeta), "naive": naive_reward}
-    for name in args.reward_list:
-        r = rewards[name]
+    for name, r in (("proposed", lambda e: proposed_reward(e, zeta)), ("naive", naive_reward)):
         re, rr = r(expert), r(random_play)
-        out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()),
-                     "margin": float(re.mean() - rr.mean()), "auc": float((re[:, None] > rr[None, :]).mean()),
-                     "standing_still_100_steps": float(r(still).sum()), "running_right_100_steps": float(r(right).sum())}
+        out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()), "margin": float(re.mean() - rr.mean()),
+                     "auc": float((re[:, None] > rr[None, :]).mean()), "standing_still_300_steps": float(r(still).sum())}
     return out
 
 
-def write_summary(exp_dir, args, report, results, train_frames):
-    lines = [f"# Super Mario Bros. 1-1: the internal-model reward from {args.n_videos if not args.demos else 'your'} "
-             "videos\n", "Expert videos (search-based players with save states):\n",
-             "| video | player | x reached | flag | frames |", "|---|---|---|---|---|"]
-    lines += [f"| {i + 1} | {r['player']} | {r['x']} | {r['flag']} | {r['frames']} |" for i, r in enumerate(report)]
-    lines += ["", f"Internal model: trained on {train_frames} transitions; held-out video's error (RMS per pixel, "
-              f"intensities 0-1): median {results['expert_error_median']:.4f}; random play: median "
-              f"{results['random_error_median']:.4f} (random play reaches x {results['random_play_x_mean']:.0f} on "
-              f"average, {results['random_play_x_max']} at most).", "",
-              f"zeta (standing still at the start, calibrated): {results['zeta']:.4f} (paper: 0.025)", "",
-              "| reward | held-out expert (mean per step) | random play | margin | expert > random (AUC) | "
-              "standing still, 100 steps | running right, 100 steps |", "|---|---|---|---|---|---|---|"]
-    for name in args.reward_list:
-        r, label = results[name], {"proposed": "proposed (17) max(0, -e + zeta)", "naive": "naive -e + 1"}[name]
-        lines.append(f"| {label} | {r['expert_mean']:.4f} | {r['random_mean']:.4f} | {r['margin']:.4f} | "
-                     f"{r['auc']:.3f} | {r['standing_still_100_steps']:.3f} | {r['running_right_100_steps']:.3f} |")
+def write_analysis(exp_dir, args, report, results, train_frames):
+    r = results
+    lines = ["# Super Mario Bros. 1-1: the internal-model reward from the videos\n", "| video | player | x reached | "
+             "flag | frames |", "|---|---|---|---|---|"] + [f"| {i + 1} | {v['player']} | {v['x']} | {v['flag']} | "
+                                                           f"{v['frames']} |" for i, v in enumerate(report)]
+    lines += ["", f"Internal model: trained on {train_frames} transitions; error e (RMS per pixel, intensities 0-1), "
+              f"median: held-out video {r['expert_error_median']:.4f} (predicting 'nothing moves' instead: "
+              f"{r['expert_copy_last_median']:.4f}), standing still {r['still_error_median']:.4f}, random play "
+              f"{r['random_error_median']:.4f} (random play reaches x {r['random_play_x_mean']:.0f} on average, "
+              f"{r['random_play_x_max']} at most).",
+              "", f"zeta (standing still at the start, calibrated): {r['zeta']:.4f} (paper: 0.025)", "",
+              "| reward | held-out expert (mean per step) | random play | margin | expert > random (AUC) | standing "
+              "still, 300 steps (sum) |", "|---|---|---|---|---|---|"]
+    for name, label in (("proposed", "proposed (17) max(0, -e + zeta)"), ("naive", "naive -e + 1")):
+        lines.append(f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | {r[name]['margin']:.4f}"
+                     f" | {r[name]['auc']:.3f} | {r[name]['standing_still_300_steps']:.3f} |")
     text = "\n".join(lines) + "\n"
-    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
-    common.atomic_write(exp_dir / "results.json", lambda tmp: Path(tmp).write_text(json.dumps(results, indent=1)))
+    common.atomic_write(exp_dir / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
+    common.atomic_write(exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(results, indent=1)))
     return text
 
 
-def main(args):
-    require_mario()
-    torch.set_num_threads(os.cpu_count() or 1)
-    cache, exp_dir = Path(args.run_dir) / "cache" / "mario", Path(args.run_dir) / args.exp_name
+# ---------------------------------------------------------------------------
+# A3C (Hogwild) with an LSTM actor-critic, and the curiosity module (ICM)
+# ---------------------------------------------------------------------------
+def conv_head():
+    """noreward-rl's "universe" head: four 3x3 convs, stride 2, 32 filters, ELU; 42x42 -> 3x3x32 = 288."""
+    layers = []
+    for c in (STACK, 32, 32, 32):
+        layers += [nn.Conv2d(c, 32, 3, 2, 1), nn.ELU()]
+    return nn.Sequential(*layers, nn.Flatten())
+
+
+class ICM(nn.Module):
+    """Pathak et al. (2017): features phi (conv head), an inverse model (phi_t, phi_t+1) -> a_t
+    and a forward model (phi_t, a_t) -> phi_t+1; the forward error is the curiosity."""
+
+    def __init__(self):
+        super().__init__()
+        n = len(ACTIONS)
+        self.phi = conv_head()
+        self.inverse = nn.Sequential(nn.Linear(2 * 288, 256), nn.ReLU(), nn.Linear(256, n))
+        self.forward_model = nn.Sequential(nn.Linear(288 + n, 256), nn.ReLU(), nn.Linear(256, 288))
+
+    def losses(self, obs, next_obs, actions):
+        """Inverse loss (cross-entropy, mean) and forward loss 0.5 ||phi_hat - phi||^2 per transition."""
+        f1, f2 = self.phi(obs.float() / 255.0), self.phi(next_obs.float() / 255.0)
+        inverse = F.cross_entropy(self.inverse(torch.cat([f1, f2], 1)), actions)
+        pred = self.forward_model(torch.cat([f1, F.one_hot(actions, len(ACTIONS)).float()], 1))
+        return inverse, 0.5 * ((pred - f2) ** 2).sum(1)
+
+
+class ActorCritic(nn.Module):
+    """Conv head, an LSTM core of 256 cells, policy logits over the 14 actions and a value; for
+    the curiosity curve also the ICM, trained with it."""
+
+    def __init__(self, curiosity=False):
+        super().__init__()
+        self.head, self.lstm = conv_head(), nn.LSTMCell(288, 256)
+        self.pi, self.v = nn.Linear(256, len(ACTIONS)), nn.Linear(256, 1)
+        self.icm = ICM() if curiosity else None
+
+    def forward(self, obs, hc=None):  # obs (1, 4, 42, 42) uint8
+        h, c = self.lstm(self.head(obs.float() / 255.0), hc)
+        return self.pi(h), self.v(h)[:, 0], (h, c)
+
+
+def shared_adam_state(model):
+    """Adam's state for every parameter, its step counter included, in shared memory."""
+    return [{"step": torch.zeros(()).share_memory_(), "exp_avg": torch.zeros_like(p).share_memory_(),
+             "exp_avg_sq": torch.zeros_like(p).share_memory_()} for p in model.parameters()]
+
+
+def shared_adam(model, state, lr):
+    """An Adam over the shared model whose moments and step counter are the shared tensors:
+    every worker's step advances the same state (Hogwild, no lock)."""
+    optimizer = torch.optim.Adam(model.parameters(), lr, foreach=False)
+    for p, s in zip(model.parameters(), state):
+        optimizer.state[p] = s
+    return optimizer
+
+
+def a3c_update(args, name, local, rollout, bootstrap, zeta, theta):
+    """The A3C loss of one rollout (n-step returns), with the ICM loss for curiosity."""
+    obs, actions = torch.as_tensor(np.stack(rollout["obs"])), torch.as_tensor(rollout["actions"])
+    logps, values, entropy = (torch.stack(rollout[k]) for k in ("logp", "value", "entropy"))
+    loss = 0.0
+    if name == "curiosity":
+        inverse, forward = local.icm.losses(obs[:-1], obs[1:], actions)
+        rewards = args.icm_eta * forward.detach().numpy()
+        loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
+    elif name == "proposed":
+        rewards = proposed_reward(prediction_error(theta, obs[:-1].numpy(), obs[1:, -1].numpy()), zeta)
+    else:
+        rewards = np.array(rollout["game"])
+    returns, R = [], bootstrap
+    for r in rewards[::-1]:
+        R = float(r) + args.gamma * R
+        returns.append(R)
+    advantage = torch.tensor(returns[::-1], dtype=torch.float32) - values
+    loss = loss + (-(logps * advantage.detach()).sum() + 0.5 * (advantage ** 2).sum()
+                   - args.entropy_coef * entropy.sum())
+    return loss, float(np.sum(rewards))
+
+
+def a3c_worker(rank, unit, shared, adam_state, counter, stop, errors):
+    """One Hogwild worker: rollouts on its own emulator, gradients applied to the shared model."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us through `stop`
+    try:
+        common.init_worker()
+        args, name = unit["args"], unit["reward"]
+        common.seed_everything(unit["seed"] * 1000 + rank)
+        env, local = make_env(args), ActorCritic(name == "curiosity")
+        optimizer = shared_adam(shared, adam_state, args.learning_rate)
+        theta = load_internal_model(unit["model"], args.model_filters).to(common.pick_device(args.device)) \
+            if name == "proposed" else None
+        obs, info = env.reset()
+        hc, done = None, False
+        while not stop.is_set() and counter.value < args.total_timesteps:
+            local.load_state_dict(shared.state_dict())
+            hc = None if hc is None else (hc[0].detach(), hc[1].detach())
+            rollout = {"obs": [obs], "actions": [], "logp": [], "value": [], "entropy": [], "game": []}
+            for _ in range(args.rollout_len):
+                logits, value, hc = local(torch.as_tensor(obs[None]), hc)
+                dist = torch.distributions.Categorical(logits=logits[0])
+                action = dist.sample()
+                obs, _, terminated, truncated, next_info = env.step(int(action))
+                game = game_reward(name, next_info, info) if name in ("position", "score") else 0.0
+                info, done = next_info, terminated or truncated
+                for key, v in (("obs", obs), ("actions", int(action)), ("logp", dist.log_prob(action)),
+                               ("value", value[0]), ("entropy", dist.entropy()), ("game", game)):
+                    rollout[key].append(v)
+                if done:
+                    break
+            with torch.no_grad():  # a lost life ends the return; a cut episode (time limit) is bootstrapped
+                bootstrap = 0.0 if done and not truncated else float(local(torch.as_tensor(obs[None]), hc)[1])
+            loss, _ = a3c_update(args, name, local, rollout, bootstrap, unit.get("zeta"), theta)
+            local.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(local.parameters(), 40.0)  # noreward-rl: 40
+            for lp, sp in zip(local.parameters(), shared.parameters()):
+                sp.grad = lp.grad
+            optimizer.step()
+            with counter.get_lock():
+                counter.value += len(rollout["actions"])
+            if done:
+                (obs, info), hc, done = env.reset(), None, False
+        env.close()
+    except BaseException:
+        errors.put(f"worker {rank}: {traceback.format_exc()}")
+        stop.set()
+
+
+def greedy_episode(env, ac, stuck_limit=200):
+    """Score: the furthest x Mario reaches with greedy actions. Game and policy are deterministic: one
+    episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x."""
+    (obs, info), hc, since = env.reset(), None, 0
+    best = info["x_pos"]
+    with torch.no_grad():
+        while True:
+            logits, _, hc = ac(torch.as_tensor(obs[None]), hc)
+            obs, _, terminated, truncated, info = env.step(int(logits.argmax()))
+            best, since = (info["x_pos"], 0) if info["x_pos"] > best else (best, since + 1)
+            if terminated or truncated or since >= stuck_limit:
+                return best, bool(info["flag_get"])
+
+
+def a3c_evaluator(unit, shared, counter, stop, errors):
+    """Evaluates a snapshot of the shared policy each time the workers pass eval-every steps."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        common.init_worker()
+        args = unit["args"]
+        env, ac = make_env(args), ActorCritic(unit["reward"] == "curiosity")
+        log = common.MetricsLog(unit["out"], ["step", "score", "flag", "snapshot_step", "seconds", "sps"])
+        start, last = time.time(), (0, time.time())
+        for step in sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps}):
+            while counter.value < step and not stop.is_set():
+                time.sleep(0.05)
+            if counter.value < step:
+                return  # stopped: the rows so far stay in metrics.partial.csv
+            snapshot, now = counter.value, time.time()
+            ac.load_state_dict(shared.state_dict())
+            x, flag = greedy_episode(env, ac)
+            log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot, seconds=round(now - start, 1),
+                    sps=(snapshot - last[0]) / max(now - last[1], 1e-9))
+            last = (snapshot, now)
+        log.finish()
+        env.close()
+    except BaseException:
+        errors.put(f"evaluator: {traceback.format_exc()}")
+        stop.set()
+
+
+def train_run(unit, bar=None):
+    """One (reward, seed) A3C run: `workers` Hogwild processes and the evaluator. Ctrl-C or an
+    error in any of them stops them all (no orphans); the evaluated rows stay on disk."""
+    args = unit["args"]
+    ctx = torch.multiprocessing.get_context("spawn")
+    common.one_blas_thread_per_child()
+    common.seed_everything(unit["seed"])
+    shared = ActorCritic(unit["reward"] == "curiosity")
+    shared.share_memory()
+    state, counter, stop, errors = shared_adam_state(shared), ctx.Value("l", 0), ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=a3c_worker, args=(r, unit, shared, state, counter, stop, errors), daemon=True)
+             for r in range(args.workers)]
+    procs.append(ctx.Process(target=a3c_evaluator, args=(unit, shared, counter, stop, errors), daemon=True))
+    for p in procs:
+        p.start()
+    seen = 0
+    try:
+        while any(p.is_alive() for p in procs) or not errors.empty():
+            time.sleep(0.2)
+            if bar is not None:
+                bar.update(min(counter.value, args.total_timesteps) - seen)
+                seen = min(counter.value, args.total_timesteps)
+            if not errors.empty():
+                raise RuntimeError(f"{unit['reward']} seed {unit['seed']}: {errors.get()}")
+        failed = [p.exitcode for p in procs if p.exitcode != 0]
+        if failed:
+            raise RuntimeError(f"{unit['reward']} seed {unit['seed']}: a process died (exit codes {failed})")
+    finally:
+        stop.set()
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+
+
+# ---------------------------------------------------------------------------
+# main: videos -> internal model -> its reward analysed -> four A3C curves -> the figure
+# ---------------------------------------------------------------------------
+def prepare_reward(args, cache, exp_dir):
+    """The internal model (trained or cached) and zeta; the reward's analysis once per model."""
     demos, demo_key, report = expert_data(args, cache)
-    model = load_internal_model(train_internal_model(args, cache, demos, demo_key), args.model_filters)
-    model.to(common.pick_device(args.device))
-    results = analyse_reward(args, model, demos)
-    print(write_summary(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
-    print(f"wrote {exp_dir / 'summary.md'}")
+    path = train_internal_model(args, cache, demos, demo_key)
+    analysis = exp_dir / "reward_analysis.json"
+    results = json.loads(analysis.read_text()) if analysis.exists() else {}
+    if results.get("model") != path.name:
+        model = load_internal_model(path, args.model_filters).to(common.pick_device(args.device))
+        results = dict(analyse_reward(args, model, demos), model=path.name)
+        print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
+    return path, results["zeta"], report
+
+
+def main(args):
+    exp_dir = Path(args.run_dir) / args.exp_name
+    if not args.plot_only:
+        require_mario()
+        torch.set_num_threads(os.cpu_count() or 1)
+        signal.signal(signal.SIGTERM, common.sigterm_as_interrupt)
+        model, zeta, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
+        common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
+        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: model if name == "proposed" else None)
+        torch.set_num_threads(1)
+        bar = common.tqdm(total=len(units) * args.total_timesteps, desc=f"{len(units)} A3C runs", unit="step",
+                          mininterval=2 if sys.stderr.isatty() else 30)
+        for unit in units:
+            bar.set_postfix_str(f"{unit['reward']} seed {unit['seed']}")
+            train_run(dict(unit, zeta=zeta), bar)
+        bar.close()
+    runs = common.gather_runs(exp_dir, args.reward_list)
+    if not runs:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
+    levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
+    text = common.plot_and_summarise(
+        exp_dir, runs, LABELS, levels,
+        "x position reached", "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
+        bounds=(0.0, np.inf), note=f"Score: the furthest x of one greedy episode (deterministic), after "
+        f"{args.total_timesteps} agent steps of A3C with {args.workers} workers. reward_analysis.md: the "
+        "internal model's reward on expert and random play.")
+    rows = [f"| {LABELS[n]} | {s.mean():.0f} | {s[:, :len(st) // 2 + 1].mean():.0f} |" for n, (st, s) in runs.items()]
+    text += ("\nHow fast each curve learns: x reached, averaged over the evaluations (and seeds)\n\n| curve | all "
+             "evaluations | the first half of the run |\n|---|---|---|\n" + "\n".join(rows) + "\n")
+    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,11 @@
 import importlib.util
+import os
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,3 +121,170 @@ def test_on_an_older_python_mario_says_in_one_line_what_it_needs(repo_root, tmp_
                          text=True, timeout=120)
     assert out.returncode == 1 and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and "needs Python 3.13" in out.stderr
+
+
+# ---------------------------------------------------------------------------
+# Part 2: A3C, ICM, the four rewards, the run's processes
+# ---------------------------------------------------------------------------
+def _adam_steps(model, state, n, seed):
+    optimizer = mario.shared_adam(model, state, 1e-2)
+    mario.torch.manual_seed(seed)
+    for _ in range(n):
+        for p in model.parameters():
+            p.grad = mario.torch.randn_like(p)
+        optimizer.step()
+
+
+def test_the_shared_adam_state_is_shared_between_worker_processes():
+    model = mario.nn.Linear(3, 2)
+    model.share_memory()
+    state = mario.shared_adam_state(model)
+    before = [p.detach().clone() for p in model.parameters()]
+    ctx = mario.torch.multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_adam_steps, args=(model, state, 5, seed)) for seed in (1, 2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert all(float(s["step"]) == 10 for s in state)  # both workers' 5 steps advanced one counter
+    assert all(float(s["exp_avg_sq"].abs().sum()) > 0 for s in state)
+    assert all(not mario.torch.equal(b, p) for b, p in zip(before, model.parameters()))  # the shared weights moved
+
+
+def test_icm_losses_go_down_on_a_fixed_batch():
+    mario.torch.manual_seed(0)
+    icm = mario.ICM()
+    rng = np.random.default_rng(0)
+    obs = mario.torch.as_tensor(rng.integers(0, 256, (16, 4, 42, 42), dtype=np.uint8))
+    nxt = mario.torch.as_tensor(np.roll(obs.numpy(), 3, axis=-1))  # the next view: the scene shifted
+    actions = mario.torch.as_tensor(rng.integers(0, 14, 16))
+    optimizer = mario.torch.optim.Adam(icm.parameters(), 1e-3)
+    first = None
+    for _ in range(60):
+        inverse, forward = icm.losses(obs, nxt, actions)
+        first = first or (float(inverse.detach()), float(forward.mean().detach()))
+        optimizer.zero_grad()
+        (0.8 * inverse + 0.2 * forward.mean()).backward()
+        optimizer.step()
+    assert float(inverse.detach()) < 0.5 * first[0] and float(forward.mean().detach()) < 0.5 * first[1]
+
+
+@needs_game
+def test_each_reward_on_a_scripted_transition(env):
+    args = mario.Args()
+    obs0, info0 = env.reset()
+    for _ in range(10):  # get going
+        obs1, _, _, _, info1 = env.step(mario.RIGHT_B)
+    obs2, _, _, _, moved = env.step(mario.RIGHT_B)  # moving right
+    env.reset()
+    still = env.step(mario.NOOP)[4]  # standing still at the start
+    assert mario.game_reward("position", moved, info1) == 1.0 and mario.game_reward("position", still, info0) == 0.0
+    assert mario.game_reward("score", moved, info1) == 0.0 == mario.game_reward("score", still, info0)
+    agent = mario.ActorCritic(curiosity=True)
+    rollout = {"obs": [obs1, obs2], "actions": [mario.RIGHT_B], "logp": [mario.torch.zeros(())],
+               "value": [mario.torch.zeros(())], "entropy": [mario.torch.zeros(())], "game": [1.0]}
+    _, curiosity = mario.a3c_update(args, "curiosity", agent, rollout, 0.0, 0.0, None)
+    _, forward = agent.icm.losses(*(mario.torch.as_tensor(o[None]) for o in (obs1, obs2)),
+                                  mario.torch.as_tensor([mario.RIGHT_B]))
+    assert curiosity == pytest.approx(args.icm_eta * float(forward[0]), rel=1e-5) and curiosity > 0
+    theta = mario.InternalModel(filters=4)
+    e = float(mario.prediction_error(theta, obs1[None], obs2[-1][None])[0])
+    for zeta, want in ((e + 0.01, 0.01), (e - 0.01, 0.0)):  # the hinge: only an error below zeta pays
+        _, proposed = mario.a3c_update(args, "proposed", agent, rollout, 0.0, zeta, theta)
+        assert proposed == pytest.approx(want, abs=1e-6)
+
+
+@needs_game
+def test_a_failing_worker_stops_the_run_with_its_error(tmp_path):
+    bad = tmp_path / "internal_model.pt"
+    bad.write_bytes(b"not a model")
+    args = replace(mario.Args(), workers=2, total_timesteps=10 ** 6, rollout_len=5)
+    unit = dict(args=args, reward="proposed", seed=1, model=bad, out=str(tmp_path / "run"), zeta=0.02)
+    with pytest.raises(RuntimeError, match="(?s)proposed seed 1: worker .*internal_model.pt: not a readable model"):
+        mario.train_run(unit)
+    assert not mario.torch.multiprocessing.active_children()  # no orphans
+
+
+TINY = ["--workers", "2", "--rollout-len", "10", "--episode-len", "60", "--n-videos", "2", "--search-budget", "100",
+        "--model-filters", "4", "--model-epochs", "1", "--random-episodes", "1", "--seeds", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("tiny")  # shared: the second test reuses the first one's videos and model
+
+
+@needs_game
+def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo_root, tiny_dir):
+    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40", "--eval-every", "20"]
+    out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
+    assert out.returncode == 0, out.stderr[-3000:]
+    exp = tiny_dir / "mario"
+    assert (exp / "figure.png").stat().st_size > 0 and "proposed" in (exp / "summary.md").read_text()
+    assert "zeta" in (exp / "reward_analysis.md").read_text()
+    for name in mario.CURVES:
+        metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
+        assert (metrics["snapshot_step"] >= metrics["step"]).all() and (exp / name / "seed1" / "config.json").exists()
+    again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
+    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == 4
+
+
+@needs_game
+def test_ctrl_c_stops_every_process_of_the_run_and_keeps_the_evaluated_rows(repo_root, tiny_dir):
+    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped", "--rewards",
+            "position", "--total-timesteps", "1000000", "--eval-every", "20"]
+    proc = subprocess.Popen(argv, cwd=repo_root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    partial = tiny_dir / "stopped" / "position" / "seed1" / "metrics.partial.csv"
+    deadline = time.time() + 300
+    while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) < 4):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err, err[-3000:]
+    assert len(partial.read_text().splitlines()) >= 4 and not (partial.parent / "metrics.csv").exists()
+    deadline = time.time() + 15  # no worker or evaluator outlives the run (multiprocessing's helper leaves at once)
+    while _group(proc.pid) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not _group(proc.pid), [Path(f"/proc/{pid}/cmdline").read_bytes()[:200] for pid in _group(proc.pid)]
+
+
+def _group(pgid):
+    """The processes of a process group (Linux /proc)."""
+    members = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[2]) == pgid:
+                members.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):
+            pass
+    return members
+
+
+@pytest.fixture(scope="module")
+def small_analysis(tmp_path_factory):
+    """A small internal model (8 filters, 3 epochs) on 3 short search videos, and its reward analysis."""
+    if not HAVE_GAME:
+        pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
+    args = replace(mario.Args(), n_videos=3, search_budget=400, model_filters=8, model_epochs=3, random_episodes=2,
+                   episode_len=400)
+    cache = tmp_path_factory.mktemp("cache")
+    demos, key, _ = mario.expert_data(args, cache)
+    model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key), args.model_filters)
+    return mario.analyse_reward(args, model, demos)
+
+
+def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small_analysis):
+    zeta = small_analysis["zeta"]
+    assert 0 < zeta < 0.2
+    # zeta comes from the first 100 steps; 300 steps of standing still earn under 1 % of 300 * zeta
+    assert 0 <= small_analysis["proposed"]["standing_still_300_steps"] < 0.01 * 300 * zeta
+    assert small_analysis["naive"]["standing_still_300_steps"] > 0.9 * 300  # what the threshold is for (paper)
+
+
+@pytest.mark.xfail(strict=True, reason="measured, not reproduced: the model predicts a still screen better than expert "
+                   "play, so the hinge calibrated on standing still pays expert play almost nothing (README)")
+def test_the_reward_ranks_held_out_expert_play_above_random_play(small_analysis):
+    assert small_analysis["proposed"]["margin"] > 0 and small_analysis["proposed"]["auc"] > 0.5
