@@ -327,8 +327,7 @@ def plan_units(exp_dir, args, run_control, model_for):
     for name in args.reward_list:
         for seed in args.seed_list:
             out, model = Path(exp_dir) / name / f"seed{seed}", model_for(name, seed)
-            model_name = Path(model).name if model else ""  # its name holds its settings hash; the folder may move
-            cfg = json.dumps(dict(config, reward=name, seed=seed, model=model_name), indent=1)
+            cfg = json.dumps(dict(config, reward=name, seed=seed, model=_model_id(model)), indent=1)
             cfg_path = out / "config.json"
             if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
@@ -338,6 +337,14 @@ def plan_units(exp_dir, args, run_control, model_for):
             atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(cfg))
             units.append(dict(args=args, reward=name, seed=seed, model=model, out=str(out)))
     return units
+
+
+def _model_id(model):
+    """A run's model in its config: file names (they carry their settings' hash), not the folder, which may move;
+    a tuple (a model file and its reward's constants) item by item."""
+    if isinstance(model, (tuple, list)):
+        return [_model_id(m) for m in model]
+    return Path(model).name if isinstance(model, (str, os.PathLike)) else model if model is not None else ""
 
 
 # ---------------------------------------------------------------------------

@@ -1,3 +1,6 @@
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -72,3 +75,32 @@ def test_unfinished_runs_are_not_gathered(tmp_path):
     log.finish()
     steps, scores = common.gather_runs(tmp_path, ["dense"])["dense"]
     assert steps.tolist() == [10] and scores.tolist() == [[0.5]]
+
+
+@dataclasses.dataclass
+class _PlanArgs:
+    rewards: str = "proposed"
+    seeds: str = "1"
+    force: bool = False
+    learning_rate: float = 0.1
+
+    @property
+    def reward_list(self):
+        return ["proposed"]
+
+    @property
+    def seed_list(self):
+        return [1]
+
+
+def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_a_setting_changes(tmp_path):
+    control, model = {"rewards", "seeds", "force"}, Path("cache") / "model_0123abcd.pt"
+    first = common.plan_units(tmp_path / "exp", _PlanArgs(), control, lambda name, seed: (model, 0.5))
+    assert len(first) == 1
+    (Path(first[0]["out"]) / "metrics.csv").write_text("step,score\n0,1\n")
+    # the same run, its model named by an absolute path (another --run-dir spelling): reused
+    assert common.plan_units(tmp_path / "exp", _PlanArgs(), control, lambda name, seed: (tmp_path / model, 0.5)) == []
+    assert len(common.plan_units(tmp_path / "exp", _PlanArgs(), control, lambda name, seed: (model, 0.7))) == 1
+    (Path(first[0]["out"]) / "metrics.csv").write_text("step,score\n0,1\n")  # that run finished too
+    assert len(common.plan_units(tmp_path / "exp", _PlanArgs(learning_rate=0.2), control,
+                                 lambda name, seed: (model, 0.7))) == 1

@@ -187,7 +187,7 @@ def test_each_reward_on_a_scripted_transition(env):
     _, curiosity = mario.a3c_update(args, "curiosity", agent, rollout, 0.0, 0.0, None)
     _, forward = agent.icm.losses(*(mario.torch.as_tensor(o[None]) for o in (obs1, obs2)),
                                   mario.torch.as_tensor([mario.RIGHT_B]))
-    assert curiosity == pytest.approx(args.icm_eta * float(forward[0]), rel=1e-5) and curiosity > 0
+    assert curiosity == pytest.approx(args.icm_eta * float(forward[0].detach()), rel=1e-5) and curiosity > 0
     theta = mario.InternalModel(filters=4)
     e = float(mario.prediction_error(theta, obs1[None], obs2[-1][None])[0])
     for zeta, want in ((e + 0.01, 0.01), (e - 0.01, 0.0)):  # the hinge: only an error below zeta pays
