@@ -128,8 +128,7 @@ def require_mario():
     """gym-super-mario-bros >= 9 (Gymnasium API, ROM inside the wheel) needs Python >= 3.13."""
     if sys.version_info < (3, 13):
         raise SystemExit(f"error: mario.py needs Python 3.13 or newer for gym-super-mario-bros >= 9 (this is "
-                         f"{sys.version.split()[0]}); e.g. python3.13 -m venv .venv313 && .venv313/bin/pip install "
-                         "-r requirements.txt")
+                         f"{sys.version.split()[0]}); see README.md, Super Mario Bros., for the set-up")
     try:
         import gym_super_mario_bros
         from nes_py.wrappers import JoypadSpace
@@ -421,8 +420,7 @@ def analyse_reward(args, model, demos):
     return out
 
 
-def write_analysis(exp_dir, args, report, results, train_frames):
-    r = results
+def write_analysis(exp_dir, args, report, r, train_frames):
     lines = ["# Super Mario Bros. 1-1: the internal-model reward from the videos\n", "| video | player | x reached | "
              "flag | frames |", "|---|---|---|---|---|"] + [f"| {i + 1} | {v['player']} | {v['x']} | {v['flag']} | "
                                                            f"{v['frames']} |" for i, v in enumerate(report)]
@@ -439,7 +437,7 @@ def write_analysis(exp_dir, args, report, results, train_frames):
                      f" | {r[name]['auc']:.3f} | {r[name]['standing_still_300_steps']:.3f} |")
     text = "\n".join(lines) + "\n"
     common.atomic_write(exp_dir / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
-    common.atomic_write(exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(results, indent=1)))
+    common.atomic_write(exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(r, indent=1)))
     return text
 
 
@@ -537,8 +535,7 @@ def a3c_worker(rank, unit, shared, adam_state, counter, stop, errors):
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
         theta = load_internal_model(unit["model"], args.model_filters).to(common.pick_device(args.device)) \
             if name == "proposed" else None
-        obs, info = env.reset()
-        hc, done = None, False
+        (obs, info), hc, done = env.reset(), None, False
         while not stop.is_set() and counter.value < args.total_timesteps:
             local.load_state_dict(shared.state_dict())
             hc = None if hc is None else (hc[0].detach(), hc[1].detach())
@@ -622,8 +619,7 @@ def train_run(unit, bar=None):
     ctx = torch.multiprocessing.get_context("spawn")
     common.one_blas_thread_per_child()
     common.seed_everything(unit["seed"])
-    shared = ActorCritic(unit["reward"] == "curiosity")
-    shared.share_memory()
+    shared = ActorCritic(unit["reward"] == "curiosity").share_memory()
     state, counter, stop, errors = shared_adam_state(shared), ctx.Value("l", 0), ctx.Event(), ctx.Queue()
     procs = [ctx.Process(target=a3c_worker, args=(r, unit, shared, state, counter, stop, errors), daemon=True)
              for r in range(args.workers)]
