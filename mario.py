@@ -251,8 +251,7 @@ def search_play(env, player, rng, budget, stuck_steps=40):
 def record(env, actions):
     """Replay actions from the start (the emulator is deterministic): the RGB frames seen,
     one per agent step, at half size (120x128)."""
-    obs, _ = env.reset()
-    frames = [obs]
+    frames = [env.reset()[0]]
     for action in actions:
         obs, _, terminated, truncated, info = env.step(action)
         frames.append(obs)
@@ -672,7 +671,6 @@ def main(args):
         model, zeta, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
         units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: model if name == "proposed" else None)
-        torch.set_num_threads(1)
         bar = common.tqdm(total=len(units) * args.total_timesteps, desc=f"{len(units)} A3C runs", unit="step",
                           mininterval=2 if sys.stderr.isatty() else 30)
         for unit in units:
