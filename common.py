@@ -154,6 +154,55 @@ def psi_hinge(e, zeta):
 
 
 # ---------------------------------------------------------------------------
+# The contrast reward (ours, not the paper's): the expert's internal model theta against a
+# reference theta_0 that predicts the same target from the same input, trained the same way
+# on uniformly random actions. One definition and one calibration for all four scripts.
+# ---------------------------------------------------------------------------
+def contrast_sigma2(expert_errors):
+    """The one calibration rule: sigma^2 = median of theta's squared error on held-out expert
+    transitions. It scales with the errors, so the reward does not depend on the state units."""
+    return float(np.median(np.square(expert_errors)))
+
+
+def contrast_reward(e, e0, sigma2):
+    """r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), e = theta's error, e_0 = theta_0's.
+
+    > 0 where only theta explains s_{t+1}, about 0 where both do (a still screen, an arm at
+    rest) or neither does (noise), < 0 where only theta_0 does; bounded in [-1, 1]."""
+    return np.exp(-np.square(e) / (2 * sigma2)) - np.exp(-np.square(e0) / (2 * sigma2))
+
+
+def log_likelihood_ratio(e, e0, sigma2):
+    """The unbounded alternative, (e_0^2 - e^2) / 2 sigma^2: measured in the reward analyses only."""
+    return (np.square(e0) - np.square(e)) / (2 * sigma2)
+
+
+def auc(positive, negative):
+    """P(reward of a random expert transition > that of a random other one), ties count half."""
+    negative = np.sort(np.asarray(negative, dtype=float))
+    positive = np.asarray(positive, dtype=float)
+    below = np.searchsorted(negative, positive, side="left")
+    not_above = np.searchsorted(negative, positive, side="right")
+    return float((below + not_above).mean() / (2 * len(negative)))
+
+
+def ranking_table(rewards, nothing="doing nothing"):
+    """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
+    against random transitions, and where doing nothing lies between the two, as the fraction
+    (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
+    like the expert. "yes" where it is at most 0.01 (doing nothing earns no more than random play)."""
+    rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
+            f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
+    for label, (expert, random_play, still) in rewards.items():
+        gap = np.mean(expert) - np.median(random_play)
+        where = (np.mean(still) - np.median(random_play)) / gap if gap != 0 else float("nan")
+        rows.append(f"| {label} | {auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
+                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where:.3f} | "
+                    f"{'yes' if where <= 0.01 else 'no'} |")
+    return "\n".join(rows)
+
+
+# ---------------------------------------------------------------------------
 # Files: atomic writes, demo files (npz, no pickle) and their validation
 # ---------------------------------------------------------------------------
 class DemoError(ValueError):
@@ -453,16 +502,16 @@ def gather_runs(exp_dir, names, column="score"):
 
 def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
                        bounds=(-np.inf, np.inf)):
-    """figure.png: mean learning curve and 95 % band per reward, dashed levels;
-    summary.md: final score per curve, mean +- CI and the seeds it averages. The bands
-    are clipped to the score's `bounds` (a distance is never negative)."""
+    """figure.png: mean learning curve and 95 % band per reward (with fewer than 3 seeds, where a
+    t-interval means nothing, each seed's curve thinly instead), dashed levels; summary.md: final
+    score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     exp_dir = Path(exp_dir)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    rows = ["| curve | final score (mean ± 95 % CI) | seeds |", "|---|---|---|"]
+    rows = ["| curve | final score (mean ± 95 % CI) | seeds | per seed |", "|---|---|---|---|"]
     for k, (name, (steps, scores)) in enumerate(runs.items()):
         mean, ci = mean_ci(scores)
         if len(steps) == 1:  # a level (no learning curve): behaviour cloning
@@ -471,9 +520,14 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
                 ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=line.get_color(), alpha=0.1)
         else:
             (line,) = ax.plot(steps, mean, lw=1.8, color=f"C{k}", label=labels.get(name, name))
-            ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
-                            color=line.get_color(), alpha=0.2)
-        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} |")
+            if len(scores) >= 3:
+                ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
+                                color=line.get_color(), alpha=0.2)
+            elif len(scores) == 2:
+                for seed_scores in scores:
+                    ax.plot(steps, seed_scores, lw=0.7, alpha=0.6, color=line.get_color())
+        per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
+        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} | {per_seed} |")
     for label, value in levels.items():
         ax.axhline(value, color="gray", ls=":", lw=1)
         ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",

@@ -22,9 +22,9 @@ import torch.nn.functional as F
 
 import common
 
-CURVES = ["bc", "game", "proposed"]
+CURVES = ["bc", "game", "proposed", "contrast"]
 LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position (13)",
-          "bc": "behaviour cloning, 10 demos"}
+          "bc": "behaviour cloning, 10 demos", "contrast": "contrast: theta vs random-play theta_0"}
 
 
 # ---------------------------------------------------------------------------
@@ -35,7 +35,7 @@ class Args:
     exp_name: str = "flappy"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: str = "all"
-    """comma list of curves to train (bc, game, proposed) or 'all'"""
+    """comma list of curves to train (bc, game, proposed, contrast) or 'all'"""
     seeds: str = "1"
     """comma list of seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 100_000
@@ -273,6 +273,12 @@ class LookAheadExpert:
 VIDEO_SCALE = 2  # the generated videos are the 288x512 screen at half size (144x256), RGB
 
 
+def video_frame(frame):
+    """The 288x512 screen at the videos' half size."""
+    h, w = HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE
+    return frame.reshape(h, VIDEO_SCALE, w, VIDEO_SCALE, 3).mean((1, 3)).round().astype(np.uint8)
+
+
 def generate_demos(args, seed=12345):
     """Expert videos: frames (E, T+1, 256, 144, 3) uint8, lengths (E,), and the actions
     (E, T) that only behaviour cloning reads."""
@@ -280,19 +286,35 @@ def generate_demos(args, seed=12345):
     h, w = HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE
     frames = np.zeros((args.n_demos, T + 1, h, w, 3), np.uint8)
     actions, lengths, steps = np.zeros((args.n_demos, T), np.int64), np.zeros(args.n_demos, np.int64), []
-    shrink = lambda f: f.reshape(h, VIDEO_SCALE, w, VIDEO_SCALE, 3).mean((1, 3)).round().astype(np.uint8)
     for i in range(args.n_demos):
         env.reset(seed=seed + i)
-        frames[i, 0] = shrink(env.render())
+        frames[i, 0] = video_frame(env.render())
         for t in range(T):
             actions[i, t] = expert(env)
             *_, crashed, _, _ = env.step(actions[i, t])
-            frames[i, t + 1] = shrink(env.render())
+            frames[i, t + 1] = video_frame(env.render())
             if crashed:
                 break
         lengths[i] = t + 2
         steps.append((t + 1, env.pipes_passed, crashed))
     return frames, lengths, actions, steps
+
+
+def play_videos(args, n_transitions, seed, flap_probability):
+    """Videos (half-size RGB, as the expert's) of flapping at random with this probability: 0.5 is
+    uniformly random flapping (theta_0's data: no expert), 0 is never flapping; as many episodes
+    as hold n_transitions transitions."""
+    env, rng, videos = FlappyBirdEnv(), np.random.default_rng(seed), []
+    while sum(len(v) - 1 for v in videos) < n_transitions:
+        env.reset(seed=seed + len(videos))
+        frames = [video_frame(env.render())]
+        for _ in range(args.episode_len):
+            crashed = env.step(int(rng.random() < flap_probability))[2]
+            frames.append(video_frame(env.render()))
+            if crashed:
+                break
+        videos.append(np.stack(frames))
+    return videos
 
 
 def process_videos(episodes, actions=None, source="demos"):
@@ -427,6 +449,48 @@ def load_internal_model(path):
     return model.eval()
 
 
+def bird_errors(model, frames, heights):
+    """e = |y_{t+1} - theta'(s_t)| along each video, in fractions of the screen height."""
+    x = np.concatenate([stack(f)[:-1] for f in frames])
+    return np.abs(model.predict(x) - np.concatenate([h[1:] for h in heights]))
+
+
+def train_reference(args, cache, demos, theta_path):
+    """theta_0 of the contrast curve: theta's network, input (4 frames), target (the bird's next
+    height found by image processing), statistics and training, on videos of uniformly random
+    flapping, as many transitions as theta had. sigma^2 from theta's errors on the held-out video
+    (common.contrast_sigma2). Returns (theta, theta_0, sigma^2)."""
+    theta = load_internal_model(theta_path)
+    n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
+    key = common.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs)
+    path = cache / f"contrast_theta0_{key}.pt"
+    if not path.exists():
+        random_path = cache / f"random80_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
+        if not random_path.exists():  # cached like the demos: gray frames and the heights found in them
+            frames, heights, _ = process_videos(play_videos(args, n_transitions, seed=54321, flap_probability=0.5),
+                                                source="random flapping")
+            n = max(len(f) for f in frames)
+            common.save_npz(random_path, lengths=np.array([len(f) for f in frames]),
+                            frames=np.stack([np.pad(f, [(0, n - len(f)), (0, 0), (0, 0)]) for f in frames]),
+                            heights=np.stack([np.pad(h, (0, n - len(h))) for h in heights]))
+        with np.load(random_path, allow_pickle=False) as data:
+            frames = [data["frames"][k, :m] for k, m in enumerate(data["lengths"])]
+            heights = [data["heights"][k, :m] for k, m in enumerate(data["lengths"])]
+        common.seed_everything(0)
+        x = np.concatenate([stack(f)[:-1] for f in frames])
+        y = np.concatenate([h[1:] for h in heights])
+        reference = InternalModel(float(theta.mean), float(theta.std))
+        start = time.time()
+        losses = common.fit(reference, x, ((y - float(theta.mean)) / float(theta.std)).astype(np.float32),
+                            args.model_epochs, batch_size=64, desc="train theta_0")
+        print(f"contrast theta_0: trained on {len(x)} transitions of {len(frames)} random-flapping videos in "
+              f"{time.time() - start:.0f} s, final loss {losses[-1]:.4f}")
+        common.save_torch(path, reference.state_dict())
+    sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
+    print(f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, held-out video)")
+    return theta_path, path, sigma2
+
+
 class QNetwork(nn.Module):
     """Three conv and two FC layers, ReLU (paper; the sizes of Keras-FlappyBird's network).
     Also the behaviour-cloning classifier (its two outputs are then the action logits)."""
@@ -485,6 +549,57 @@ class ProposedReward:
         if np.isnan(e):  # no bird in the frame: no reward
             return 0.0
         return -float(common.psi_gaussian(e ** 2 if self.squared else e, self.sigma))
+
+
+class ContrastReward:
+    """Ours, for every script: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), e and e_0 the
+    errors of theta' and of theta_0 on the bird's next height (common.contrast_reward)."""
+
+    def __init__(self, model, reference, sigma2):
+        self.model, self.reference, self.sigma2 = model, reference, sigma2
+
+    def __call__(self, obs, next_frame):
+        y = bird_position(next_frame)
+        if np.isnan(y):  # no bird in the frame: no reward
+            return 0.0
+        e, e0 = (abs(y - float(m.predict(obs[None])[0])) for m in (self.model, self.reference))
+        return float(common.contrast_reward(e, e0, self.sigma2))
+
+
+def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
+    """What each internal-model reward of this command pays: on the held-out expert video, on
+    fresh videos of uniformly random flapping and of never flapping (as many transitions).
+    Writes reward_analysis.md; returns its rows' numbers."""
+    n = len(demos["frames"][-1]) - 1
+    sets = [(demos["frames"][-1:], demos["heights"][-1:])]
+    for k, p in enumerate((0.5, 0.0)):
+        frames, heights, _ = process_videos(play_videos(args, n, seed + 1000 * k, p), source="analysis")
+        sets.append((frames, heights))
+    rewards = {}
+    if "proposed" in models:
+        e = [bird_errors(load_internal_model(models["proposed"]), *s) for s in sets]
+        sig = args.sigma
+        squared = [-common.psi_gaussian(v ** 2, sig) for v in e]
+        printed = [-common.psi_gaussian(v, sig) for v in e]
+        rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {sig}" + (", as trained" if args.squared_error else "")] = squared
+        rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2)" + ("" if args.squared_error else ", as trained")] = printed
+    if "contrast" in models:
+        theta_path, reference_path, sigma2 = models["contrast"]
+        e = [bird_errors(load_internal_model(theta_path), *s) for s in sets]
+        e0 = [bird_errors(load_internal_model(reference_path), *s) for s in sets]
+        rewards["contrast, as trained: k(e) - k(e_0)"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
+        rewards["theta alone: k(e) = exp(-e^2 / 2 sigma^2)"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
+        rewards["log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"] = [
+            common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+    if not rewards:
+        return {}
+    text = (f"# Flappy Bird: what each internal-model reward pays\n\nThe held-out expert video ({n} transitions), "
+            "and as many transitions of fresh videos of uniformly random flapping and of never flapping; reward per "
+            "transition, errors on the bird's height found in the frames.\n\n"
+            + common.ranking_table(rewards, nothing="never flap") + "\n")
+    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    return rewards
 
 
 # ---------------------------------------------------------------------------
@@ -557,7 +672,12 @@ def train_run(unit):
 
     env = make_env(args)
     env.action_space.seed(seed)
-    reward_fn = ProposedReward(load_internal_model(unit["model"]), args) if name == "proposed" else None
+    reward_fn = None
+    if name == "proposed":
+        reward_fn = ProposedReward(load_internal_model(unit["model"]), args)
+    elif name == "contrast":
+        theta_path, reference_path, sigma2 = unit["model"]
+        reward_fn = ContrastReward(load_internal_model(theta_path), load_internal_model(reference_path), sigma2)
     q_network, target_network = QNetwork().to(device), QNetwork().to(device)
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
@@ -656,10 +776,13 @@ def main(args):
         if "bc" in args.reward_list and "actions" not in demos:
             raise common.DemoError(f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
                                    "actions (leave it out with --rewards game,proposed)")
-        model = train_internal_model(args, cache, demos, demo_key) if "proposed" in args.reward_list else None
-        demo_file = cache / f"demos80_{demo_key}.npz"
-        units = common.plan_units(exp_dir, args, RUN_CONTROL,
-                                  lambda name, seed: {"proposed": model, "bc": demo_file}.get(name))
+        models = {"bc": cache / f"demos80_{demo_key}.npz"}
+        if {"proposed", "contrast"} & set(args.reward_list):
+            models["proposed"] = train_internal_model(args, cache, demos, demo_key)
+        if "contrast" in args.reward_list:
+            models["contrast"] = train_reference(args, cache, demos, models["proposed"])
+        analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.reward_list}, exp_dir)
+        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
         if units:
             total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
             common.run_units(train_run, units, min(args.workers, len(units)), total)

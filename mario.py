@@ -35,7 +35,7 @@ class Args:
     exp_name: str = "mario"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: str = "all"
-    """comma list of curves to train (position, score, curiosity, proposed) or 'all'"""
+    """comma list of curves to train (position, score, curiosity, proposed, contrast) or 'all'"""
     seeds: str = "1,2"
     """comma list of seeds; each (reward, seed) is one A3C run"""
     total_timesteps: int = 40_000
@@ -109,9 +109,9 @@ class Args:
             raise ValueError("--icm-beta must be in [0, 1]")
 
 
-CURVES = ["position", "score", "curiosity", "proposed"]
+CURVES = ["position", "score", "curiosity", "proposed", "contrast"]
 LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
-          "proposed": "proposed (videos only)"}
+          "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "device", "plot_only", "force", "random_episodes"}  # not workers
 
 
@@ -334,19 +334,55 @@ def prediction_error(model, obs, next_frame):
         return ((pred - target) ** 2).mean((-2, -1)).sqrt().cpu().numpy()
 
 
+def fit_internal_model(args, episodes, path, name):
+    """Train the 3D-CNN on the transitions of these frame sequences and save it to path."""
+    common.seed_everything(0)
+    x = np.concatenate([stack(d)[:-1] for d in episodes])
+    y = np.concatenate([d[1:] for d in episodes]).astype(np.float32) / 255.0
+    model = InternalModel(args.model_filters)
+    start = time.time()
+    losses = common.fit(model, x, y, args.model_epochs, batch_size=32, desc=f"train {name}")
+    print(f"{name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, final loss {losses[-1]:.5f}")
+    common.save_torch(path, model.state_dict())
+
+
 def train_internal_model(args, cache, demos, demo_key):
     """Train theta' (or load it) on every video but the last, which measures its error."""
     key = common.config_hash("model", demo_key, args.demo_skip, args.model_filters, args.model_epochs)
     path = cache / f"internal_model_{key}.pt"
-    train = demos[:-1] if len(demos) > 1 else demos
     if not path.exists():
-        common.seed_everything(0)
-        x = np.concatenate([stack(d)[:-1] for d in train])
-        y = np.concatenate([d[1:] for d in train]).astype(np.float32) / 255.0
-        model = InternalModel(args.model_filters)
-        losses = common.fit(model, x, y, args.model_epochs, batch_size=32, desc="train internal model")
-        print(f"internal model: trained on {len(x)} transitions, final loss {losses[-1]:.5f}")
-        common.save_torch(path, model.state_dict())
+        fit_internal_model(args, demos[:-1] if len(demos) > 1 else demos, path, "internal model")
+    return path
+
+
+def random_play_frames(args, n_transitions, seed):
+    """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
+    into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions."""
+    env, rng, episodes = make_env(args, stack=False), np.random.default_rng(seed), []
+    while sum(len(e) - 1 for e in episodes) < n_transitions:
+        frames, _ = record(env, rng.integers(len(ACTIONS), size=args.episode_len))
+        episodes.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in frames[::args.demo_skip]]))
+    env.close()
+    return episodes
+
+
+def train_reference(args, cache, demos):
+    """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
+    on random play from the start, as many transitions as theta had."""
+    n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
+    key = common.config_hash("contrast_theta0", n_transitions, args.action_repeat, args.episode_len, args.demo_skip,
+                             args.model_filters, args.model_epochs)
+    path = cache / f"contrast_theta0_{key}.pt"
+    if not path.exists():
+        frames_path = cache / f"random_frames_{key}.npz"
+        if not frames_path.exists():  # cached like the videos: gray 42x42 frames
+            episodes = random_play_frames(args, n_transitions, seed=54321)
+            n = max(len(e) for e in episodes)
+            common.save_npz(frames_path, lengths=np.array([len(e) for e in episodes]),
+                            frames=np.stack([np.pad(e, [(0, n - len(e)), (0, 0), (0, 0)]) for e in episodes]))
+        with np.load(frames_path, allow_pickle=False) as data:
+            episodes = [data["frames"][k, :m] for k, m in enumerate(data["lengths"])]
+        fit_internal_model(args, episodes, path, "contrast theta_0")
     return path
 
 
@@ -368,6 +404,20 @@ def proposed_reward(e, zeta):
     return -common.psi_hinge(e, zeta)
 
 
+class VideoReward:
+    """The internal-model reward of a rollout, one per transition: proposed (17) max(0, zeta - e), or
+    ours, the contrast k(e) - k(e_0) of theta' and theta_0 (common.contrast_reward)."""
+
+    def __init__(self, name, theta, zeta=None, reference=None, sigma2=None):
+        self.name, self.theta, self.zeta, self.reference, self.sigma2 = name, theta, zeta, reference, sigma2
+
+    def __call__(self, obs, next_frames):
+        e = prediction_error(self.theta, obs, next_frames)
+        if self.name == "proposed":
+            return proposed_reward(e, self.zeta)
+        return common.contrast_reward(e, prediction_error(self.reference, obs, next_frames), self.sigma2)
+
+
 def naive_reward(e):
     """The naive linear variant the paper tried first: r = -||s'_{t+1} - theta'(s_t)|| + 1."""
     return 1.0 - common.psi_linear(e)
@@ -380,9 +430,9 @@ def game_reward(name, info, prev):
     return float(np.clip(info[key] - prev[key], -1.0, 1.0))
 
 
-def play_errors(env, model, policy, episodes=1, steps=None, seed=0):
-    """Model errors along episodes of `policy` (obs, rng -> action), and the x positions reached."""
-    rng, errors, xs = np.random.default_rng(seed), [], []
+def play(env, policy, episodes=1, steps=None, seed=0):
+    """The transitions (s_t, next frame) of episodes of `policy` (obs, rng -> action), and the x reached."""
+    rng, obs_t, next_frames, xs = np.random.default_rng(seed), [], [], []
     for _ in range(episodes):
         states = [env.reset()[0]]
         for _ in range(steps or 10 ** 9):
@@ -390,33 +440,56 @@ def play_errors(env, model, policy, episodes=1, steps=None, seed=0):
             states.append(obs)
             if terminated or truncated:
                 break
-        obs_t, next_frame = np.stack(states[:-1]), np.stack(states[1:])[:, -1]
-        errors += [prediction_error(model, obs_t[i:i + 256], next_frame[i:i + 256]) for i in range(0, len(obs_t), 256)]
+        obs_t.append(np.stack(states[:-1]))
+        next_frames.append(np.stack(states[1:])[:, -1])
         xs.append(info["x_pos"])
-    return np.concatenate(errors), xs
+    return (np.concatenate(obs_t), np.concatenate(next_frames)), xs
 
 
-def analyse_reward(args, model, demos):
+def errors_of(model, transitions):
+    """prediction_error over many transitions, 256 at a time."""
+    obs, next_frames = transitions
+    return np.concatenate([prediction_error(model, obs[i:i + 256], next_frames[i:i + 256])
+                           for i in range(0, len(obs), 256)])
+
+
+def analyse_reward(args, model, demos, reference=None):
     """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
     so that standing still earns nothing; then the rewards on held-out expert transitions, random
-    play and 300 steps of standing still."""
+    play and 300 steps of standing still. With theta_0 (`reference`), the contrast reward too, its
+    sigma^2 from theta's errors on the held-out video (common.contrast_sigma2)."""
     env = make_env(args)
-    still, _ = play_errors(env, model, lambda obs, rng: NOOP, steps=300)
-    zeta = float(still[:100].min())
     held_out = demos[-1]
-    expert = prediction_error(model, stack(held_out)[:-1], held_out[1:])
-    random_play, random_x = play_errors(env, model, lambda obs, rng: int(rng.integers(len(ACTIONS))),
-                                        args.random_episodes)
+    sets = {"expert": (stack(held_out)[:-1], held_out[1:]), "still": play(env, lambda obs, rng: NOOP, steps=300)[0]}
+    sets["random"], random_x = play(env, lambda obs, rng: int(rng.integers(len(ACTIONS))), args.random_episodes)
     env.close()
+    expert, still, random_play = (errors_of(model, sets[k]) for k in ("expert", "still", "random"))
+    zeta = float(still[:100].min())
     copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))  # "nothing moves"
     out = {"zeta": zeta, "expert_error_median": float(np.median(expert)), "random_error_median": float(np.median(random_play)),
            "still_error_median": float(np.median(still)), "expert_copy_last_median": float(np.median(copy_last)),
            "random_play_x_mean": float(np.mean(random_x)), "random_play_x_max": int(np.max(random_x))}
-    for name, r in (("proposed", lambda e: proposed_reward(e, zeta)), ("naive", naive_reward)):
-        re, rr = r(expert), r(random_play)
+    per_step = {"proposed": [proposed_reward(e, zeta) for e in (expert, random_play, still)],
+                "naive": [naive_reward(e) for e in (expert, random_play, still)]}
+    if reference is not None:
+        sigma2 = out["sigma2"] = common.contrast_sigma2(expert)
+        e0 = [errors_of(reference, sets[k]) for k in ("expert", "random", "still")]
+        e = [expert, random_play, still]
+        out["reference_error_median"] = {k: float(np.median(v)) for k, v in zip(("expert", "random", "still"), e0)}
+        per_step["contrast"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
+        per_step["theta_alone"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
+        per_step["log_likelihood_ratio"] = [common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+    for name, (re, rr, rs) in per_step.items():
         out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()), "margin": float(re.mean() - rr.mean()),
-                     "auc": float((re[:, None] > rr[None, :]).mean()), "standing_still_300_steps": float(r(still).sum())}
+                     "auc": float((re[:, None] > rr[None, :]).mean()), "auc_ties_half": common.auc(re, rr),
+                     "standing_still_300_steps": float(rs.sum())}
+    out["ranking_table"] = common.ranking_table({RANKED[k]: v for k, v in per_step.items()}, nothing="standing still")
     return out
+
+
+RANKED = {"proposed": "proposed (17) max(0, -e + zeta)", "naive": "naive -e + 1",
+          "contrast": "contrast, as trained: k(e) - k(e_0)", "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
+          "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"}
 
 
 def write_analysis(exp_dir, args, report, r, train_frames):
@@ -431,9 +504,17 @@ def write_analysis(exp_dir, args, report, r, train_frames):
               "", f"zeta (standing still at the start, calibrated): {r['zeta']:.4f} (paper: 0.025)", "",
               "| reward | held-out expert (mean per step) | random play | margin | expert > random (AUC) | standing "
               "still, 300 steps (sum) |", "|---|---|---|---|---|---|"]
-    for name, label in (("proposed", "proposed (17) max(0, -e + zeta)"), ("naive", "naive -e + 1")):
-        lines.append(f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | {r[name]['margin']:.4f}"
-                     f" | {r[name]['auc']:.3f} | {r[name]['standing_still_300_steps']:.3f} |")
+    for name, label in RANKED.items():
+        if name in r:
+            lines.append(f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | "
+                         f"{r[name]['margin']:.4f} | {r[name]['auc']:.3f} | {r[name]['standing_still_300_steps']:.3f} |")
+    if "sigma2" in r:
+        lines += ["", f"Contrast: sigma = {np.sqrt(r['sigma2']):.4f} (root median squared error of theta, held-out "
+                  f"video); theta_0's median error: held-out video {r['reference_error_median']['expert']:.4f}, "
+                  f"random play {r['reference_error_median']['random']:.4f}, standing still "
+                  f"{r['reference_error_median']['still']:.4f}."]
+    lines += ["", "The same rewards in the table every script writes (AUC with ties counted half; the AUC above "
+              "counts a tie as a loss):", "", r["ranking_table"]]
     text = "\n".join(lines) + "\n"
     common.atomic_write(exp_dir / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     common.atomic_write(exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(r, indent=1)))
@@ -500,8 +581,9 @@ def shared_adam(model, state, lr):
     return optimizer
 
 
-def a3c_update(args, name, local, rollout, bootstrap, zeta, theta):
-    """The A3C loss of one rollout (n-step returns), with the ICM loss for curiosity."""
+def a3c_update(args, name, local, rollout, bootstrap, video_reward=None):
+    """The A3C loss of one rollout (n-step returns), with the ICM loss for curiosity;
+    `video_reward` (a VideoReward) for the internal-model curves."""
     obs, actions = torch.as_tensor(np.stack(rollout["obs"])), torch.as_tensor(rollout["actions"])
     logps, values, entropy = (torch.stack(rollout[k]) for k in ("logp", "value", "entropy"))
     loss = 0.0
@@ -509,8 +591,8 @@ def a3c_update(args, name, local, rollout, bootstrap, zeta, theta):
         inverse, forward = local.icm.losses(obs[:-1], obs[1:], actions)
         rewards = args.icm_eta * forward.detach().numpy()
         loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
-    elif name == "proposed":
-        rewards = proposed_reward(prediction_error(theta, obs[:-1].numpy(), obs[1:, -1].numpy()), zeta)
+    elif video_reward is not None:  # proposed (17) or contrast, from theta' (and theta_0)
+        rewards = video_reward(obs[:-1].numpy(), obs[1:, -1].numpy())
     else:
         rewards = np.array(rollout["game"])
     returns, R = [], bootstrap
@@ -532,8 +614,16 @@ def a3c_worker(rank, unit, shared, adam_state, counter, stop, errors):
         common.seed_everything(unit["seed"] * 1000 + rank)
         env, local = make_env(args), ActorCritic(name == "curiosity")
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
-        theta = load_internal_model(unit["model"], args.model_filters).to(common.pick_device(args.device)) \
-            if name == "proposed" else None
+        device = common.pick_device(args.device)
+        video_reward = None
+        if name == "proposed":
+            theta = load_internal_model(unit["model"], args.model_filters).to(device)
+            video_reward = VideoReward(name, theta, zeta=unit["zeta"])
+        elif name == "contrast":
+            theta_path, reference_path, sigma2 = unit["model"]
+            theta, reference = (load_internal_model(p, args.model_filters).to(device)
+                                for p in (theta_path, reference_path))
+            video_reward = VideoReward(name, theta, reference=reference, sigma2=sigma2)
         (obs, info), hc, done = env.reset(), None, False
         while not stop.is_set() and counter.value < args.total_timesteps:
             local.load_state_dict(shared.state_dict())
@@ -553,7 +643,7 @@ def a3c_worker(rank, unit, shared, adam_state, counter, stop, errors):
                     break
             with torch.no_grad():  # a lost life ends the return; a cut episode (time limit) is bootstrapped
                 bootstrap = 0.0 if done and not truncated else float(local(torch.as_tensor(obs[None]), hc)[1])
-            loss, _ = a3c_update(args, name, local, rollout, bootstrap, unit.get("zeta"), theta)
+            loss, _ = a3c_update(args, name, local, rollout, bootstrap, video_reward)
             local.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(local.parameters(), 40.0)  # noreward-rl: 40
@@ -650,16 +740,22 @@ def train_run(unit, bar=None):
 # main: videos -> internal model -> its reward analysed -> four A3C curves -> the figure
 # ---------------------------------------------------------------------------
 def prepare_reward(args, cache, exp_dir):
-    """The internal model (trained or cached) and zeta; the reward's analysis once per model."""
+    """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
+    and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the model each curve reads."""
     demos, demo_key, report = expert_data(args, cache)
     path = train_internal_model(args, cache, demos, demo_key)
+    reference = train_reference(args, cache, demos) if "contrast" in args.reward_list else None
+    names = [path.name, reference.name if reference else ""]
     analysis = exp_dir / "reward_analysis.json"
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
-    if results.get("model") != path.name:
-        model = load_internal_model(path, args.model_filters).to(common.pick_device(args.device))
-        results = dict(analyse_reward(args, model, demos), model=path.name)
+    if results.get("models") != names:
+        device = common.pick_device(args.device)
+        model = load_internal_model(path, args.model_filters).to(device)
+        theta0 = load_internal_model(reference, args.model_filters).to(device) if reference else None
+        results = dict(analyse_reward(args, model, demos, theta0), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
-    return path, results["zeta"], report
+    models = {"proposed": path, "contrast": (path, reference, results.get("sigma2"))}
+    return models, results["zeta"], report
 
 
 def main(args):
@@ -668,9 +764,9 @@ def main(args):
         require_mario()
         torch.set_num_threads(os.cpu_count() or 1)
         signal.signal(signal.SIGTERM, common.sigterm_as_interrupt)
-        model, zeta, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
+        models, zeta, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
-        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: model if name == "proposed" else None)
+        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
         bar = common.tqdm(total=len(units) * args.total_timesteps, desc=f"{len(units)} A3C runs", unit="step",
                           mininterval=2 if sys.stderr.isatty() else 30)
         for unit in units:

@@ -22,9 +22,9 @@ import torch.nn.functional as F
 
 import common
 
-CURVES = ["dense", "proposed", "proposed_pos"]
+CURVES = ["dense", "proposed", "proposed_pos", "contrast"]
 LABELS = {"dense": "dense (9)", "proposed": "proposed, next state (10)",
-          "proposed_pos": "proposed, next position (11)"}
+          "proposed_pos": "proposed, next position (11)", "contrast": "contrast: theta vs random-play theta_0"}
 
 
 # ---------------------------------------------------------------------------
@@ -35,7 +35,7 @@ class Args:
     exp_name: str = "mover"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: str = "all"
-    """comma list of curves to train (dense, proposed, proposed_pos) or 'all'"""
+    """comma list of curves to train (dense, proposed, proposed_pos, contrast) or 'all'"""
     seeds: str = "1"
     """comma list of seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 40000
@@ -274,6 +274,22 @@ def generate_demos(args, seed=12345):
     return pad(episodes), np.array(outcomes)
 
 
+def random_play(args, episodes, seed, still=False):
+    """Episodes of uniformly random position commands (theta_0's data: no expert), or of doing
+    nothing (the command is the agent's own position, `still`); states only, a list."""
+    env, rng, out = MoverEnv(), np.random.default_rng(seed), []
+    for i in range(episodes):
+        states = [env.reset(seed=seed + i)[0]]
+        for _ in range(args.episode_len):
+            action = 2 * states[-1][:2] - 1 if still else rng.uniform(-1, 1, 2)
+            obs, _, done, _, _ = env.step(action)
+            states.append(obs)
+            if done:
+                break
+        out.append(np.stack(states))
+    return out
+
+
 def pad(episodes):
     lengths = np.array([len(e) for e in episodes])
     states = np.zeros((len(episodes), lengths.max(), episodes[0].shape[1]), np.float32)
@@ -394,12 +410,14 @@ def expert_data(args, cache):
 
 
 def train_models(args, cache, needed):
-    """Train (or load) theta and theta'; returns {name: (path, sigma)}."""
+    """Train (or load) theta and theta'; returns {name: (path, sigma)}, and for the contrast
+    curve (theta, theta_0, sigma^2)."""
     episodes, demo_key = expert_data(args, cache)
     held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
     train, test = episodes[:-held_out] or episodes, episodes[-held_out:]
     out = {}
-    for name in sorted(needed - {"dense"}):
+    names = needed - {"dense", "contrast"} | ({"proposed"} if "contrast" in needed else set())
+    for name in sorted(names):
         key = common.config_hash(name, demo_key, args.model_input, args.model_window, args.model_epochs)
         path = cache / f"{name}_{key}.pt"
         if not path.exists():
@@ -421,7 +439,44 @@ def train_models(args, cache, needed):
         sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
         print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
         out[name] = (path, sigma)
+    if "contrast" in needed:
+        out["contrast"] = train_reference(args, cache, out["proposed"][0], train, test)
     return out
+
+
+def train_reference(args, cache, theta_path, train, test):
+    """theta_0 of the contrast curve: theta's network, input, target (the next state), statistics
+    and training, on uniformly random position commands, as many transitions as theta had.
+    sigma^2 from theta's errors on the held-out expert episodes (common.contrast_sigma2)."""
+    n_transitions = sum(len(e) - 1 for e in train)
+    key = common.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_input,
+                             args.model_window, args.model_epochs)
+    path = cache / f"contrast_theta0_{key}.pt"
+    theta = load_model(theta_path)
+    if not path.exists():
+        random_path = cache / f"random_states_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
+        if not random_path.exists():  # cached like the demos
+            episodes, seed = [], 54321
+            while sum(len(e) - 1 for e in episodes) < n_transitions:
+                episodes += random_play(args, 1, seed + len(episodes))
+            states, lengths = pad(episodes)
+            common.save_npz(random_path, states=states, lengths=lengths)
+        episodes = common.load_demos(random_path, "states", dim=12)
+        common.seed_everything(0)
+        inputs, window = model_inputs(args, episodes)
+        x, y = common.make_windows(episodes, window, inputs=inputs)
+        reference = InternalModel(theta.lstm.input_size, 12, theta.in_mean, theta.in_std, theta.mean, theta.std)
+        start = time.time()
+        losses = common.fit(reference, x, ((y - theta.mean.numpy()) / theta.std.numpy()).astype(np.float32),
+                            args.model_epochs, desc="train theta_0")
+        print(f"contrast theta_0: trained on {len(x)} random transitions in {time.time() - start:.0f} s, "
+              f"final loss {losses[-1]:.4f}")
+        common.save_torch(path, reference.state_dict())
+    inputs, window = model_inputs(args, test)
+    x, y = common.make_windows(test, window, inputs=inputs)
+    sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
+    print(f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert episodes)")
+    return theta_path, path, sigma2
 
 
 def load_model(path):
@@ -442,10 +497,12 @@ def dense_reward(next_obs):
 
 class ShapedReward:
     """(10) r = exp(-||s_{t+1} - theta(s_t)|| / 2 sigma1^2) and (11) the same with theta',
-    the next position; keeps the agent's own recent states (the model's window)."""
+    the next position; keeps the agent's own recent states (the model's window). The
+    contrast curve also reads theta_0 and sigma^2 (common.contrast_reward)."""
 
-    def __init__(self, name, args, model=None, sigma=1.0):
+    def __init__(self, name, args, model=None, sigma=1.0, reference=None, sigma2=1.0):
         self.name, self.args, self.model, self.sigma = name, args, model, sigma
+        self.reference, self.sigma2 = reference, sigma2
 
     def reset(self, obs):
         self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
@@ -453,12 +510,67 @@ class ShapedReward:
     def error(self, obs, next_obs):
         window = np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
         self.history.append(next_obs)
+        if self.name == "contrast":  # theta and theta_0 both predict the next state
+            return [float(prediction_error(m, window, next_obs[None])[0]) for m in (self.model, self.reference)]
         return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
 
     def __call__(self, obs, action, next_obs):
         if self.name == "dense":
             return dense_reward(next_obs)
+        if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2)
+            return float(common.contrast_reward(*self.error(obs, next_obs), self.sigma2))
         return -float(common.psi_gaussian(self.error(obs, next_obs), self.sigma))
+
+
+def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
+    """What each internal-model reward of this command pays on fresh episodes no model saw: the
+    demonstrator's, uniformly random commands, and doing nothing (the command is the agent's own
+    position). Writes reward_analysis.md; returns its rows' numbers."""
+    expert = []
+    for i in range(episodes):
+        env = MoverEnv()
+        states = [env.reset(seed=seed + i)[0]]
+        demonstrator = HumanLikeDemonstrator(env, np.random.default_rng(seed + i))
+        for _ in range(args.episode_len):
+            obs, _, done, _, _ = env.step(demonstrator())
+            states.append(obs)
+            if done:
+                break
+        expert.append(np.stack(states))
+    sets = [expert, random_play(args, episodes, seed + 1000), random_play(args, episodes, seed + 2000, still=True)]
+
+    def errors(model, outputs):
+        out = []
+        for states in sets:
+            inputs, window = model_inputs(args, states)
+            x, y = common.make_windows(states, window, inputs=inputs)
+            out.append(prediction_error(model, x, y[:, outputs]))
+        return out
+
+    rewards = {}
+    for name in ("proposed", "proposed_pos"):
+        if name in models and name in args.reward_list:
+            path, sigma = models[name]
+            e = errors(load_model(path), OUTPUTS[name])
+            rewards[f"{LABELS[name]}: exp(-e / 2 sigma^2), sigma = {sigma:.3f}"] = [
+                -common.psi_gaussian(v, sigma) for v in e]
+    if "contrast" in models:
+        theta_path, reference_path, sigma2 = models["contrast"]
+        e = errors(load_model(theta_path), OUTPUTS["proposed"])
+        e0 = errors(load_model(reference_path), OUTPUTS["proposed"])
+        rewards["contrast, as trained: k(e) - k(e_0)"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
+        rewards["theta alone: k(e) = exp(-e^2 / 2 sigma^2)"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
+        rewards["log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"] = [
+            common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+    if not rewards:
+        return {}
+    text = (f"# Mover: what each internal-model reward pays\n\nModel input: {args.model_input}; {episodes} "
+            "fresh episodes each of the demonstrator, uniformly random commands and doing nothing (the command is "
+            "the agent's own position); reward per transition.\n\n"
+            + common.ranking_table(rewards, nothing="doing nothing") + "\n")
+    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    return rewards
 
 
 # ---------------------------------------------------------------------------
@@ -526,7 +638,12 @@ def train_run(unit):
     env.action_space.seed(seed)
     log = common.MetricsLog(out, ["step", "score", "steps_to_target", "collisions", "train_return", "sps"])
 
-    reward_fn = ShapedReward(name, args, load_model(model[0]), model[1]) if model else ShapedReward(name, args)
+    if name == "contrast":
+        reward_fn = ShapedReward(name, args, load_model(model[0]), reference=load_model(model[1]), sigma2=model[2])
+    elif model:
+        reward_fn = ShapedReward(name, args, load_model(model[0]), model[1])
+    else:
+        reward_fn = ShapedReward(name, args)
     actor, critic = Actor(12, 2).to(device), Critic(12, 2).to(device)
     actor_target, critic_target = Actor(12, 2).to(device), Critic(12, 2).to(device)
     actor_target.load_state_dict(actor.state_dict())
@@ -636,6 +753,7 @@ def main(args):
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
         models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.reward_list))
+        analyse_rewards(args, models, exp_dir)
         units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
         if units:
             total = len(units) * (args.total_timesteps // args.eval_every * args.eval_every)

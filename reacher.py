@@ -20,9 +20,10 @@ import torch.nn.functional as F
 
 import common
 
-CURVES = ["dense", "sparse", "pm", "gm", "proposed", "bc"]
+CURVES = ["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc"]
 LABELS = {"dense": "dense (4)", "sparse": "sparse (5)", "pm": "PM, state-action (6)",
-          "gm": "GM, baseline (7)", "proposed": "proposed (8)", "bc": "behaviour cloning"}
+          "gm": "GM, baseline (7)", "proposed": "proposed (8)", "contrast": "contrast: theta vs random-play theta_0",
+          "bc": "behaviour cloning"}
 NEEDS_ACTIONS = {"pm", "bc"}  # the only curves that read the expert's actions
 
 
@@ -34,7 +35,7 @@ class Args:
     exp_name: str = "reacher"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: str = "all"
-    """comma list of curves to train (dense, sparse, pm, gm, proposed, bc) or 'all'"""
+    """comma list of curves to train (dense, sparse, pm, gm, proposed, contrast, bc) or 'all'"""
     seeds: str = "1"
     """comma list of seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 30000
@@ -219,19 +220,33 @@ def expert_action(env, gain):
     return np.clip(gain * best / SPEED, -1.0, 1.0).astype(np.float32)
 
 
-def generate_demos(args, seed=12345):
+def generate_demos(args, seed=12345, episodes=None):
     """Expert episodes: states (E, T+1, 7) and, stored apart, actions (E, T, 2)."""
     env = ReacherEnv()
-    states = np.zeros((args.n_demos, args.episode_len + 1, 7), np.float32)
-    actions = np.zeros((args.n_demos, args.episode_len, 2), np.float32)
+    episodes = episodes or args.n_demos
+    states = np.zeros((episodes, args.episode_len + 1, 7), np.float32)
+    actions = np.zeros((episodes, args.episode_len, 2), np.float32)
     final = []
-    for i in range(args.n_demos):
+    for i in range(episodes):
         states[i, 0], _ = env.reset(seed=seed + i)
         for t in range(args.episode_len):
             actions[i, t] = expert_action(env, args.expert_gain)
             states[i, t + 1], *_ = env.step(actions[i, t])
         final.append(env.distance())
     return states, actions, np.array(final)
+
+
+def generate_random_play(args, episodes, seed, still=False):
+    """Episodes of uniformly random actions (theta_0's data: no expert), or of doing nothing
+    (a = 0, `still`); states only (E, T+1, 7)."""
+    env, rng = ReacherEnv(), np.random.default_rng(seed)
+    states = np.zeros((episodes, args.episode_len + 1, 7), np.float32)
+    for i in range(episodes):
+        states[i, 0], _ = env.reset(seed=seed + i)
+        for t in range(args.episode_len):
+            action = np.zeros(2) if still else rng.uniform(-1, 1, 2)
+            states[i, t + 1], *_ = env.step(action)
+    return states
 
 
 # ---------------------------------------------------------------------------
@@ -346,7 +361,7 @@ def train_models(args, cache, needed):
     mean, std = flat.mean(0), flat.std(0) + 1e-6
     sa = None if actions is None else [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
     paths, features = {}, POSITION if args.model_input == "position" else list(range(7))
-    jobs = [(name, 0) for name in sorted(needed - {"dense", "sparse", "bc"})]
+    jobs = [(name, 0) for name in sorted(needed - {"dense", "sparse", "bc", "contrast"})]
     jobs += [("bc", seed) for seed in args.seed_list if "bc" in needed]  # one BC policy per seed
     for name, seed in jobs:
         parts = [name, demo_key, args.model_window, args.model_epochs,
@@ -356,11 +371,9 @@ def train_models(args, cache, needed):
         if path.exists():
             continue
         common.seed_everything(seed)
-        if name == "proposed" and args.model_input == "history":  # s_{t-3..t} -> s_{t+1}, states only
-            model, (x, y) = InternalModel(7, 7, mean, std, mean, std), common.make_windows(states, args.model_window)
-        elif name == "proposed":  # s_t without joint velocities -> s_{t+1}, states only
-            model = InternalModel(5, 7, mean[POSITION], std[POSITION], mean, std)
-            x, y = common.make_windows(states, 1, inputs=[s[:, POSITION] for s in states])
+        if name == "proposed":  # states only: s_{t-3..t} (history) or s_t without joint velocities -> s_{t+1}
+            model = next_state_model(args, mean, std)
+            x, y = model_windows(args, states)
         elif name == "pm":  # (s, a)_{t-3..t} -> s_{t+1}
             sa_flat = np.concatenate(sa)
             model = InternalModel(9, 7, sa_flat.mean(0), sa_flat.std(0) + 1e-6, mean, std)
@@ -375,7 +388,56 @@ def train_models(args, cache, needed):
         losses = common.fit(model, x, target.astype(np.float32), args.model_epochs, seed=seed, desc=f"train {name}")
         print(f"{name}: trained on {len(x)} samples, final loss {losses[-1]:.5f}")
         common.save_torch(path, model.state_dict())
+    if "contrast" in needed:
+        paths["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
     return paths
+
+
+def next_state_model(args, mean, std):
+    """theta (and theta_0): reads what --model-input says, predicts s_{t+1} in expert-std units."""
+    if args.model_input == "history":
+        return InternalModel(7, 7, mean, std, mean, std)
+    return InternalModel(len(POSITION), 7, mean[POSITION], std[POSITION], mean, std)
+
+
+def model_windows(args, episodes):
+    """(inputs, s_{t+1}) of every transition, as theta reads them (--model-input)."""
+    if args.model_input == "history":
+        return common.make_windows(episodes, args.model_window)
+    return common.make_windows(episodes, 1, inputs=[s[:, POSITION] for s in episodes])
+
+
+def train_contrast_pair(args, cache, states, demo_key, mean, std):
+    """The contrast curve's theta (90 % of the expert episodes) and theta_0 (as many episodes of
+    uniformly random actions, no expert): the same input, target, network and training.
+    sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2).
+    Returns (theta, theta_0, sigma^2)."""
+    held_out = max(1, len(states) // 10)
+    train, test = states[:-held_out] or states, states[-held_out:]
+    random_key = common.config_hash("random", len(train), args.episode_len)
+    random_path = cache / f"random_states_{random_key}.npz"
+    if not random_path.exists():
+        common.save_npz(random_path, states=generate_random_play(args, len(train), seed=54321))
+    random_play = common.load_demos(random_path, "states", dim=7)
+    paths = []
+    for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
+        key = common.config_hash("contrast", name, data_key, args.model_input, args.model_window, args.model_epochs)
+        path = cache / f"contrast_{name}_{key}.pt"
+        paths.append(path)
+        if path.exists():
+            continue
+        common.seed_everything(0)
+        model = next_state_model(args, mean, std)
+        x, y = model_windows(args, episodes)
+        start = time.time()
+        losses = common.fit(model, x, ((y - mean) / std).astype(np.float32), args.model_epochs, desc=f"train {name}")
+        print(f"contrast {name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, "
+              f"final loss {losses[-1]:.5f}")
+        common.save_torch(path, model.state_dict())
+    x, y = model_windows(args, test)
+    sigma2 = common.contrast_sigma2(prediction_error(load_model("proposed", paths[0]), x, y, args.standardize))
+    print(f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert episodes)")
+    return paths[0], paths[1], sigma2
 
 
 def load_model(name, path):
@@ -399,10 +461,12 @@ class ShapedReward:
 
     `c` divides the model error inside tanh (paper: c = 1): with --calibrate it is the
     median error of uniformly random actions, so that tanh does not saturate for every
-    action that is not the expert's (see README, "Deviations")."""
+    action that is not the expert's (see README, "Deviations"). The contrast curve also
+    reads the reference model theta_0 and sigma^2 (common.contrast_reward)."""
 
-    def __init__(self, name, args, model=None, c=1.0):
+    def __init__(self, name, args, model=None, c=1.0, reference=None, sigma2=1.0):
         self.name, self.args, self.model, self.c = name, args, model, c
+        self.reference, self.sigma2 = reference, sigma2
 
     def reset(self, obs):
         self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
@@ -419,9 +483,12 @@ class ShapedReward:
             window = np.stack(self.sa_history)[None]
         elif self.name == "gm":  # theta_g reconstructs s_{t+1} from s_{t+1}
             window = next_obs[None, None]
-        elif self.model.lstm.input_size == len(POSITION):  # --model-input position
+        elif self.args.model_input == "position":
             window = obs[POSITION][None, None]
-        return float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
+        e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
+        if self.reference is None:
+            return e
+        return e, float(prediction_error(self.reference, window, next_obs[None], self.args.standardize)[0])
 
     def __call__(self, obs, action, next_obs, distance):
         r_env = -self.args.action_cost * float(np.linalg.norm(action))  # r_env = -||a_t||_2 (weight: Args)
@@ -430,6 +497,8 @@ class ShapedReward:
         if self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
             return -float(common.psi_tanh(distance, 100.0)) + r_env
         e = self.error(obs, action, next_obs)
+        if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), + r_env
+            return float(common.contrast_reward(*e, self.sigma2)) + r_env
         if self.name == "pm":  # (6) r = -10 tanh(||s_{t+1} - theta_{+a}(s_t, a_t)||) + r_env
             return -float(common.psi_tanh(e, 10.0, self.c)) + r_env
         if self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
@@ -452,6 +521,48 @@ def calibrate(name, model, args, episodes=10, seed=20_000):
             errors.append(reward.error(obs, action, next_obs))
             obs = next_obs
     return float(np.median(errors))
+
+
+def analyse_rewards(args, paths, exp_dir, episodes=20, seed=30_000):
+    """What each internal-model reward of this command pays on fresh episodes that no model saw:
+    the analytic expert, uniformly random actions, and doing nothing (a = 0). Model terms only
+    (r_env is the same for every curve). Writes reward_analysis.md; returns its rows' numbers."""
+    sets = {"expert": generate_demos(args, seed=seed, episodes=episodes)[0],
+            "random": generate_random_play(args, episodes, seed + 1000),
+            "still": generate_random_play(args, episodes, seed + 2000, still=True)}
+
+    def errors(model):
+        out = []
+        for states in sets.values():
+            x, y = model_windows(args, list(states))
+            out.append(prediction_error(model, x, y, args.standardize))
+        return out
+
+    rewards = {}
+    if "proposed" in paths:
+        theta = load_model("proposed", paths["proposed"])
+        c = calibrate("proposed", theta, args) if args.calibrate else 1.0
+        e = errors(theta)
+        rewards[f"proposed (8), as trained: -10 tanh(e / c), c = {c:.3f}"] = [-10 * np.tanh(v / c) for v in e]
+        if args.calibrate:
+            rewards["proposed (8), paper's psi: -10 tanh(e)"] = [-10 * np.tanh(v) for v in e]
+    if "contrast" in paths:
+        theta_path, reference_path, sigma2 = paths["contrast"]
+        e = errors(load_model("proposed", theta_path))
+        e0 = errors(load_model("proposed", reference_path))
+        rewards["contrast, as trained: k(e) - k(e_0)"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
+        rewards["theta alone: k(e) = exp(-e^2 / 2 sigma^2)"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
+        rewards["log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"] = [
+            common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+    if not rewards:
+        return {}
+    text = (f"# Reacher: what each internal-model reward pays\n\nModel input: {args.model_input}; "
+            f"{episodes} fresh episodes of {args.episode_len} steps each of the analytic expert, uniformly random "
+            "actions and doing nothing (a = 0); reward per transition, model term only (r_env left out).\n\n"
+            + common.ranking_table(rewards, nothing="doing nothing") + "\n")
+    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    return rewards
 
 
 # ---------------------------------------------------------------------------
@@ -503,9 +614,14 @@ def train_run(unit):
         log.finish()
         return score
 
-    model = load_model(name, model_path) if model_path else None
-    c = calibrate(name, model, args) if model is not None and args.calibrate else 1.0
-    reward_fn = ShapedReward(name, args, model, c)
+    if name == "contrast":
+        theta_path, reference_path, sigma2 = model_path
+        reward_fn = ShapedReward(name, args, load_model("proposed", theta_path),
+                                 reference=load_model("proposed", reference_path), sigma2=sigma2)
+    else:
+        model = load_model(name, model_path) if model_path else None
+        c = calibrate(name, model, args) if model is not None and args.calibrate else 1.0
+        reward_fn = ShapedReward(name, args, model, c)
     actor, critic = Actor(7, 2).to(device), Critic(7, 2).to(device)
     actor_target, critic_target = Actor(7, 2).to(device), Critic(7, 2).to(device)
     actor_target.load_state_dict(actor.state_dict())
@@ -622,6 +738,7 @@ def main(args):
         torch.set_num_threads(os.cpu_count() or 1)
         needed = set(args.reward_list)
         paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", needed)
+        analyse_rewards(args, paths, exp_dir)
         units = common.plan_units(exp_dir, args, RUN_CONTROL,
                                   lambda name, seed: paths.get(("bc", seed) if name == "bc" else name))
         if units:

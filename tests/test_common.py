@@ -19,6 +19,47 @@ def test_psi_family():
     assert np.allclose(-common.psi_hinge(np.array([0.01, 0.025, 0.5]), 0.025), [0.015, 0.0, 0.0])
 
 
+def test_contrast_reward_signs_on_synthetic_transitions():
+    """theta and theta_0 predict x_{t+1} = a x_t (expert) and x_{t+1} = 0 (reference); the
+    transitions come from either rule or from both at once (x_t = 0: nothing moves)."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 3))
+    expert_next, still_next = 0.7 * x, np.zeros_like(x)
+
+    def errors(x_t, x_next):
+        return np.linalg.norm(x_next - 0.7 * x_t, axis=1), np.linalg.norm(x_next - 0.0 * x_t, axis=1)
+
+    noise = 0.05 * rng.normal(size=x.shape)
+    sigma2 = common.contrast_sigma2(errors(x, expert_next + noise)[0])
+    only_theta = common.contrast_reward(*errors(x, expert_next + noise), sigma2)
+    only_theta0 = common.contrast_reward(*errors(x, still_next + noise), sigma2)
+    both = common.contrast_reward(*errors(np.zeros_like(x), still_next + noise), sigma2)
+    assert only_theta.mean() > 0.5 and (only_theta > 0).mean() > 0.95
+    assert only_theta0.mean() < -0.5 and (only_theta0 < 0).mean() > 0.95
+    assert np.abs(both).max() < 1e-6  # the two models agree: nothing to pay
+    assert np.abs(np.concatenate([only_theta, only_theta0, both])).max() <= 1.0  # bounded
+    # the log-likelihood ratio has the same sign but no bound
+    assert np.sign(common.log_likelihood_ratio(*errors(x, expert_next + noise), sigma2)).mean() > 0.9
+
+
+def test_contrast_calibration_is_invariant_to_scaling_the_states():
+    rng = np.random.default_rng(1)
+    e, e0 = np.abs(rng.normal(size=200)), np.abs(rng.normal(size=200)) + 0.3
+    r = common.contrast_reward(e, e0, common.contrast_sigma2(e))
+    for scale in (1e-3, 250.0):  # the same transitions in other units: every error scales alike
+        scaled = common.contrast_reward(scale * e, scale * e0, common.contrast_sigma2(scale * e))
+        assert np.allclose(scaled, r)
+    assert common.contrast_sigma2(e) == pytest.approx(np.median(e ** 2))
+
+
+def test_auc_counts_ties_half():
+    assert common.auc([2, 3], [0, 1]) == 1.0 and common.auc([0, 1], [2, 3]) == 0.0
+    assert common.auc([0, 0], [0, 0]) == 0.5
+    assert common.auc([1, 2], [1, 0]) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
+    table = common.ranking_table({"r": (np.ones(5), np.zeros(5), np.full(5, -1.0))}, nothing="still")
+    assert "| r | 1.000 |" in table and table.rstrip().endswith("| yes |")
+
+
 def test_make_windows_pads_with_first_state():
     ep = np.arange(12, dtype=np.float32).reshape(4, 3)  # 4 states -> 3 transitions
     x, y = common.make_windows([ep], window=3)

@@ -183,14 +183,15 @@ def test_each_reward_on_a_scripted_transition(env):
     agent = mario.ActorCritic(curiosity=True)
     rollout = {"obs": [obs1, obs2], "actions": [mario.RIGHT_B], "logp": [mario.torch.zeros(())],
                "value": [mario.torch.zeros(())], "entropy": [mario.torch.zeros(())], "game": [1.0]}
-    _, curiosity = mario.a3c_update(args, "curiosity", agent, rollout, 0.0, 0.0, None)
+    _, curiosity = mario.a3c_update(args, "curiosity", agent, rollout, 0.0)
     _, forward = agent.icm.losses(*(mario.torch.as_tensor(o[None]) for o in (obs1, obs2)),
                                   mario.torch.as_tensor([mario.RIGHT_B]))
     assert curiosity == pytest.approx(args.icm_eta * float(forward[0].detach()), rel=1e-5) and curiosity > 0
     theta = mario.InternalModel(filters=4)
     e = float(mario.prediction_error(theta, obs1[None], obs2[-1][None])[0])
     for zeta, want in ((e + 0.01, 0.01), (e - 0.01, 0.0)):  # the hinge: only an error below zeta pays
-        _, proposed = mario.a3c_update(args, "proposed", agent, rollout, 0.0, zeta, theta)
+        _, proposed = mario.a3c_update(args, "proposed", agent, rollout, 0.0,
+                                           mario.VideoReward("proposed", theta, zeta=zeta))
         assert proposed == pytest.approx(want, abs=1e-6)
 
 
@@ -227,7 +228,7 @@ def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo
         assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
         assert (metrics["snapshot_step"] >= metrics["step"]).all() and (exp / name / "seed1" / "config.json").exists()
     again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
-    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == 4
+    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(mario.CURVES)
 
 
 @needs_game

@@ -203,3 +203,16 @@ def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_pa
     common.save_npz(tmp_path / "nan.npz", states=states, actions=np.full_like(actions, np.nan))
     with pytest.raises(common.DemoError, match="NaN"):
         reacher.train_models(replace(args, demos=str(tmp_path / "nan.npz")), tmp_path, {"bc"})
+
+
+def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_zero(tmp_path):
+    """theta (expert) against theta_0 (random actions), the paper's input: fresh expert transitions
+    rank above random ones, and an arm at rest earns about nothing (both models predict it)."""
+    args = replace(reacher.Args(), n_demos=60, model_epochs=5, model_input="history")
+    paths = reacher.train_models(args, tmp_path, {"contrast"})
+    rewards = reacher.analyse_rewards(args, paths, tmp_path, episodes=5)
+    expert, random_play, still = rewards["contrast, as trained: k(e) - k(e_0)"]
+    print(f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still {still.mean():.4f}")
+    assert common.auc(expert, random_play) > 0.9
+    assert abs(still.mean()) < 0.1 * expert.mean()
+    assert "| contrast, as trained" in (tmp_path / "reward_analysis.md").read_text()
