@@ -82,6 +82,7 @@ def check_contract(args):
 def run_main(cls, main):
     """`python script.py ...`: parse Args, run main; a bad demo file or Ctrl-C ends in one line."""
     args = parse_args(cls)
+    sys.stdout.reconfigure(line_buffering=True)  # `python script.py > log`: each status line when printed
     # a job started in the background of a shell inherits SIGINT ignored: `kill -INT` must still stop it
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
@@ -190,7 +191,8 @@ def ranking_table(rewards, nothing="doing nothing"):
     """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
     against random transitions, and where doing nothing lies between the two, as the fraction
     (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
-    like the expert. "yes" where it is at most 0.01 (doing nothing earns no more than random play)."""
+    like the expert. "yes" where doing nothing earns no more than the median random transition (to 1 %
+    of the expert-random gap, so that two zeros compare equal)."""
     rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
             f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
     for label, (expert, random_play, still) in rewards.items():
@@ -198,7 +200,7 @@ def ranking_table(rewards, nothing="doing nothing"):
         where = (np.mean(still) - np.median(random_play)) / gap if gap != 0 else float("nan")
         rows.append(f"| {label} | {auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
                     f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where:.3f} | "
-                    f"{'yes' if where <= 0.01 else 'no'} |")
+                    f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
     return "\n".join(rows)
 
 
@@ -441,7 +443,8 @@ def run_units(fn, units, workers, total_steps):
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
     queue, results = manager.Queue(), [None] * len(units)
-    bar = tqdm(total=total_steps, desc=f"{len(units)} runs on {workers} workers", unit="step", smoothing=0.05)
+    bar = tqdm(total=total_steps, desc=f"{len(units)} runs on {workers} workers", unit="step", smoothing=0.05,
+               mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
     futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
     try:

@@ -578,11 +578,12 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
     rewards = {}
     if "proposed" in models:
         e = [bird_errors(load_internal_model(models["proposed"]), *s) for s in sets]
-        sig = args.sigma
-        squared = [-common.psi_gaussian(v ** 2, sig) for v in e]
-        printed = [-common.psi_gaussian(v, sig) for v in e]
-        rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {sig}" + (", as trained" if args.squared_error else "")] = squared
-        rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2)" + ("" if args.squared_error else ", as trained")] = printed
+        trained = ", as trained" if args.squared_error else ""
+        rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
+            -common.psi_gaussian(v ** 2, args.sigma) for v in e]
+        trained = "" if args.squared_error else ", as trained"
+        rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2){trained}"] = [
+            -common.psi_gaussian(v, args.sigma) for v in e]
     if "contrast" in models:
         theta_path, reference_path, sigma2 = models["contrast"]
         e = [bird_errors(load_internal_model(theta_path), *s) for s in sets]
@@ -591,6 +592,8 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         rewards["theta alone: k(e) = exp(-e^2 / 2 sigma^2)"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
         rewards["log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"] = [
             common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+        rewards["tanh of the log-likelihood ratio"] = [np.tanh(v) for v in rewards[
+            "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"]]
     if not rewards:
         return {}
     text = (f"# Flappy Bird: what each internal-model reward pays\n\nThe held-out expert video ({n} transitions), "

@@ -479,6 +479,7 @@ def analyse_reward(args, model, demos, reference=None):
         per_step["contrast"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
         per_step["theta_alone"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
         per_step["log_likelihood_ratio"] = [common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+        per_step["tanh_log_likelihood_ratio"] = [np.tanh(v) for v in per_step["log_likelihood_ratio"]]
     for name, (re, rr, rs) in per_step.items():
         out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()), "margin": float(re.mean() - rr.mean()),
                      "auc": float((re[:, None] > rr[None, :]).mean()), "auc_ties_half": common.auc(re, rr),
@@ -489,7 +490,8 @@ def analyse_reward(args, model, demos, reference=None):
 
 RANKED = {"proposed": "proposed (17) max(0, -e + zeta)", "naive": "naive -e + 1",
           "contrast": "contrast, as trained: k(e) - k(e_0)", "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
-          "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"}
+          "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
+          "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio"}
 
 
 def write_analysis(exp_dir, args, report, r, train_frames):

@@ -562,6 +562,8 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
         rewards["theta alone: k(e) = exp(-e^2 / 2 sigma^2)"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
         rewards["log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"] = [
             common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
+        rewards["tanh of the log-likelihood ratio"] = [np.tanh(v) for v in rewards[
+            "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"]]
     if not rewards:
         return {}
     text = (f"# Mover: what each internal-model reward pays\n\nModel input: {args.model_input}; {episodes} "

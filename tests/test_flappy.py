@@ -178,13 +178,14 @@ def small_model(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     args = replace(flappy.Args(), n_demos=5, episode_len=500, model_epochs=10)
     demos, key = flappy.expert_data(args, cache)
-    return args, demos, flappy.load_internal_model(flappy.train_internal_model(args, cache, demos, key))
+    path = flappy.train_internal_model(args, cache, demos, key)
+    return args, demos, flappy.load_internal_model(path), cache, path
 
 
 def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
     """From the same states of fresh expert episodes: the reward of the expert's action
     against the reward of the other action (the counterfactual next frame)."""
-    args, _, model = small_model
+    args, _, model, _, _ = small_model
     reward, env, expert = flappy.ProposedReward(model, args), flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
     good, bad = [], []
     for seed in (50_000, 50_001):  # held out: the demos use seeds from 12345 on
@@ -202,6 +203,18 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
           f"expert's higher in {(good > bad).mean():.1%}")
     assert good.mean() > bad.mean() + 0.1  # rewards lie in [0, 1]
     assert (good > bad).mean() > 0.7
+
+
+def test_contrast_reward_ranks_expert_above_random_flapping(small_model, tmp_path):
+    """theta' (expert videos) against theta_0 (random flapping): on the held-out expert video and
+    fresh videos, expert transitions rank above random ones and never flapping earns about nothing."""
+    args, demos, _, cache, theta = small_model
+    models = {"contrast": flappy.train_reference(args, cache, demos, theta)}
+    rewards = flappy.analyse_rewards(args, demos, models, tmp_path)
+    expert, random_play, never = rewards["contrast, as trained: k(e) - k(e_0)"]
+    print(f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, never {never.mean():.4f}")
+    assert common.auc(expert, random_play) > 0.75  # chance: 0.5
+    assert expert.mean() > 0.1 and abs(never.mean()) < 0.1 * expert.mean()  # never flapping: about nothing
 
 
 def never_flap_video(seed, steps=5):

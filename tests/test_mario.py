@@ -273,7 +273,8 @@ def small_analysis(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     demos, key, _ = mario.expert_data(args, cache)
     model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key), args.model_filters)
-    return mario.analyse_reward(args, model, demos)
+    reference = mario.load_internal_model(mario.train_reference(args, cache, demos), args.model_filters)
+    return mario.analyse_reward(args, model, demos, reference)
 
 
 def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small_analysis):
@@ -288,3 +289,13 @@ def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small
                    "play, so the hinge calibrated on standing still pays expert play almost nothing (README)")
 def test_the_reward_ranks_held_out_expert_play_above_random_play(small_analysis):
     assert small_analysis["proposed"]["margin"] > 0 and small_analysis["proposed"]["auc"] > 0.5
+
+
+def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_still(small_analysis):
+    """theta' (expert videos) against theta_0 (random play from the start): what the hinge cannot do."""
+    contrast = small_analysis["contrast"]
+    print({k: contrast[k] for k in ("expert_mean", "random_mean", "auc_ties_half", "standing_still_300_steps")})
+    # a small, weak pair (the full-size one: README): still ranked the right way round, where the
+    # hinge's strict AUC is about 0 and the naive reward pays standing still about 1 a step
+    assert contrast["auc_ties_half"] > 0.6 and contrast["expert_mean"] > contrast["random_mean"]
+    assert abs(contrast["standing_still_300_steps"]) / 300 < 0.05  # the reward lies in [-1, 1]

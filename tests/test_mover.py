@@ -158,3 +158,16 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
         metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert metrics["step"].tolist() == [300, 600] and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
     assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (exp / "summary.md").read_text()
+
+
+def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little(tmp_path):
+    """theta (demonstrator) against theta_0 (random commands), the default input: fresh demonstrator
+    transitions rank above random ones, and doing nothing earns little of what the expert earns."""
+    args = replace(mover.Args(), n_demos=200, model_epochs=3, rewards="contrast")
+    models = mover.train_models(args, tmp_path, {"contrast"})
+    rewards = mover.analyse_rewards(args, models, tmp_path, episodes=10)
+    expert, random_play, still = rewards["contrast, as trained: k(e) - k(e_0)"]
+    print(f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still {still.mean():.4f}")
+    assert common.auc(expert, random_play) > 0.7  # chance: 0.5
+    # the paper's reward (10) pays doing nothing about half of what the expert earns (README)
+    assert still.mean() < 0.2 * expert.mean()
