@@ -197,9 +197,9 @@ def ranking_table(rewards, nothing="doing nothing"):
             f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
     for label, (expert, random_play, still) in rewards.items():
         gap = np.mean(expert) - np.median(random_play)
-        where = (np.mean(still) - np.median(random_play)) / gap if gap != 0 else float("nan")
+        where = f"{(np.mean(still) - np.median(random_play)) / gap:.3f}" if gap > 0 else "expert below random"
         rows.append(f"| {label} | {auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
-                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where:.3f} | "
+                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where} | "
                     f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
     return "\n".join(rows)
 
