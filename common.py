@@ -178,6 +178,16 @@ def log_likelihood_ratio(e, e0, sigma2):
     return (np.square(e0) - np.square(e)) / (2 * sigma2)
 
 
+def contrast_analysis_rows(e, e0, sigma2):
+    """The rows a reward analysis shows for a (theta, theta_0) pair, per transition set (lists of
+    error arrays): the trained contrast and the forms it was chosen against."""
+    llr = [log_likelihood_ratio(a, b, sigma2) for a, b in zip(e, e0)]
+    return {"contrast, as trained: k(e) - k(e_0)": [contrast_reward(a, b, sigma2) for a, b in zip(e, e0)],
+            "theta alone: k(e) = exp(-e^2 / 2 sigma^2)": [np.exp(-np.square(a) / (2 * sigma2)) for a in e],
+            "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2": llr,
+            "tanh of the log-likelihood ratio": [np.tanh(v) for v in llr]}
+
+
 def auc(positive, negative):
     """P(reward of a random expert transition > that of a random other one), ties count half."""
     negative = np.sort(np.asarray(negative, dtype=float))

@@ -588,12 +588,7 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         theta_path, reference_path, sigma2 = models["contrast"]
         e = [bird_errors(load_internal_model(theta_path), *s) for s in sets]
         e0 = [bird_errors(load_internal_model(reference_path), *s) for s in sets]
-        rewards["contrast, as trained: k(e) - k(e_0)"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
-        rewards["theta alone: k(e) = exp(-e^2 / 2 sigma^2)"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
-        rewards["log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"] = [
-            common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
-        rewards["tanh of the log-likelihood ratio"] = [np.tanh(v) for v in rewards[
-            "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2"]]
+        rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
     if not rewards:
         return {}
     text = (f"# Flappy Bird: what each internal-model reward pays\n\nThe held-out expert video ({n} transitions), "
