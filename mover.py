@@ -262,16 +262,22 @@ def generate_demos(args, seed=12345):
     env, rng = MoverEnv(), np.random.default_rng(seed)
     episodes, outcomes = [], []
     for i in range(args.n_demos):
-        states = [env.reset(seed=seed + i)[0]]
-        demonstrator = HumanLikeDemonstrator(env, rng)
-        for _ in range(args.episode_len):
-            obs, _, done, _, info = env.step(demonstrator())
-            states.append(obs)
-            if done:
-                break
-        episodes.append(np.stack(states))
+        states, info = demonstrate(env, seed + i, rng, args.episode_len)
+        episodes.append(states)
         outcomes.append(info["success"])
     return pad(episodes), np.array(outcomes)
+
+
+def demonstrate(env, seed, rng, steps):
+    """One episode of the human-like demonstrator from env.reset(seed): its states and last info."""
+    states = [env.reset(seed=seed)[0]]
+    demonstrator = HumanLikeDemonstrator(env, rng)
+    for _ in range(steps):
+        obs, _, done, _, info = env.step(demonstrator())
+        states.append(obs)
+        if done:
+            break
+    return np.stack(states), info
 
 
 def random_play(args, episodes, seed, still=False):
@@ -526,17 +532,8 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
     """What each internal-model reward of this command pays on fresh episodes no model saw: the
     demonstrator's, uniformly random commands, and doing nothing (the command is the agent's own
     position). Writes reward_analysis.md; returns its rows' numbers."""
-    expert = []
-    for i in range(episodes):
-        env = MoverEnv()
-        states = [env.reset(seed=seed + i)[0]]
-        demonstrator = HumanLikeDemonstrator(env, np.random.default_rng(seed + i))
-        for _ in range(args.episode_len):
-            obs, _, done, _, _ = env.step(demonstrator())
-            states.append(obs)
-            if done:
-                break
-        expert.append(np.stack(states))
+    expert = [demonstrate(MoverEnv(), seed + i, np.random.default_rng(seed + i), args.episode_len)[0]
+              for i in range(episodes)]
     sets = [expert, random_play(args, episodes, seed + 1000), random_play(args, episodes, seed + 2000, still=True)]
 
     def errors(model, outputs):
