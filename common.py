@@ -1,20 +1,17 @@
-"""Small utilities shared by every experiment script of this repository.
+"""Utilities that two or more of reacher.py, mover.py, flappy.py and mario.py share.
 
-Only what is truly the same for reacher.py, mover.py, flappy.py and mario.py lives
-here: the command line built from an `Args` dataclass, seeding, the psi family of the
-paper's reward r_t = -psi(||s_{t+1} - theta(s_t)||), demo-file I/O and validation,
-sliding-window datasets, a small fit loop, atomic files, metric logging, running the
-(reward, seed) units in parallel with one progress bar, and the figure and summary.
+In the order a reader of a script meets them: the command line (tyro) and a Run; the reward
+r_t = -psi(||s_{t+1} - theta(s_t)||) of the paper and ours, the contrast; demonstration files
+(npz, no pickle, validated) and atomic writes; the internal models' windows and fit loop; the
+ranking of what a reward pays; metrics, the planning and the parallel running of the (reward, seed)
+runs; the figure and summary.
 """
 
-import argparse
-import ast
 import csv
 import ctypes
 import dataclasses
 import functools
 import hashlib
-import inspect
 import json
 import math
 import multiprocessing as mp
@@ -28,60 +25,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 from tqdm import tqdm
 
 
 # ---------------------------------------------------------------------------
-# Command line: every `Args` field with its docstring becomes `--field-name`.
+# Command line: each script's `Args` dataclass, parsed by tyro (CleanRL's convention), and a Run
 # ---------------------------------------------------------------------------
-def _field_docs(cls):
-    """Docstrings written under dataclass fields (the CleanRL/tyro convention)."""
-    docs, tree = {}, ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body
-    for node, nxt in zip(body, body[1:]):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            docs[node.target.id] = str(nxt.value.value)
-    return docs
-
-
-def parse_args(cls, argv=None):
-    """Build an argparse parser from the dataclass `cls`; bad values exit with one line."""
-    docs = _field_docs(cls)
-    parser = argparse.ArgumentParser(description=(sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(cls):
-        name, help_ = "--" + f.name.replace("_", "-"), docs.get(f.name, "")
-        if f.type is bool:
-            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
-        else:
-            parser.add_argument(name, type=f.type, default=f.default, help=help_, metavar=f.type.__name__.upper())
-    args = cls(**vars(parser.parse_args(argv)))
-    try:
-        check_contract(args)
-        args.validate()
-    except ValueError as err:
-        parser.error(str(err))
-    return args
-
-
-def check_contract(args):
-    """The options the scripts share (see README), where a script has them: bad values raise ValueError."""
-    _ = args.reward_list, args.seed_list  # parsing them raises on bad values
-    for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
-                 "eval_episodes"):
-        if getattr(args, name, 1) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
-    if args.device not in ("auto", "cpu", "cuda"):
-        raise ValueError("--device must be auto, cpu or cuda")
-    if not 0 <= getattr(args, "gamma", 0) < 1:
-        raise ValueError("--gamma must be in [0, 1)")
-    if args.demos and not Path(args.demos).is_file():
-        raise ValueError(f"--demos {args.demos}: no such file")
-
-
 def run_main(cls, main):
     """`python script.py ...`: parse Args, run main; a bad demo file or Ctrl-C ends in one line."""
-    args = parse_args(cls)
+    description = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
+    args = tyro.cli(cls, description=description)  # a bad value: tyro prints why and exits with 2
     sys.stdout.reconfigure(line_buffering=True)  # `python script.py > log`: each status line when printed
     # a job started in the background of a shell inherits SIGINT ignored: `kill -INT` must still stop it
     signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -90,26 +44,38 @@ def run_main(cls, main):
     except DemoError as err:
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
-        raise SystemExit("interrupted: finished runs are kept; the same command redoes the unfinished ones") from None
+        raise SystemExit(
+            "interrupted: finished runs are kept; the same command redoes the unfinished ones"
+        ) from None
 
 
-def parse_list(text, choices, what):
-    """'a,b' or 'all' -> list, checked against `choices`."""
-    items = list(choices) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in items if t not in choices]
-    if bad or not items:
-        raise ValueError(f"--{what}: unknown {bad or 'empty list'}; choose from {', '.join(choices)} or 'all'")
-    return items
+def check_args(args, curves):
+    """The checks of the options every script has, for Args.__post_init__: 'all' becomes every curve,
+    repeated curves and seeds count once, and bad values raise ValueError."""
+    args.rewards = tuple(curves) if "all" in args.rewards else tuple(dict.fromkeys(args.rewards))
+    args.seeds = tuple(dict.fromkeys(args.seeds))
+    if not args.rewards or not args.seeds or min(args.seeds) < 0:
+        raise ValueError("--rewards and --seeds need at least one value each; seeds are non-negative")
+    for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
+                 "eval_episodes"):
+        if getattr(args, name, 1) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+    if not 0 <= getattr(args, "gamma", 0) < 1:
+        raise ValueError("--gamma must be in [0, 1)")
+    if args.demos and not Path(args.demos).is_file():
+        raise ValueError(f"--demos {args.demos}: no such file")
 
 
-def parse_seeds(text):
-    try:
-        seeds = [int(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds must be a comma list of integers, got {text!r}") from None
-    if not seeds or min(seeds) < 0:
-        raise ValueError(f"--seeds must be non-negative integers, got {text!r}")
-    return seeds
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One (reward, seed) training run: where it writes, the model file(s) its reward reads and the
+    reward's constants from calibration (c, sigma, sigma2, zeta: whichever the curve has)."""
+
+    reward: str
+    seed: int
+    out: str
+    model: object = None
+    calibration: dict = dataclasses.field(default_factory=dict)
 
 
 def pick_device(name):
@@ -134,7 +100,9 @@ def file_hash(path):
 
 
 # ---------------------------------------------------------------------------
-# psi: r_t = -psi(e) with e = ||s_{t+1} - theta(s_t)|| (paper, Eq. of Section 3.3)
+# The paper's reward r_t = -psi(e), e = ||s_{t+1} - theta(s_t)||, and ours: the contrast of theta with a
+# reference theta_0 that predicts the same target from the same input, trained the same way on uniformly
+# random actions. One definition and one calibration for all four scripts.
 # ---------------------------------------------------------------------------
 def psi_linear(e, k=1.0):
     return k * e
@@ -154,11 +122,6 @@ def psi_hinge(e, zeta):
     return -np.maximum(0.0, zeta - e)
 
 
-# ---------------------------------------------------------------------------
-# The contrast reward (ours, not the paper's): the expert's internal model theta against a
-# reference theta_0 that predicts the same target from the same input, trained the same way
-# on uniformly random actions. One definition and one calibration for all four scripts.
-# ---------------------------------------------------------------------------
 def contrast_sigma2(expert_errors):
     """The one calibration rule: sigma^2 = median of theta's squared error on held-out expert
     transitions. It scales with the errors, so the reward does not depend on the state units."""
@@ -178,44 +141,8 @@ def log_likelihood_ratio(e, e0, sigma2):
     return (np.square(e0) - np.square(e)) / (2 * sigma2)
 
 
-def contrast_analysis_rows(e, e0, sigma2):
-    """The rows a reward analysis shows for a (theta, theta_0) pair, per transition set (lists of
-    error arrays): the trained contrast and the forms it was chosen against."""
-    llr = [log_likelihood_ratio(a, b, sigma2) for a, b in zip(e, e0)]
-    return {"contrast, as trained: k(e) - k(e_0)": [contrast_reward(a, b, sigma2) for a, b in zip(e, e0)],
-            "theta alone: k(e) = exp(-e^2 / 2 sigma^2)": [np.exp(-np.square(a) / (2 * sigma2)) for a in e],
-            "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2": llr,
-            "tanh of the log-likelihood ratio": [np.tanh(v) for v in llr]}
-
-
-def auc(positive, negative):
-    """P(reward of a random expert transition > that of a random other one), ties count half."""
-    negative = np.sort(np.asarray(negative, dtype=float))
-    positive = np.asarray(positive, dtype=float)
-    below = np.searchsorted(negative, positive, side="left")
-    not_above = np.searchsorted(negative, positive, side="right")
-    return float((below + not_above).mean() / (2 * len(negative)))
-
-
-def ranking_table(rewards, nothing="doing nothing"):
-    """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
-    against random transitions, and where doing nothing lies between the two, as the fraction
-    (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
-    like the expert. "yes" where doing nothing earns no more than the median random transition (to 1 %
-    of the expert-random gap, so that two zeros compare equal)."""
-    rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
-            f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
-    for label, (expert, random_play, still) in rewards.items():
-        gap = np.mean(expert) - np.median(random_play)
-        where = f"{(np.mean(still) - np.median(random_play)) / gap:.3f}" if gap > 0 else "expert below random"
-        rows.append(f"| {label} | {auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
-                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where} | "
-                    f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
-    return "\n".join(rows)
-
-
 # ---------------------------------------------------------------------------
-# Files: atomic writes, demo files (npz, no pickle) and their validation
+# Files: atomic writes, demonstrations (npz, no pickle) and their validation
 # ---------------------------------------------------------------------------
 class DemoError(ValueError):
     """A demonstration file that cannot be used; the message says why in one line."""
@@ -281,44 +208,111 @@ def load_demos(path, key="states", dim=None):
         raise DemoError(f"{path}: '{key}' has shape {arr.shape}, expected (episodes, steps, {dim or 'dim'})")
     if dim is not None and arr.shape[2] != dim:
         raise DemoError(f"{path}: '{key}' has {arr.shape[2]} values per step, this experiment needs {dim}")
+    episodes = [ep.astype(np.float32) for ep in split_episodes(path, arr, lengths, "episode")]
+    if not all(np.isfinite(ep).all() for ep in episodes):  # the padding after `lengths` may hold anything
+        raise DemoError(f"{path}: '{key}' contains NaN or infinite values")
+    return episodes
+
+
+def load_videos(path):
+    """Gameplay videos as a list of uint8 frame arrays (T_i, H, W, 3), frames only.
+
+    An .npz holds 'frames' (E, T, H, W, 3), (T, H, W, 3) or gray (E, T, H, W) / (T, H, W),
+    uint8, with optional 'lengths' (E,); a .gif or .mp4 (one episode) needs the optional
+    imageio package. Raises DemoError with a one-line reason for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise DemoError(f"{path}: no such file")
+    if path.suffix.lower() in (".gif", ".mp4", ".avi", ".mov", ".webm"):
+        try:
+            import imageio.v3 as iio
+        except ImportError:
+            raise DemoError(
+                f"{path}: reading {path.suffix} videos needs imageio (pip install imageio imageio-ffmpeg), "
+                "or save the frames as an .npz array"
+            ) from None
+        try:
+            frames = np.asarray(iio.imread(path, index=None))[None]
+            lengths = None
+        except Exception as err:
+            raise DemoError(f"{path}: not a readable video ({type(err).__name__}: {err})") from None
+    else:
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if "frames" not in data.files:
+                    raise DemoError(
+                        f"{path}: no array named 'frames' (found: {', '.join(data.files) or 'none'})"
+                    )
+                frames = data["frames"]
+                lengths = data["lengths"] if "lengths" in data.files else None
+        except DemoError:
+            raise
+        except Exception as err:
+            raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+    if frames.dtype != np.uint8:
+        raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
+    rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
+    if frames.ndim == (4 if rgb else 3):  # one episode
+        frames = frames[None]
+    if not rgb and frames.ndim == 4:
+        frames = np.repeat(frames[..., None], 3, axis=-1)
+    frames = frames[..., :3]  # RGBA (GIF): drop alpha
+    if frames.ndim != 5 or frames.shape[-1] != 3:
+        raise DemoError(
+            f"{path}: frames have shape {frames.shape}, expected (episodes, steps, height, width, 3)"
+        )
+    if min(frames.shape[2:4]) < 16:
+        raise DemoError(
+            f"{path}: frames of {frames.shape[2]}x{frames.shape[3]} pixels are too small to be a video"
+        )
+    return [video for video in split_episodes(path, frames, lengths, "video") if len(video)]
+
+
+def split_episodes(path, arr, lengths, what):
+    """A padded (E, T, ...) array and its optional `lengths` (E,) -> the list of E episodes (T_i, ...),
+    with at least one transition among them; a DemoError says what is wrong."""
     if lengths is None:
         lengths = np.full(len(arr), arr.shape[1])
     if lengths.shape != (len(arr),) or lengths.dtype.kind not in "iu" or (lengths > arr.shape[1]).any():
         raise DemoError(f"{path}: 'lengths' must be {len(arr)} integers <= {arr.shape[1]}")
-    episodes = [arr[i, :n].astype(np.float32) for i, n in enumerate(lengths)]
-    if not all(np.isfinite(ep).all() for ep in episodes):
-        raise DemoError(f"{path}: '{key}' contains NaN or infinite values")
+    episodes = [arr[i, :n] for i, n in enumerate(lengths)]
     if sum(max(len(ep) - 1, 0) for ep in episodes) < 1:
-        raise DemoError(f"{path}: no transition (every episode has fewer than 2 steps)")
+        raise DemoError(f"{path}: no transition (every {what} has fewer than 2 steps)")
     return episodes
 
 
 def gray_resize(rgb, size):
     """RGB (H, W, 3) of any size, or gray (H, W) -> gray (size, size) uint8, by area averaging."""
-    img = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) if rgb.ndim == 3 else rgb.astype(np.float32)
-    rows, cols = _area_matrix(img.shape[0], size), _area_matrix(img.shape[1], size)
+    img = (
+        rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        if rgb.ndim == 3
+        else rgb.astype(np.float32)
+    )
+    rows = _area_matrix(img.shape[0], size)
+    cols = _area_matrix(img.shape[1], size)
     return np.clip(rows @ img @ cols.T + 0.5, 0, 255).astype(np.uint8)
-
 
 @functools.lru_cache(maxsize=16)
 def _area_matrix(n, out):
     """(out, n) weights: output pixel i averages input pixels [i n/out, (i+1) n/out)."""
     edges = np.arange(out + 1) * n / out
-    lo, hi = edges[:-1, None], edges[1:, None]
+    lo = edges[:-1, None]
+    hi = edges[1:, None]
     j = np.arange(n)[None]
     overlap = np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0, None)
     return (overlap / (n / out)).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------
-# Datasets and a small fit loop for the internal models
+# Internal models: sliding-window datasets and a small fit loop
 # ---------------------------------------------------------------------------
 def make_windows(episodes, window, inputs=None):
     """Sliding windows: X[n] = s_{t-window+1..t} (left-padded with s_0), Y[n] = s_{t+1}.
 
     `inputs` (optional, same shapes' episodes) lets the model read other features than
     the states it predicts (e.g. state-action pairs)."""
-    xs, ys = [], []
+    xs = []
+    ys = []
     for i, ep in enumerate(episodes):
         src = ep if inputs is None else inputs[i]
         padded = np.concatenate([np.repeat(src[:1], window - 1, axis=0), src], axis=0)
@@ -328,18 +322,24 @@ def make_windows(episodes, window, inputs=None):
     return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
 
 
-def fit(model, x, y, epochs, batch_size=256, lr=1e-3, seed=0, desc="fit"):
-    """Minimise the MSE of model(x) against y (the paper's Gaussian log-likelihood)."""
+def squared_error(prediction, target):
+    """The internal models' loss: the MSE, i.e. the paper's Gaussian log-likelihood up to constants."""
+    return ((prediction - target) ** 2).mean()
+
+
+def fit(model, x, y, epochs, batch_size=256, lr=1e-3, seed=0, desc="fit", loss_fn=squared_error):
+    """Minimise loss_fn(model(x), y) with Adam over shuffled minibatches; returns each epoch's mean loss."""
     gen = torch.Generator().manual_seed(seed)
     x, y = torch.as_tensor(x), torch.as_tensor(y)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     model.train()
     losses = []
     for _ in tqdm(range(epochs), desc=desc, leave=False, disable=None):
-        perm, total = torch.randperm(len(x), generator=gen), 0.0
+        perm = torch.randperm(len(x), generator=gen)
+        total = 0.0
         for i in range(0, len(x), batch_size):
             idx = perm[i:i + batch_size]
-            loss = ((model(x[idx]) - y[idx]) ** 2).mean()
+            loss = loss_fn(model(x[idx]), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -350,13 +350,53 @@ def fit(model, x, y, epochs, batch_size=256, lr=1e-3, seed=0, desc="fit"):
 
 
 # ---------------------------------------------------------------------------
-# Metrics: one CSV per (reward, seed) run, renamed into place when the run ends
+# What a reward pays: expert against random transitions, and doing nothing
+# ---------------------------------------------------------------------------
+def auc(positive, negative):
+    """P(reward of a random expert transition > that of a random other one), ties count half."""
+    negative = np.sort(np.asarray(negative, dtype=float))
+    positive = np.asarray(positive, dtype=float)
+    below = np.searchsorted(negative, positive, side="left")
+    not_above = np.searchsorted(negative, positive, side="right")
+    return float((below + not_above).mean() / (2 * len(negative)))
+
+
+def ranking_table(rewards, nothing="doing nothing"):
+    """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
+    against random transitions, and where doing nothing lies between the two, as the fraction
+    (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
+    like the expert. "yes" where doing nothing earns no more than the median random transition (to 1 %
+    of the expert-random gap, so that two zeros compare equal)."""
+    rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
+            f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
+    for label, (expert, random_play, still) in rewards.items():
+        gap = np.mean(expert) - np.median(random_play)
+        where = f"{(np.mean(still) - np.median(random_play)) / gap:.3f}" if gap > 0 else "expert below random"
+        rows.append(f"| {label} | {auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
+                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where} | "
+                    f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
+    return "\n".join(rows)
+
+
+def contrast_analysis_rows(e, e0, sigma2):
+    """The rows a reward analysis shows for a (theta, theta_0) pair, per transition set (lists of
+    error arrays): the trained contrast and the forms it was chosen against."""
+    llr = [log_likelihood_ratio(a, b, sigma2) for a, b in zip(e, e0)]
+    return {"contrast, as trained: k(e) - k(e_0)": [contrast_reward(a, b, sigma2) for a, b in zip(e, e0)],
+            "theta alone: k(e) = exp(-e^2 / 2 sigma^2)": [np.exp(-np.square(a) / (2 * sigma2)) for a in e],
+            "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2": llr,
+            "tanh of the log-likelihood ratio": [np.tanh(v) for v in llr]}
+
+
+# ---------------------------------------------------------------------------
+# Runs: one metrics CSV per (reward, seed) run, planned once, run in parallel processes with one progress bar
 # ---------------------------------------------------------------------------
 class MetricsLog:
     """Rows go to metrics.partial.csv as they come; finish() makes it metrics.csv."""
 
     def __init__(self, run_dir, columns):
-        self.dir, self.columns = Path(run_dir), columns
+        self.dir = Path(run_dir)
+        self.columns = columns
         self.dir.mkdir(parents=True, exist_ok=True)
         self.partial = self.dir / "metrics.partial.csv"
         with open(self.partial, "w", newline="") as fh:
@@ -380,37 +420,38 @@ def read_metrics(path):
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
 
 
-def plan_units(exp_dir, args, run_control, model_for):
-    """One unit per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished
-    with the same settings (config.json) unless --force."""
+def plan_runs(exp_dir, args, run_control, model_for):
+    """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
+    same settings (config.json) unless --force. model_for(reward, seed) -> (model, calibration)."""
     config = {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control}
-    units = []
-    for name in args.reward_list:
-        for seed in args.seed_list:
-            out, model = Path(exp_dir) / name / f"seed{seed}", model_for(name, seed)
-            cfg = json.dumps(dict(config, reward=name, seed=seed, model=_model_id(model)), indent=1)
+    runs = []
+    for name in args.rewards:
+        for seed in args.seeds:
+            out = Path(exp_dir) / name / f"seed{seed}"
+            model, calibration = model_for(name, seed)
+            cfg = json.dumps(
+                dict(config, reward=name, seed=seed, model=_model_id(model), calibration=calibration),
+                indent=1,
+            )
             cfg_path = out / "config.json"
-            if not args.force and (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg:
+            finished = (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg
+            if finished and not args.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
                 continue
             out.mkdir(parents=True, exist_ok=True)
             (out / "metrics.csv").unlink(missing_ok=True)
             atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(cfg))
-            units.append(dict(args=args, reward=name, seed=seed, model=model, out=str(out)))
-    return units
+            runs.append(Run(name, seed, str(out), model, calibration))
+    return runs
 
 
 def _model_id(model):
-    """A run's model in its config: file names (they carry their settings' hash), not the folder, which may move;
-    a tuple (a model file and its reward's constants) item by item."""
+    """A run's model in its config: file names (they carry their settings' hash), not the folder, which
+    may move; a tuple of files item by item."""
     if isinstance(model, (tuple, list)):
         return [_model_id(m) for m in model]
-    return Path(model).name if isinstance(model, (str, os.PathLike)) else model if model is not None else ""
+    return Path(model).name if model is not None else ""
 
-
-# ---------------------------------------------------------------------------
-# Running (reward, seed) units: in parallel processes, one progress bar
-# ---------------------------------------------------------------------------
 _progress_queue = None
 
 
@@ -438,25 +479,26 @@ def one_blas_thread_per_child():
 
 
 def report_progress(steps):
-    """Called by a running unit every few steps; drives the parent's progress bar."""
+    """Called by a running run every few steps; drives the parent's progress bar."""
     if _progress_queue is not None:
         _progress_queue.put(steps)
 
 
-def run_units(fn, units, workers, total_steps):
-    """Run fn(unit) for every unit in `workers` processes; returns the results in order.
+def run_parallel(fn, args, runs, workers, total_steps):
+    """Run fn(args, run) for every Run in `workers` processes; returns the results in order.
 
-    Ctrl-C stops every worker; finished units keep their files, unfinished ones leave
+    Ctrl-C stops every worker; finished runs keep their files, unfinished ones leave
     only a metrics.partial.csv that the next run overwrites."""
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     one_blas_thread_per_child()
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
-    queue, results = manager.Queue(), [None] * len(units)
-    bar = tqdm(total=total_steps, desc=f"{len(units)} runs on {workers} workers", unit="step", smoothing=0.05,
+    queue = manager.Queue()
+    results = [None] * len(runs)
+    bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
-    futures = {pool.submit(fn, u): i for i, u in enumerate(units)}
+    futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}
     try:
         pending = set(futures)
         while pending:
@@ -466,7 +508,7 @@ def run_units(fn, units, workers, total_steps):
             for f in done:
                 results[futures[f]] = f.result()  # re-raises a worker's error here
     except BaseException:
-        # Ctrl-C or an error: stop the workers at once; the queue is not read again and nothing waits on the pool
+        # Ctrl-C or an error: stop the workers at once; the queue is not read again, nothing waits on the pool
         for p in list(pool._processes.values()):
             p.terminate()
         pool.shutdown(wait=False, cancel_futures=True)
@@ -484,7 +526,6 @@ def run_units(fn, units, workers, total_steps):
 # ---------------------------------------------------------------------------
 # Figure and summary
 # ---------------------------------------------------------------------------
-# Two-sided 95 % Student-t quantiles for df = 1..30 (standard table values).
 _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
          2.045, 2.042]
@@ -540,7 +581,9 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
                 for seed_scores in scores:
                     ax.plot(steps, seed_scores, lw=0.7, alpha=0.6, color=line.get_color())
         per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
-        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} | {per_seed} |")
+        rows.append(
+            f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} | {per_seed} |"
+        )
     for label, value in levels.items():
         ax.axhline(value, color="gray", ls=":", lw=1)
         ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
@@ -554,58 +597,11 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
     atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
     levels_md = "".join(f"\n- {k}: {v:.4f}" for k, v in levels.items())
-    text = f"# {title}\n\n{note}\n\n" + "\n".join(rows) + ("\n\nReference levels:" + levels_md if levels else "") + "\n"
+    text = (
+        f"# {title}\n\n{note}\n\n"
+        + "\n".join(rows)
+        + ("\n\nReference levels:" + levels_md if levels else "")
+        + "\n"
+    )
     atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
     return text
-
-
-def load_videos(path):
-    """Gameplay videos as a list of uint8 frame arrays (T_i, H, W, 3), frames only.
-
-    An .npz holds 'frames' (E, T, H, W, 3), (T, H, W, 3) or gray (E, T, H, W) / (T, H, W),
-    uint8, with optional 'lengths' (E,); a .gif or .mp4 (one episode) needs the optional
-    imageio package. Raises DemoError with a one-line reason for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise DemoError(f"{path}: no such file")
-    if path.suffix.lower() in (".gif", ".mp4", ".avi", ".mov", ".webm"):
-        try:
-            import imageio.v3 as iio
-        except ImportError:
-            raise DemoError(f"{path}: reading {path.suffix} videos needs imageio (pip install imageio imageio-ffmpeg), "
-                            "or save the frames as an .npz array") from None
-        try:
-            frames, lengths = np.asarray(iio.imread(path, index=None))[None], None
-        except Exception as err:
-            raise DemoError(f"{path}: not a readable video ({type(err).__name__}: {err})") from None
-    else:
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                if "frames" not in data.files:
-                    raise DemoError(f"{path}: no array named 'frames' (found: {', '.join(data.files) or 'none'})")
-                frames = data["frames"]
-                lengths = data["lengths"] if "lengths" in data.files else None
-        except DemoError:
-            raise
-        except Exception as err:
-            raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
-    if frames.dtype != np.uint8:
-        raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
-    rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
-    if frames.ndim == (4 if rgb else 3):  # one episode
-        frames = frames[None]
-    if not rgb and frames.ndim == 4:
-        frames = np.repeat(frames[..., None], 3, axis=-1)
-    frames = frames[..., :3]  # RGBA (GIF): drop alpha
-    if frames.ndim != 5 or frames.shape[-1] != 3:
-        raise DemoError(f"{path}: frames have shape {frames.shape}, expected (episodes, steps, height, width, 3)")
-    if min(frames.shape[2:4]) < 16:
-        raise DemoError(f"{path}: frames of {frames.shape[2]}x{frames.shape[3]} pixels are too small to be a video")
-    if lengths is None:
-        lengths = np.full(len(frames), frames.shape[1])
-    if lengths.shape != (len(frames),) or lengths.dtype.kind not in "iu" or (lengths > frames.shape[1]).any():
-        raise DemoError(f"{path}: 'lengths' must be {len(frames)} integers <= {frames.shape[1]}")
-    episodes = [frames[i, :n] for i, n in enumerate(lengths) if n > 0]
-    if sum(max(len(ep) - 1, 0) for ep in episodes) < 1:
-        raise DemoError(f"{path}: no transition (every video has fewer than 2 frames)")
-    return episodes

@@ -13,6 +13,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -22,7 +23,8 @@ import torch.nn.functional as F
 
 import common
 
-CURVES = ["bc", "game", "proposed", "contrast"]
+Curve = Literal["bc", "game", "proposed", "contrast"]
+CURVES = get_args(Curve)
 LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position (13)",
           "bc": "behaviour cloning, 10 demos", "contrast": "contrast: theta vs random-play theta_0"}
 
@@ -34,20 +36,20 @@ LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position 
 class Args:
     exp_name: str = "flappy"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
-    rewards: str = "all"
-    """comma list of curves to train (bc, game, proposed, contrast) or 'all'"""
-    seeds: str = "1"
-    """comma list of seeds; each (reward, seed) is one independent run"""
+    rewards: tuple[Curve | Literal["all"], ...] = ("all",)
+    """curves to train, or all"""
+    seeds: tuple[int, ...] = (1,)
+    """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 100_000
     """environment steps per DQN run (the paper's budget is not stated; see README)"""
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = os.cpu_count() or 1
     """how many runs in parallel (one process and one core each)"""
-    device: str = "auto"
-    """auto, cpu or cuda"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where the networks run"""
     demos: str = ""
-    """gameplay videos instead of the generated ones: .npz with 'frames' (episodes, steps, H, W, 3) uint8 of any size (optional 'lengths', and 'actions' for bc), or a .gif/.mp4 (imageio)"""
+    """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (README, "Set-up")"""
     plot_only: bool = False
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
@@ -64,7 +66,7 @@ class Args:
     sigma: float = 0.02
     """sigma of the Gaussian reward, in fractions of the screen height (paper: 0.02)"""
     squared_error: bool = True
-    """Gaussian of the squared error, exp(-e^2 / 2 sigma^2); --no-squared-error: the paper's printed exp(-e / 2 sigma^2)"""
+    """the Gaussian of the squared error (--no-squared-error: of the error, as printed; README)"""
     # behaviour cloning
     bc_epochs: int = 10
     """training epochs of behaviour cloning"""
@@ -95,16 +97,8 @@ class Args:
     eval_episodes: int = 10
     """fixed-seed episodes per evaluation"""
 
-    @property
-    def reward_list(self):
-        return common.parse_list(self.rewards, CURVES, "rewards")
-
-    @property
-    def seed_list(self):
-        return common.parse_seeds(self.seeds)
-
-    def validate(self):
-        """Checks of this script's own options; common.check_contract checks the shared ones."""
+    def __post_init__(self):
+        common.check_args(self, CURVES)
         for name in ("n_demos", "model_epochs", "bc_epochs", "train_frequency", "target_update"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
@@ -123,12 +117,25 @@ RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", 
 # Environment: Flappy Bird with the original game's physics, drawn with numpy
 # ---------------------------------------------------------------------------
 # Constants of the original game (FlapPyBird, as wrapped by Keras-FlappyBird): pixels and steps.
-WIDTH, HEIGHT, GROUND_Y = 288, 512, 0.79 * 512
-BIRD_X, BIRD_W, BIRD_H, PIPE_W, PIPE_H, GAP = 57, 34, 24, 52, 320, 100
-PIPE_SPEED, GRAVITY, FLAP_SPEED, MAX_FALL = 4, 1, -9, 10
+WIDTH = 288
+HEIGHT = 512
+GROUND_Y = 0.79 * 512
+BIRD_X = 57
+BIRD_W = 34
+BIRD_H = 24
+PIPE_W = 52
+PIPE_H = 320
+GAP = 100
+PIPE_SPEED = 4
+GRAVITY = 1
+FLAP_SPEED = -9
+MAX_FALL = 10
 GAP_TOPS = [20 + 10 * k + int(GROUND_Y * 0.2) for k in range(8)]  # the upper pipe ends at one of these
-OBS_SIZE, STACK = 80, 4
-PIPE_RGB, BIRD_RGB, GROUND_RGB = (84, 192, 44), (250, 200, 40), (222, 216, 149)  # on black
+OBS_SIZE = 80
+STACK = 4
+PIPE_RGB = (84, 192, 44)  # on black
+BIRD_RGB = (250, 200, 40)
+GROUND_RGB = (222, 216, 149)
 
 
 def bird_step(y, vel, flap):
@@ -174,7 +181,10 @@ class FlappyBirdEnv(gym.Env):
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
-        self.y, self.vel, self.pipes_passed, self.steps = float(int((HEIGHT - BIRD_H) / 2)), 0.0, 0, 0
+        self.y = float(int((HEIGHT - BIRD_H) / 2))
+        self.vel = 0.0
+        self.pipes_passed = 0
+        self.steps = 0
         self.pipes = [self._new_pipe(WIDTH), self._new_pipe(WIDTH * 1.5)]
         frame = common.gray_resize(self._draw(), OBS_SIZE)
         self.frames = deque([frame] * STACK, maxlen=STACK)
@@ -188,7 +198,8 @@ class FlappyBirdEnv(gym.Env):
         reward = 0.1
         for x, _ in self.pipes:
             if x + PIPE_W / 2 <= BIRD_X + BIRD_W / 2 < x + PIPE_W / 2 + PIPE_SPEED:
-                self.pipes_passed, reward = self.pipes_passed + 1, 1.0
+                self.pipes_passed += 1
+                reward = 1.0
         self.y, self.vel = bird_step(self.y, self.vel, action)
         for pipe in self.pipes:
             pipe[0] -= PIPE_SPEED
@@ -205,7 +216,8 @@ class FlappyBirdEnv(gym.Env):
         frame = self._background.copy()
         ground = int(GROUND_Y)
         for x, gap_top in self.pipes:
-            x0, x1 = max(int(round(x)), 0), min(int(round(x)) + PIPE_W, WIDTH)
+            x0 = max(int(round(x)), 0)
+            x1 = min(int(round(x)) + PIPE_W, WIDTH)
             if x1 > x0:
                 frame[max(gap_top - PIPE_H, 0):gap_top, x0:x1] = PIPE_RGB
                 frame[gap_top + GAP:ground, x0:x1] = PIPE_RGB
@@ -224,16 +236,14 @@ def bird_position(rgb):
     in the column band where the bird flies, above the ground. NaN where none are seen."""
     h, w = rgb.shape[:2]
     band = rgb[:int(h * GROUND_Y / HEIGHT), int(w * 0.15):int(w * 0.36)].astype(np.int16)
-    r, g, b = band[..., 0], band[..., 1], band[..., 2]
+    r = band[..., 0]
+    g = band[..., 1]
+    b = band[..., 2]
     rows = np.nonzero((r > 170) & (g > 120) & (b < 110) & (r - b > 100))[0]
     return (rows.mean() + 0.5) / h if len(rows) else float("nan")
 
 
 gym.register("InternalModelFlappyBird-v0", entry_point=FlappyBirdEnv, max_episode_steps=1000)
-
-
-def make_env(args):
-    return gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
 
 
 # ---------------------------------------------------------------------------
@@ -245,7 +255,8 @@ class LookAheadExpert:
     finds that this leads to a crash that the other action avoids."""
 
     def __init__(self, margin=12, horizon=40):
-        self.margin, self.horizon = margin, horizon
+        self.margin = margin
+        self.horizon = horizon
 
     def preferred(self, y, vel, pipes, t):
         gap_top = next((g for x, g in pipes if x - PIPE_SPEED * t + PIPE_W > BIRD_X), pipes[-1][1])
@@ -275,17 +286,23 @@ VIDEO_SCALE = 2  # the generated videos are the 288x512 screen at half size (144
 
 def video_frame(frame):
     """The 288x512 screen at the videos' half size."""
-    h, w = HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE
+    h = HEIGHT // VIDEO_SCALE
+    w = WIDTH // VIDEO_SCALE
     return frame.reshape(h, VIDEO_SCALE, w, VIDEO_SCALE, 3).mean((1, 3)).round().astype(np.uint8)
 
 
 def generate_demos(args, seed=12345):
     """Expert videos: frames (E, T+1, 256, 144, 3) uint8, lengths (E,), and the actions
     (E, T) that only behaviour cloning reads."""
-    env, expert, T = FlappyBirdEnv(), LookAheadExpert(), args.episode_len
-    h, w = HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE
+    env = FlappyBirdEnv()
+    expert = LookAheadExpert()
+    T = args.episode_len
+    h = HEIGHT // VIDEO_SCALE
+    w = WIDTH // VIDEO_SCALE
     frames = np.zeros((args.n_demos, T + 1, h, w, 3), np.uint8)
-    actions, lengths, steps = np.zeros((args.n_demos, T), np.int64), np.zeros(args.n_demos, np.int64), []
+    actions = np.zeros((args.n_demos, T), np.int64)
+    lengths = np.zeros(args.n_demos, np.int64)
+    steps = []
     for i in range(args.n_demos):
         env.reset(seed=seed + i)
         frames[i, 0] = video_frame(env.render())
@@ -304,7 +321,9 @@ def play_videos(args, n_transitions, seed, flap_probability):
     """Videos (half-size RGB, as the expert's) of flapping at random with this probability: 0.5 is
     uniformly random flapping (theta_0's data: no expert), 0 is never flapping; as many episodes
     as hold n_transitions transitions."""
-    env, rng, videos = FlappyBirdEnv(), np.random.default_rng(seed), []
+    env = FlappyBirdEnv()
+    rng = np.random.default_rng(seed)
+    videos = []
     while sum(len(v) - 1 for v in videos) < n_transitions:
         env.reset(seed=seed + len(videos))
         frames = [video_frame(env.render())]
@@ -320,19 +339,26 @@ def play_videos(args, n_transitions, seed, flap_probability):
 def process_videos(episodes, actions=None, source="demos"):
     """Videos -> what the method reads: gray 80x80 frames and the bird's height per frame,
     found by image processing (bird_position), gaps up to 5 % of frames filled in."""
-    gray, heights = [], []
+    gray = []
+    heights = []
     for k, video in enumerate(episodes):
         y = np.array([bird_position(f) for f in video])
         missing = np.isnan(y)
         if missing.mean() > 0.05:
-            raise common.DemoError(f"{source}: video {k}: no bird found in {missing.sum()} of {len(y)} frames "
-                                   "(yellow pixels where the bird flies): is it a Flappy Bird video?")
+            raise common.DemoError(
+                f"{source}: video {k}: no bird found in {missing.sum()} of {len(y)} frames "
+                "(yellow pixels where the bird flies): is it a Flappy Bird video?"
+            )
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         gray.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in video]))
         heights.append(y.astype(np.float32))
     if actions is not None:
-        if actions.ndim != 2 or len(actions) != len(episodes) or any(actions.shape[1] < len(v) - 1 for v in episodes):
+        if (
+            actions.ndim != 2
+            or len(actions) != len(episodes)
+            or any(actions.shape[1] < len(v) - 1 for v in episodes)
+        ):
             raise common.DemoError(f"{source}: 'actions' must be (episodes, steps - 1), got {actions.shape}")
         if actions.dtype.kind not in "iub" or not np.isin(actions, (0, 1)).all():
             raise common.DemoError(f"{source}: 'actions' must be 0 (no flap) or 1 (flap)")
@@ -349,7 +375,8 @@ def expert_data(args, cache):
     path = cache / f"demos80_{key}.npz"
     if not path.exists():
         if args.demos:
-            videos, actions = common.load_videos(args.demos), None
+            videos = common.load_videos(args.demos)
+            actions = None
             if Path(args.demos).suffix == ".npz":
                 with np.load(args.demos, allow_pickle=False) as data:
                     actions = data["actions"] if "actions" in data.files else None
@@ -360,11 +387,15 @@ def expert_data(args, cache):
             common.save_npz(videos_path, frames=frames, lengths=lengths)
             print(f"expert: {len(steps)} videos, steps survived {[s for s, _, _ in steps]}, "
                   f"pipes {[p for _, p, _ in steps]}; saved {videos_path}")
-            videos, source = [frames[k, :m] for k, m in enumerate(lengths)], str(videos_path)
+            videos = [frames[k, :m] for k, m in enumerate(lengths)]
+            source = str(videos_path)
         gray, heights, acts = process_videos(videos, actions, source)
         lengths = np.array([len(g) for g in gray])
-        pad = lambda arrays, n, dtype: np.stack([np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1)).astype(dtype)
-                                                 for a in arrays])
+
+        def pad(arrays, n, dtype):  # episodes of unequal length, zero-padded to n steps
+            padded = [np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1)).astype(dtype) for a in arrays]
+            return np.stack(padded)
+
         extra = {"actions": pad(acts, lengths.max() - 1, np.int64)} if acts is not None else {}
         common.save_npz(path, frames=pad(gray, lengths.max(), np.uint8),
                         heights=pad(heights, lengths.max(), np.float32), lengths=lengths, **extra)
@@ -391,8 +422,8 @@ class FrameEncoder(nn.Module):
 
     def __init__(self, features=128):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(1, 16, 8, 4), nn.ReLU(), nn.Conv2d(16, 32, 4, 2), nn.ReLU(), nn.Flatten(),
-                                 nn.Linear(32 * 8 * 8, features), nn.ReLU())
+        self.net = nn.Sequential(nn.Conv2d(1, 16, 8, 4), nn.ReLU(), nn.Conv2d(16, 32, 4, 2), nn.ReLU(),
+                                 nn.Flatten(), nn.Linear(32 * 8 * 8, features), nn.ReLU())
 
     def forward(self, frames):  # (N, 80, 80) uint8
         return self.net(frames[:, None].float() / 255.0)
@@ -405,7 +436,9 @@ class InternalModel(nn.Module):
 
     def __init__(self, mean=0.0, std=1.0):
         super().__init__()
-        self.encoder, self.lstm, self.head = FrameEncoder(), nn.LSTM(128, 128, batch_first=True), nn.Linear(128, 1)
+        self.encoder = FrameEncoder()
+        self.lstm = nn.LSTM(128, 128, batch_first=True)
+        self.head = nn.Linear(128, 1)
         self.register_buffer("mean", torch.tensor(float(mean)))
         self.register_buffer("std", torch.tensor(float(std)))
 
@@ -430,16 +463,25 @@ def train_internal_model(args, cache, demos, demo_key):
         x = np.concatenate([stack(f)[:-1] for f in demos["frames"][train]])
         y = np.concatenate([h[1:] for h in demos["heights"][train]])
         model = InternalModel(y.mean(), y.std() + 1e-6)
-        losses = common.fit(model, x, ((y - y.mean()) / (y.std() + 1e-6)).astype(np.float32), args.model_epochs,
-                            batch_size=64, desc="train internal model")
+        losses = common.fit(
+            model,
+            x,
+            ((y - y.mean()) / (y.std() + 1e-6)).astype(np.float32),
+            args.model_epochs,
+            batch_size=64,
+            desc="train internal model",
+        )
         print(f"internal model: trained on {len(x)} transitions, final loss {losses[-1]:.4f}")
         common.save_torch(path, model.state_dict())
     model = load_internal_model(path)
     test = slice(-1, None) if held_out else train
     x = np.concatenate([stack(f)[:-1] for f in demos["frames"][test]])
     e = np.abs(model.predict(x) - np.concatenate([h[1:] for h in demos["heights"][test]]))
-    print(f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % {np.quantile(e, 0.9) * HEIGHT:.2f} px "
-          f"(sigma = {args.sigma * HEIGHT:.1f} px)")
+    print(
+        f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % "
+        f"{np.quantile(e, 0.9) * HEIGHT:.2f} px "
+        f"(sigma = {args.sigma * HEIGHT:.1f} px)"
+    )
     return path
 
 
@@ -467,8 +509,9 @@ def train_reference(args, cache, demos, theta_path):
     if not path.exists():
         random_path = cache / f"random80_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
         if not random_path.exists():  # cached like the demos: gray frames and the heights found in them
-            frames, heights, _ = process_videos(play_videos(args, n_transitions, seed=54321, flap_probability=0.5),
-                                                source="random flapping")
+            frames, heights, _ = process_videos(
+                play_videos(args, n_transitions, seed=54321, flap_probability=0.5), source="random flapping"
+            )
             n = max(len(f) for f in frames)
             common.save_npz(random_path, lengths=np.array([len(f) for f in frames]),
                             frames=np.stack([np.pad(f, [(0, n - len(f)), (0, 0), (0, 0)]) for f in frames]),
@@ -487,8 +530,11 @@ def train_reference(args, cache, demos, theta_path):
               f"{time.time() - start:.0f} s, final loss {losses[-1]:.4f}")
         common.save_torch(path, reference.state_dict())
     sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
-    print(f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, held-out video)")
-    return theta_path, path, sigma2
+    print(
+        f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "
+        "held-out video)"
+    )
+    return (theta_path, path), {"sigma2": sigma2}
 
 
 class QNetwork(nn.Module):
@@ -506,64 +552,75 @@ class QNetwork(nn.Module):
 
 
 def train_bc(demos, args, seed):
-    """Behaviour cloning: the Q-network's layers as a flap/no-flap classifier on the demos' (frames, action) pairs."""
+    """Behaviour cloning: the Q-network's layers as a flap/no-flap classifier on the demos' (frames, action)
+    pairs."""
     if "actions" not in demos:
-        raise common.DemoError(f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's actions")
+        raise common.DemoError(
+            f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's actions"
+        )
     common.seed_everything(seed)
-    x = torch.as_tensor(np.concatenate([stack(f)[:-1] for f in demos["frames"]]))
-    y = torch.as_tensor(np.concatenate(demos["actions"]))
-    policy, gen = QNetwork(), torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(policy.parameters(), lr=args.learning_rate)
-    for _ in range(args.bc_epochs):
-        perm = torch.randperm(len(x), generator=gen)
-        for i in range(0, len(x), 64):
-            idx = perm[i:i + 64]
-            loss = F.cross_entropy(policy(x[idx]), y[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    return policy.eval()
+    x = np.concatenate([stack(f)[:-1] for f in demos["frames"]])
+    y = np.concatenate(demos["actions"])
+    policy = QNetwork()
+    common.fit(policy, x, y, args.bc_epochs, batch_size=64, lr=args.learning_rate, seed=seed, desc="train bc",
+               loss_fn=F.cross_entropy)
+    return policy
 
 
 # ---------------------------------------------------------------------------
 # Reward functions of the figure; the paper's equation numbers
 # ---------------------------------------------------------------------------
-def game_reward(env_reward):
-    """(12) +0.1 alive, +1 through a pipe, -1 on collision: the env's own reward."""
-    return env_reward
+class ShapedReward(gym.Wrapper):
+    """Replaces the game reward (12), +0.1 alive, +1 through a pipe, -1 on collision, by (13) or the contrast:
+    both read the bird's height s'_{t+1} found in the next frame by image processing (never the simulator's).
+    """
 
+    def __init__(self, env, name, args, model=None, reference=None, sigma2=1.0):
+        super().__init__(env)
+        self.name = name
+        self.args = args
+        self.model = model
+        self.reference = reference
+        self.sigma2 = sigma2
 
-class ProposedReward:
-    """(13) r = exp(-||s'_{t+1} - theta'(s_t)|| / 2 sigma^2), s' the bird's height found in
-    the next frame by image processing (never the simulator's). With --squared-error
-    (default) the exponent is the squared error, the usual Gaussian: see README."""
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.obs = obs
+        return obs, info
 
-    def __init__(self, model, args):
-        self.model, self.sigma, self.squared = model, args.sigma, args.squared_error
+    def step(self, action):
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.name != "game":
+            reward = self.model_reward(self.obs, self.env.render())
+        self.obs = next_obs
+        return next_obs, reward, terminated, truncated, info
 
-    def error(self, obs, next_frame):
-        return abs(bird_position(next_frame) - float(self.model.predict(obs[None])[0]))
-
-    def __call__(self, obs, next_frame):
-        e = self.error(obs, next_frame)
-        if np.isnan(e):  # no bird in the frame: no reward
-            return 0.0
-        return -float(common.psi_gaussian(e ** 2 if self.squared else e, self.sigma))
-
-
-class ContrastReward:
-    """Ours, for every script: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), e and e_0 the
-    errors of theta' and of theta_0 on the bird's next height (common.contrast_reward)."""
-
-    def __init__(self, model, reference, sigma2):
-        self.model, self.reference, self.sigma2 = model, reference, sigma2
-
-    def __call__(self, obs, next_frame):
+    def model_reward(self, obs, next_frame):
+        """(13) r = exp(-||s'_{t+1} - theta'(s_t)||^2 / 2 sigma^2) (--no-squared-error: of the error, as
+        printed), or ours, r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), e_0 theta_0's error."""
         y = bird_position(next_frame)
         if np.isnan(y):  # no bird in the frame: no reward
             return 0.0
-        e, e0 = (abs(y - float(m.predict(obs[None])[0])) for m in (self.model, self.reference))
-        return float(common.contrast_reward(e, e0, self.sigma2))
+        e = abs(y - float(self.model.predict(obs[None])[0]))
+        if self.name == "contrast":
+            e0 = abs(y - float(self.reference.predict(obs[None])[0]))
+            return float(common.contrast_reward(e, e0, self.sigma2))
+        return -float(common.psi_gaussian(e ** 2 if self.args.squared_error else e, self.args.sigma))
+
+
+def make_env(args, run=None):
+    """The game; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded) and
+    the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+    env = gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
+    if run is None:
+        return env
+    if run.reward == "contrast":
+        theta, reference = (load_internal_model(path) for path in run.model)
+        env = ShapedReward(env, run.reward, args, theta, reference, **run.calibration)
+    else:
+        model = load_internal_model(run.model) if run.reward == "proposed" else None
+        env = ShapedReward(env, run.reward, args, model)
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
@@ -577,7 +634,7 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         sets.append((frames, heights))
     rewards = {}
     if "proposed" in models:
-        e = [bird_errors(load_internal_model(models["proposed"]), *s) for s in sets]
+        e = [bird_errors(load_internal_model(models["proposed"][0]), *s) for s in sets]
         trained = ", as trained" if args.squared_error else ""
         rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
             -common.psi_gaussian(v ** 2, args.sigma) for v in e]
@@ -585,16 +642,22 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2){trained}"] = [
             -common.psi_gaussian(v, args.sigma) for v in e]
     if "contrast" in models:
-        theta_path, reference_path, sigma2 = models["contrast"]
+        (theta_path, reference_path), calibration = models["contrast"]
+        sigma2 = calibration["sigma2"]
         e = [bird_errors(load_internal_model(theta_path), *s) for s in sets]
         e0 = [bird_errors(load_internal_model(reference_path), *s) for s in sets]
         rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
     if not rewards:
         return {}
-    text = (f"# Flappy Bird: what each internal-model reward pays\n\nThe held-out expert video ({n} transitions), "
-            "and as many transitions of fresh videos of uniformly random flapping and of never flapping; reward per "
-            "transition, errors on the bird's height found in the frames.\n\n"
-            + common.ranking_table(rewards, nothing="never flap") + "\n")
+    text = (
+        f"# Flappy Bird: what each internal-model reward pays\n\nThe held-out expert video ({n} "
+        "transitions), "
+        "and as many transitions of fresh videos of uniformly random flapping and of never flapping; "
+        "reward per "
+        "transition, errors on the bird's height found in the frames.\n\n"
+        + common.ranking_table(rewards, nothing="never flap")
+        + "\n"
+    )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return rewards
@@ -611,14 +674,21 @@ class FrameReplay:
     def __init__(self, size):
         self.frames = np.zeros((size, OBS_SIZE, OBS_SIZE), np.uint8)
         self.t = np.zeros(size, np.int64)  # step of the frame in its episode
-        self.actions, self.rewards = np.zeros(size, np.int64), np.zeros(size, np.float32)
-        self.dones, self.has_next = np.zeros(size, np.float32), np.zeros(size, bool)
-        self.size, self.pos, self.count = size, 0, 0
+        self.actions = np.zeros(size, np.int64)
+        self.rewards = np.zeros(size, np.float32)
+        self.dones = np.zeros(size, np.float32)
+        self.has_next = np.zeros(size, bool)
+        self.size = size
+        self.pos = 0
+        self.count = 0
 
     def _write(self, frame, t):
         i = self.pos
-        self.frames[i], self.t[i], self.has_next[i] = frame, t, False
-        self.pos, self.count = (i + 1) % self.size, min(self.count + 1, self.size)
+        self.frames[i] = frame
+        self.t[i] = t
+        self.has_next[i] = False
+        self.pos = (i + 1) % self.size
+        self.count = min(self.count + 1, self.size)
         return i
 
     def start(self, obs):
@@ -627,7 +697,9 @@ class FrameReplay:
     def add(self, action, reward, next_obs, done):
         """The transition from the last frame written to next_obs's newest frame."""
         i = (self.pos - 1) % self.size
-        self.actions[i], self.rewards[i], self.dones[i] = action, reward, done
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.dones[i] = done
         self._write(next_obs[-1], self.t[i] + 1)
         self.has_next[i] = True
 
@@ -642,8 +714,11 @@ class FrameReplay:
             cand = (oldest + STACK + rng.integers(0, self.count - STACK - 1, 2 * n)) % self.size
             idx = np.concatenate([idx, cand[self.has_next[cand]]])[:n]
         nxt = (idx + 1) % self.size
-        return [torch.as_tensor(v, device=device) for v in (self._stack(idx), self.actions[idx], self.rewards[idx],
-                                                             self._stack(nxt), self.dones[idx])]
+        return [
+            torch.as_tensor(v, device=device)
+            for v in (self._stack(idx), self.actions[idx], self.rewards[idx], self._stack(nxt),
+                      self.dones[idx])
+        ]
 
 
 def epsilon(args, step):
@@ -651,39 +726,40 @@ def epsilon(args, step):
     return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
 
 
-def train_run(unit):
+def train_run(args, run):
     """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
-    args, name, seed, out = unit["args"], unit["reward"], unit["seed"], Path(unit["out"])
     device = common.pick_device(args.device)
-    common.seed_everything(seed)
-    rng = np.random.default_rng(seed)
-    log = common.MetricsLog(out, ["step", "score", "pipes", "train_return", "epsilon", "sps"])
-    if name == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        with np.load(unit["model"], allow_pickle=False) as data:
-            n = data["lengths"]
-            demos = {k: [data[k][i, :m - (k == "actions")] for i, m in enumerate(n)] for k in data.files if k != "lengths"}
-        policy = train_bc(demos, args, seed).to(device)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    log = common.MetricsLog(
+        run.out,
+        ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"],
+    )
+    if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        with np.load(run.model, allow_pickle=False) as data:
+            demos = {k: [data[k][i, :m - (k == "actions")] for i, m in enumerate(data["lengths"])]
+                     for k in data.files if k != "lengths"}
+        policy = train_bc(demos, args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
-        log.log(step=0, score=score, pipes=pipes, train_return=float("nan"), epsilon=0.0, sps=0.0)
+        log.log(step=0, score=score, pipes=pipes, epsilon=0.0, **dict.fromkeys(
+            ["train_return", "reward_mean", "td_loss", "q_mean", "sps"], float("nan")))
         log.finish()
         return score
 
-    env = make_env(args)
-    env.action_space.seed(seed)
-    reward_fn = None
-    if name == "proposed":
-        reward_fn = ProposedReward(load_internal_model(unit["model"]), args)
-    elif name == "contrast":
-        theta_path, reference_path, sigma2 = unit["model"]
-        reward_fn = ContrastReward(load_internal_model(theta_path), load_internal_model(reference_path), sigma2)
-    q_network, target_network = QNetwork().to(device), QNetwork().to(device)
+    env = make_env(args, run)
+    env.action_space.seed(run.seed)
+    q_network = QNetwork().to(device)
+    target_network = QNetwork().to(device)
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
 
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=run.seed)
     rb.start(obs)
-    episode_return, last_return, start = 0.0, float("nan"), time.time()
+    train_return = float("nan")
+    reward_sum = 0.0  # of the training rewards since the last evaluation
+    updates = []  # (td_loss, q_mean) of each update since the last evaluation
+    start = time.time()
     for global_step in range(args.total_timesteps):
         eps = epsilon(args, global_step)
         if rng.random() < eps:
@@ -691,15 +767,14 @@ def train_run(unit):
         else:
             with torch.no_grad():
                 action = int(q_network(torch.as_tensor(obs, device=device)[None]).argmax(1)[0])
-        next_obs, env_reward, terminated, truncated, _ = env.step(action)
-        reward = reward_fn(obs, env.render()) if reward_fn else game_reward(env_reward)
+        next_obs, reward, terminated, truncated, info = env.step(action)
         rb.add(action, reward, next_obs, terminated)  # truncation bootstraps: only terminations are "done"
-        episode_return += reward
+        reward_sum += reward
         obs = next_obs
         if terminated or truncated:
+            train_return = float(info["episode"]["r"])
             obs, _ = env.reset()
             rb.start(obs)
-            last_return, episode_return = episode_return, 0.0
 
         if global_step >= max(args.learning_starts, 4 * STACK) and global_step % args.train_frequency == 0:
             b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
@@ -710,13 +785,18 @@ def train_run(unit):
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
+            updates.append(torch.stack([loss, q.mean()]).detach())
         if global_step % args.target_update == 0:
             target_network.load_state_dict(q_network.state_dict())
 
         if (global_step + 1) % args.eval_every == 0:
             score, pipes = evaluate(q_network, args, device)
-            log.log(step=global_step + 1, score=score, pipes=pipes, train_return=last_return, epsilon=eps,
+            losses = torch.stack(updates).mean(0).tolist() if updates else [float("nan")] * 2
+            log.log(step=global_step + 1, score=score, pipes=pipes, train_return=train_return, epsilon=eps,
+                    reward_mean=reward_sum / args.eval_every, td_loss=losses[0], q_mean=losses[1],
                     sps=(global_step + 1) / (time.time() - start))
+            reward_sum = 0.0
+            updates = []
             common.report_progress(args.eval_every)
     log.finish()
     return score
@@ -733,14 +813,16 @@ def evaluate(policy, args, device, episodes=None):
     (episode_len at most) and mean pipes passed. `policy` maps observations to action scores."""
     envs = [FlappyBirdEnv() for _ in range(episodes or args.eval_episodes)]
     obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
-    steps, active = np.full(len(envs), args.episode_len), np.ones(len(envs), bool)
+    steps = np.full(len(envs), args.episode_len)
+    active = np.ones(len(envs), bool)
     for t in range(args.episode_len):
         with torch.no_grad():
             actions = policy(torch.as_tensor(obs[active], device=device)).argmax(1).cpu().numpy()
         for i, a in zip(np.flatnonzero(active), actions):
             obs[i], _, crashed, _, _ = envs[i].step(a)
             if crashed:
-                active[i], steps[i] = False, t + 1
+                active[i] = False
+                steps[i] = t + 1
         if not active.any():
             break
     return float(steps.mean()), float(np.mean([env.pipes_passed for env in envs]))
@@ -771,32 +853,55 @@ def main(args):
         torch.set_num_threads(os.cpu_count() or 1)
         cache = Path(args.run_dir) / "cache" / "flappy"
         demos, demo_key = expert_data(args, cache)
-        if "bc" in args.reward_list and "actions" not in demos:
-            raise common.DemoError(f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
-                                   "actions (leave it out with --rewards game,proposed)")
-        models = {"bc": cache / f"demos80_{demo_key}.npz"}
-        if {"proposed", "contrast"} & set(args.reward_list):
-            models["proposed"] = train_internal_model(args, cache, demos, demo_key)
-        if "contrast" in args.reward_list:
-            models["contrast"] = train_reference(args, cache, demos, models["proposed"])
-        analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.reward_list}, exp_dir)
-        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
-        if units:
-            total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
-            common.run_units(train_run, units, min(args.workers, len(units)), total)
-    runs = common.gather_runs(exp_dir, args.reward_list)
-    if not runs:
+        if "bc" in args.rewards and "actions" not in demos:
+            raise common.DemoError(
+                f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
+                "actions (leave it out with --rewards game proposed contrast)"
+            )
+        models = {
+            "bc": (cache / f"demos80_{demo_key}.npz", {})
+        }  # curve -> (model file(s), the reward's constants)
+        if {"proposed", "contrast"} & set(args.rewards):
+            models["proposed"] = (train_internal_model(args, cache, demos, demo_key), {})
+        if "contrast" in args.rewards:
+            models["contrast"] = train_reference(args, cache, demos, models["proposed"][0])
+        analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
+
+        def model_for(name, seed):
+            return models.get(name, (None, {}))
+
+        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        if runs:
+            steps = args.total_timesteps // args.eval_every * args.eval_every
+            total = steps * sum(run.reward != "bc" for run in runs)
+            common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+    finished = common.gather_runs(exp_dir, args.rewards)
+    if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(
-        exp_dir, runs, LABELS, reference_levels(args), f"steps survived (of {args.episode_len})",
-        "Flappy Bird: performance of DQN with each reward", lower_is_better=False, bounds=(0.0, args.episode_len),
+        exp_dir,
+        finished,
+        LABELS,
+        reference_levels(args),
+        f"steps survived (of {args.episode_len})",
+        "Flappy Bird: performance of DQN with each reward",
+        lower_is_better=False,
+        bounds=(0.0, args.episode_len),
         note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
-             f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also holds "
-             f"the pipes passed.")
-    half = args.episode_len / 2  # how fast each curve converges: the first evaluation where it survives half the episode
-    first = lambda s, steps: str(int(steps[np.argmax(s >= half)])) if (s >= half).any() else "never"
-    speed = [f"| {LABELS[name]} | {first(scores.mean(0), steps)} | {', '.join(first(s, steps) for s in scores)} |"
-             for name, (steps, scores) in runs.items() if len(steps) > 1]
+        f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also holds "
+        f"the pipes passed.",
+    )
+    # how fast each curve converges: the first evaluation surviving half the episode
+    half = args.episode_len / 2
+
+    def first(scores, steps):
+        return str(int(steps[np.argmax(scores >= half)])) if (scores >= half).any() else "never"
+
+    speed = [
+        f"| {LABELS[name]} | {first(scores.mean(0), steps)} | {', '.join(first(s, steps) for s in scores)} |"
+        for name, (steps, scores) in finished.items()
+        if len(steps) > 1
+    ]
     text += (f"\nFirst evaluation step at which the greedy policy survives {half:.0f} steps or more:\n\n"
              "| curve | mean of seeds | each seed |\n|---|---|---|\n" + "\n".join(speed) + "\n")
     common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))

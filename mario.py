@@ -17,6 +17,7 @@ import traceback
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -27,6 +28,10 @@ import torch.nn.functional as F
 import common
 
 
+Curve = Literal["position", "score", "curiosity", "proposed", "contrast"]
+CURVES = get_args(Curve)
+
+
 # ---------------------------------------------------------------------------
 # Args
 # ---------------------------------------------------------------------------
@@ -34,20 +39,20 @@ import common
 class Args:
     exp_name: str = "mario"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
-    rewards: str = "all"
-    """comma list of curves to train (position, score, curiosity, proposed, contrast) or 'all'"""
-    seeds: str = "1,2"
-    """comma list of seeds; each (reward, seed) is one A3C run"""
+    rewards: tuple[Curve | Literal["all"], ...] = ("all",)
+    """curves to train, or all"""
+    seeds: tuple[int, ...] = (1, 2)
+    """seeds; each (reward, seed) is one A3C run"""
     total_timesteps: int = 40_000
     """agent steps per A3C run, all workers together (paper: millions; see README)"""
     run_dir: str = "runs"
     """folder for runs, cached videos and models"""
     workers: int = os.cpu_count() or 1
     """A3C worker processes per run (one thread each); runs go one after another"""
-    device: str = "auto"
-    """auto, cpu or cuda (for the internal model's reward in the workers)"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where the internal model's reward runs in the workers"""
     demos: str = ""
-    """gameplay videos of 1-1 instead of the generated ones: .npz with 'frames' (videos, frames, H, W, 3) uint8 of any size (optional 'lengths'), or a .gif/.mp4 (imageio)"""
+    """gameplay videos of 1-1 instead of the generated ones: .npz, .gif or .mp4 (README, "Set-up")"""
     plot_only: bool = False
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
@@ -63,7 +68,7 @@ class Args:
     search_budget: int = 6000
     """agent steps a player may spend searching (with save states) for one video"""
     demo_skip: int = 1
-    """video frames between consecutive demonstration states: 1 for the generated videos (one frame per agent step, i.e. 6 game frames); 6 for a 60 fps recording (the paper's "36 frames" is 6 agent steps: --demo-skip 6 here)"""
+    """video frames between consecutive demonstration states: 1 for the generated videos (README)"""
     # internal model
     model_filters: int = 32
     """filters of each 3-D conv layer (paper: 32)"""
@@ -91,15 +96,8 @@ class Args:
     eval_every: int = 4_000
     """agent steps between greedy evaluations of the shared model (a separate process)"""
 
-    @property
-    def reward_list(self):
-        return common.parse_list(self.rewards, CURVES, "rewards")
-
-    @property
-    def seed_list(self):
-        return common.parse_seeds(self.seeds)
-
-    def validate(self):
+    def __post_init__(self):
+        common.check_args(self, CURVES)
         at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
                                   "model_epochs", "random_episodes", "rollout_len"), 1)
         for name, low in dict(at_least, learning_rate=0, entropy_coef=0, icm_eta=0, icm_loss_scale=0).items():
@@ -109,10 +107,10 @@ class Args:
             raise ValueError("--icm-beta must be in [0, 1]")
 
 
-CURVES = ["position", "score", "curiosity", "proposed", "contrast"]
 LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
           "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "device", "plot_only", "force", "random_episodes"}  # not workers
+# what does not change a run's result (not in its config.json); workers do, for A3C
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "device", "plot_only", "force", "random_episodes"}
 
 
 # ---------------------------------------------------------------------------
@@ -120,8 +118,14 @@ RUN_CONTROL = {"rewards", "seeds", "run_dir", "device", "plot_only", "force", "r
 # ---------------------------------------------------------------------------
 ACTIONS = [["NOOP"], ["up"], ["down"], ["left"], ["left", "A"], ["left", "B"], ["left", "A", "B"], ["right"],
            ["right", "A"], ["right", "B"], ["right", "A", "B"], ["A"], ["B"], ["A", "B"]]  # the paper's 14
-NOOP, RIGHT, RIGHT_A, RIGHT_B, RIGHT_A_B, LEFT = 0, 7, 8, 9, 10, 3
-OBS_SIZE, STACK = 42, 4
+NOOP = 0
+RIGHT = 7
+RIGHT_A = 8
+RIGHT_B = 9
+RIGHT_A_B = 10
+LEFT = 3
+OBS_SIZE = 42
+STACK = 4
 
 
 def require_mario():
@@ -133,7 +137,9 @@ def require_mario():
         import gym_super_mario_bros
         from nes_py.wrappers import JoypadSpace
     except ImportError:
-        raise SystemExit("error: mario.py needs gym-super-mario-bros >= 9: pip install -r requirements.txt") from None
+        raise SystemExit(
+            "error: mario.py needs gym-super-mario-bros >= 9: pip install -r requirements.txt"
+        ) from None
     return gym_super_mario_bros, JoypadSpace
 
 
@@ -218,14 +224,19 @@ def search_play(env, player, rng, budget, stuck_steps=40):
     """Play 1-1 with save states: returns (actions, reached the flag, furthest x)."""
     env.reset()
     nes = env.unwrapped
-    actions, xs, trail, fails = [], [], [], Counter()
-    best, steps = ([], 0), 0
+    actions = []
+    xs = []
+    trail = []
+    fails = Counter()
+    best = ([], 0)
+    steps = 0
     while steps < budget:
         trail.append((nes.dump_state(), len(actions)))
         action, hold = player.next_move(rng)
         moves = [action] * hold
         if action in (RIGHT_A, RIGHT_A_B) and actions and actions[-1] in (RIGHT_A, RIGHT_A_B):
-            moves.insert(0, RIGHT_B if action == RIGHT_A_B else RIGHT)  # release A: a new jump needs a new press
+            # release A: a new jump needs a new press
+            moves.insert(0, RIGHT_B if action == RIGHT_A_B else RIGHT)
         for move in moves:
             _, _, terminated, truncated, info = env.step(move)
             actions.append(move)
@@ -257,22 +268,29 @@ def record(env, actions):
         frames.append(obs)
         if terminated or truncated:
             break
-    half = lambda f: f.reshape(120, 2, 128, 2, 3).mean((1, 3)).round().astype(np.uint8)
-    return np.stack([half(f) for f in frames]), info
+    half = [f.reshape(120, 2, 128, 2, 3).mean((1, 3)).round().astype(np.uint8) for f in frames]  # 120 x 128
+    return np.stack(half), info
 
 
 def generate_videos(args, seed=12345):
     """15 videos, three per player, each one episode of 1-1: RGB frames only."""
-    env, videos, report = make_env(args, stack=False), [], []
+    env = make_env(args, stack=False)
+    videos = []
+    report = []
     for k in range(args.n_videos):
-        player, rng = PLAYERS[k % len(PLAYERS)], np.random.default_rng(seed + k)
+        player = PLAYERS[k % len(PLAYERS)]
+        rng = np.random.default_rng(seed + k)
         start = time.time()
         actions, flag, x = search_play(env, player, rng, args.search_budget)
         frames, info = record(env, actions)
         videos.append(frames)
-        report.append(dict(player=player.name, x=int(info["x_pos"]), flag=bool(info["flag_get"]), frames=len(frames),
-                           seconds=round(time.time() - start, 1)))
-        print(f"video {k + 1}: {player.name}, x {info['x_pos']}, flag {info['flag_get']}, {len(frames)} frames")
+        report.append(
+            dict(player=player.name, x=int(info["x_pos"]), flag=bool(info["flag_get"]), frames=len(frames),
+                 seconds=round(time.time() - start, 1))
+        )
+        print(
+            f"video {k + 1}: {player.name}, x {info['x_pos']}, flag {info['flag_get']}, {len(frames)} frames"
+        )
     env.close()
     return videos, report
 
@@ -280,20 +298,29 @@ def generate_videos(args, seed=12345):
 def expert_data(args, cache):
     """Demonstration frames (gray 42x42) per video, every demo-skip-th frame; videos only."""
     if args.demos:
-        videos, key, report = common.load_videos(args.demos), "file-" + common.file_hash(args.demos), []
+        videos = common.load_videos(args.demos)
+        key = "file-" + common.file_hash(args.demos)
+        report = []
     else:
-        key = common.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat, args.episode_len)
+        key = common.config_hash(
+            "videos", args.n_videos, args.search_budget, args.action_repeat, args.episode_len
+        )
         path = cache / f"expert_videos_{key}.npz"
         if not path.exists():
             videos, report = generate_videos(args)
             lengths = np.array([len(v) for v in videos])  # padded to the longest: frames (videos, T, H, W, 3)
             frames = np.stack([np.pad(v, [(0, lengths.max() - len(v))] + [(0, 0)] * 3) for v in videos])
             common.save_npz(path, frames=frames, lengths=lengths)
-            common.atomic_write(path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(report)))
-        videos, report = common.load_videos(path), json.loads(path.with_suffix(".json").read_text())
+            common.atomic_write(
+                path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(report))
+            )
+        videos = common.load_videos(path)
+        report = json.loads(path.with_suffix(".json").read_text())
     demos = [np.stack([common.gray_resize(f, OBS_SIZE) for f in v[::args.demo_skip]]) for v in videos]
     if sum(max(len(d) - 1, 0) for d in demos) < 1:
-        raise common.DemoError(f"{args.demos or 'videos'}: too few frames for one transition at --demo-skip {args.demo_skip}")
+        raise common.DemoError(
+            f"{args.demos or 'videos'}: too few frames for one transition at --demo-skip {args.demo_skip}"
+        )
     return demos, key, report
 
 
@@ -342,7 +369,9 @@ def fit_internal_model(args, episodes, path, name):
     model = InternalModel(args.model_filters)
     start = time.time()
     losses = common.fit(model, x, y, args.model_epochs, batch_size=32, desc=f"train {name}")
-    print(f"{name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, final loss {losses[-1]:.5f}")
+    print(
+        f"{name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, final loss {losses[-1]:.5f}"
+    )
     common.save_torch(path, model.state_dict())
 
 
@@ -358,7 +387,9 @@ def train_internal_model(args, cache, demos, demo_key):
 def random_play_frames(args, n_transitions, seed):
     """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
     into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions."""
-    env, rng, episodes = make_env(args, stack=False), np.random.default_rng(seed), []
+    env = make_env(args, stack=False)
+    rng = np.random.default_rng(seed)
+    episodes = []
     while sum(len(e) - 1 for e in episodes) < n_transitions:
         frames, _ = record(env, rng.integers(len(ACTIONS), size=args.episode_len))
         episodes.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in frames[::args.demo_skip]]))
@@ -370,8 +401,8 @@ def train_reference(args, cache, demos):
     """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
     on random play from the start, as many transitions as theta had."""
     n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
-    key = common.config_hash("contrast_theta0", n_transitions, args.action_repeat, args.episode_len, args.demo_skip,
-                             args.model_filters, args.model_epochs)
+    key = common.config_hash("contrast_theta0", n_transitions, args.action_repeat, args.episode_len,
+                             args.demo_skip, args.model_filters, args.model_epochs)
     path = cache / f"contrast_theta0_{key}.pt"
     if not path.exists():
         frames_path = cache / f"random_frames_{key}.npz"
@@ -391,8 +422,10 @@ def load_internal_model(path, filters):
     try:
         model.load_state_dict(common.load_torch(path))
     except Exception as err:
-        raise common.DemoError(f"internal model {path}: not a readable model file ({type(err).__name__}); delete it "
-                               "and it is trained again") from None
+        raise common.DemoError(
+            f"internal model {path}: not a readable model file ({type(err).__name__}); delete it "
+            "and it is trained again"
+        ) from None
     return model.eval()
 
 
@@ -409,7 +442,11 @@ class VideoReward:
     ours, the contrast k(e) - k(e_0) of theta' and theta_0 (common.contrast_reward)."""
 
     def __init__(self, name, theta, zeta=None, reference=None, sigma2=None):
-        self.name, self.theta, self.zeta, self.reference, self.sigma2 = name, theta, zeta, reference, sigma2
+        self.name = name
+        self.theta = theta
+        self.zeta = zeta
+        self.reference = reference
+        self.sigma2 = sigma2
 
     def __call__(self, obs, next_frames):
         e = prediction_error(self.theta, obs, next_frames)
@@ -432,7 +469,10 @@ def game_reward(name, info, prev):
 
 def play(env, policy, episodes=1, steps=None, seed=0):
     """The transitions (s_t, next frame) of episodes of `policy` (obs, rng -> action), and the x reached."""
-    rng, obs_t, next_frames, xs = np.random.default_rng(seed), [], [], []
+    rng = np.random.default_rng(seed)
+    obs_t = []
+    next_frames = []
+    xs = []
     for _ in range(episodes):
         states = [env.reset()[0]]
         for _ in range(steps or 10 ** 9):
@@ -460,66 +500,111 @@ def analyse_reward(args, model, demos, reference=None):
     sigma^2 from theta's errors on the held-out video (common.contrast_sigma2)."""
     env = make_env(args)
     held_out = demos[-1]
-    sets = {"expert": (stack(held_out)[:-1], held_out[1:]), "still": play(env, lambda obs, rng: NOOP, steps=300)[0]}
-    sets["random"], random_x = play(env, lambda obs, rng: int(rng.integers(len(ACTIONS))), args.random_episodes)
+    sets = {
+        "expert": (stack(held_out)[:-1], held_out[1:]),
+        "still": play(env, lambda obs, rng: NOOP, steps=300)[0],
+    }
+    sets["random"], random_x = play(
+        env, lambda obs, rng: int(rng.integers(len(ACTIONS))), args.random_episodes
+    )
     env.close()
     expert, still, random_play = (errors_of(model, sets[k]) for k in ("expert", "still", "random"))
     zeta = float(still[:100].min())
-    copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))  # "nothing moves"
-    out = {"zeta": zeta, "expert_error_median": float(np.median(expert)), "random_error_median": float(np.median(random_play)),
-           "still_error_median": float(np.median(still)), "expert_copy_last_median": float(np.median(copy_last)),
-           "random_play_x_mean": float(np.mean(random_x)), "random_play_x_max": int(np.max(random_x))}
+    # the error of predicting "nothing moves" (the last frame again)
+    copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))
+    out = {
+        "zeta": zeta,
+        "expert_error_median": float(np.median(expert)),
+        "random_error_median": float(np.median(random_play)),
+        "still_error_median": float(np.median(still)),
+        "expert_copy_last_median": float(np.median(copy_last)),
+        "random_play_x_mean": float(np.mean(random_x)),
+        "random_play_x_max": int(np.max(random_x)),
+    }
     per_step = {"proposed": [proposed_reward(e, zeta) for e in (expert, random_play, still)],
                 "naive": [naive_reward(e) for e in (expert, random_play, still)]}
     if reference is not None:
         sigma2 = out["sigma2"] = common.contrast_sigma2(expert)
         e0 = [errors_of(reference, sets[k]) for k in ("expert", "random", "still")]
         e = [expert, random_play, still]
-        out["reference_error_median"] = {k: float(np.median(v)) for k, v in zip(("expert", "random", "still"), e0)}
+        out["reference_error_median"] = {
+            k: float(np.median(v)) for k, v in zip(("expert", "random", "still"), e0)
+        }
         per_step["contrast"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
         per_step["theta_alone"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
         per_step["log_likelihood_ratio"] = [common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
         per_step["tanh_log_likelihood_ratio"] = [np.tanh(v) for v in per_step["log_likelihood_ratio"]]
     for name, (re, rr, rs) in per_step.items():
-        out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()), "margin": float(re.mean() - rr.mean()),
-                     "auc": float((re[:, None] > rr[None, :]).mean()), "auc_ties_half": common.auc(re, rr),
-                     "standing_still_300_steps": float(rs.sum())}
-    out["ranking_table"] = common.ranking_table({RANKED[k]: v for k, v in per_step.items()}, nothing="standing still")
+        out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()),
+                     "margin": float(re.mean() - rr.mean()), "auc": float((re[:, None] > rr[None, :]).mean()),
+                     "auc_ties_half": common.auc(re, rr), "standing_still_300_steps": float(rs.sum())}
+    out["ranking_table"] = common.ranking_table(
+        {RANKED[k]: v for k, v in per_step.items()}, nothing="standing still"
+    )
     return out
 
 
-RANKED = {"proposed": "proposed (17) max(0, -e + zeta)", "naive": "naive -e + 1",
-          "contrast": "contrast, as trained: k(e) - k(e_0)", "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
-          "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
-          "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio"}
+RANKED = {
+    "proposed": "proposed (17) max(0, -e + zeta)",
+    "naive": "naive -e + 1",
+    "contrast": "contrast, as trained: k(e) - k(e_0)",
+    "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
+    "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
+    "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio",
+}
 
 
 def write_analysis(exp_dir, args, report, r, train_frames):
-    lines = ["# Super Mario Bros. 1-1: the internal-model reward from the videos\n", "| video | player | x reached | "
-             "flag | frames |", "|---|---|---|---|---|"] + [f"| {i + 1} | {v['player']} | {v['x']} | {v['flag']} | "
-                                                           f"{v['frames']} |" for i, v in enumerate(report)]
-    lines += ["", f"Internal model: trained on {train_frames} transitions; error e (RMS per pixel, intensities 0-1), "
-              f"median: held-out video {r['expert_error_median']:.4f} (predicting 'nothing moves' instead: "
-              f"{r['expert_copy_last_median']:.4f}), standing still {r['still_error_median']:.4f}, random play "
-              f"{r['random_error_median']:.4f} (random play reaches x {r['random_play_x_mean']:.0f} on average, "
-              f"{r['random_play_x_max']} at most).",
-              "", f"zeta (standing still at the start, calibrated): {r['zeta']:.4f} (paper: 0.025)", "",
-              "| reward | held-out expert (mean per step) | random play | margin | expert > random (AUC) | standing "
-              "still, 300 steps (sum) |", "|---|---|---|---|---|---|"]
+    lines = [
+        "# Super Mario Bros. 1-1: the internal-model reward from the videos\n",
+        "| video | player | x reached | " "flag | frames |",
+        "|---|---|---|---|---|",
+    ] + [
+        f"| {i + 1} | {v['player']} | {v['x']} | {v['flag']} | " f"{v['frames']} |"
+        for i, v in enumerate(report)
+    ]
+    lines += [
+        "",
+        f"Internal model: trained on {train_frames} transitions; error e (RMS per pixel, intensities 0-1), "
+        f"median: held-out video {r['expert_error_median']:.4f} (predicting 'nothing moves' instead: "
+        f"{r['expert_copy_last_median']:.4f}), standing still {r['still_error_median']:.4f}, random play "
+        f"{r['random_error_median']:.4f} (random play reaches x {r['random_play_x_mean']:.0f} on average, "
+        f"{r['random_play_x_max']} at most).",
+        "",
+        f"zeta (standing still at the start, calibrated): {r['zeta']:.4f} (paper: 0.025)",
+        "",
+        "| reward | held-out expert (mean per step) | random play | margin | expert > random (AUC) | "
+        "standing "
+        "still, 300 steps (sum) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, label in RANKED.items():
         if name in r:
-            lines.append(f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | "
-                         f"{r[name]['margin']:.4f} | {r[name]['auc']:.3f} | {r[name]['standing_still_300_steps']:.3f} |")
+            lines.append(
+                f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | "
+                f"{r[name]['margin']:.4f} | {r[name]['auc']:.3f} | "
+                f"{r[name]['standing_still_300_steps']:.3f} |"
+            )
     if "sigma2" in r:
-        lines += ["", f"Contrast: sigma = {np.sqrt(r['sigma2']):.4f} (root median squared error of theta, held-out "
-                  f"video); theta_0's median error: held-out video {r['reference_error_median']['expert']:.4f}, "
-                  f"random play {r['reference_error_median']['random']:.4f}, standing still "
-                  f"{r['reference_error_median']['still']:.4f}."]
-    lines += ["", "The same rewards in the table every script writes (AUC with ties counted half; the AUC above "
-              "counts a tie as a loss):", "", r["ranking_table"]]
+        lines += [
+            "",
+            f"Contrast: sigma = {np.sqrt(r['sigma2']):.4f} (root median squared error of theta, held-out "
+            f"video); theta_0's median error: held-out video {r['reference_error_median']['expert']:.4f}, "
+            f"random play {r['reference_error_median']['random']:.4f}, standing still "
+            f"{r['reference_error_median']['still']:.4f}.",
+        ]
+    lines += [
+        "",
+        "The same rewards in the table every script writes (AUC with ties counted half; the AUC above "
+        "counts a tie as a loss):",
+        "",
+        r["ranking_table"],
+    ]
     text = "\n".join(lines) + "\n"
     common.atomic_write(exp_dir / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
-    common.atomic_write(exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(r, indent=1)))
+    common.atomic_write(
+        exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(r, indent=1))
+    )
     return text
 
 
@@ -547,7 +632,8 @@ class ICM(nn.Module):
 
     def losses(self, obs, next_obs, actions):
         """Inverse loss (cross-entropy, mean) and forward loss 0.5 ||phi_hat - phi||^2 per transition."""
-        f1, f2 = self.phi(obs.float() / 255.0), self.phi(next_obs.float() / 255.0)
+        f1 = self.phi(obs.float() / 255.0)
+        f2 = self.phi(next_obs.float() / 255.0)
         inverse = F.cross_entropy(self.inverse(torch.cat([f1, f2], 1)), actions)
         pred = self.forward_model(torch.cat([f1, F.one_hot(actions, len(ACTIONS)).float()], 1))
         return inverse, 0.5 * ((pred - f2) ** 2).sum(1)
@@ -559,8 +645,10 @@ class ActorCritic(nn.Module):
 
     def __init__(self, curiosity=False):
         super().__init__()
-        self.head, self.lstm = conv_head(), nn.LSTMCell(288, 256)
-        self.pi, self.v = nn.Linear(256, len(ACTIONS)), nn.Linear(256, 1)
+        self.head = conv_head()
+        self.lstm = nn.LSTMCell(288, 256)
+        self.pi = nn.Linear(256, len(ACTIONS))
+        self.v = nn.Linear(256, 1)
         self.icm = ICM() if curiosity else None
 
     def forward(self, obs, hc=None):  # obs (1, 4, 42, 42) uint8
@@ -583,69 +671,81 @@ def shared_adam(model, state, lr):
     return optimizer
 
 
-def a3c_update(args, name, local, rollout, bootstrap, video_reward=None):
-    """The A3C loss of one rollout (n-step returns), with the ICM loss for curiosity;
-    `video_reward` (a VideoReward) for the internal-model curves."""
-    obs, actions = torch.as_tensor(np.stack(rollout["obs"])), torch.as_tensor(rollout["actions"])
-    logps, values, entropy = (torch.stack(rollout[k]) for k in ("logp", "value", "entropy"))
-    loss = 0.0
-    if name == "curiosity":
-        inverse, forward = local.icm.losses(obs[:-1], obs[1:], actions)
-        rewards = args.icm_eta * forward.detach().numpy()
-        loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
-    elif video_reward is not None:  # proposed (17) or contrast, from theta' (and theta_0)
-        rewards = video_reward(obs[:-1].numpy(), obs[1:, -1].numpy())
-    else:
-        rewards = np.array(rollout["game"])
-    returns, R = [], bootstrap
+def rollout_rewards(args, name, local, rollout, video_reward=None):
+    """The run's reward r_t of every transition of one rollout, all curves made here; with the ICM loss
+    for curiosity (its forward model's error is the reward). `video_reward`: a VideoReward."""
+    obs = torch.as_tensor(np.stack(rollout["obs"]))
+    if name in ("position", "score"):  # (15) Δposition, (16) Δscore, from the emulator's info
+        infos = rollout["infos"]
+        return np.array([game_reward(name, info, prev) for prev, info in zip(infos, infos[1:])]), 0.0
+    if name == "curiosity":  # r = eta * 0.5 ||phi_hat(s_t, a_t) - phi(s_{t+1})||^2 (ICM)
+        inverse, forward = local.icm.losses(obs[:-1], obs[1:], torch.as_tensor(rollout["actions"]))
+        icm_loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
+        return args.icm_eta * forward.detach().numpy(), icm_loss
+    return video_reward(obs[:-1].numpy(), obs[1:, -1].numpy()), 0.0  # (17) proposed, or the contrast
+
+
+def a3c_loss(args, rollout, rewards, bootstrap):
+    """The A3C loss of one rollout: n-step returns R_t = r_t + gamma R_{t+1} (R_n = the bootstrap value),
+    advantage R_t - V(s_t), policy gradient, value regression and entropy bonus. Returns the loss and
+    the sums of its terms (policy_loss, value_loss, entropy) for metrics.csv."""
+    logps = torch.stack(rollout["logp"])
+    values = torch.stack(rollout["value"])
+    entropy = torch.stack(rollout["entropy"])
+    returns = []
+    R = bootstrap
     for r in rewards[::-1]:
         R = float(r) + args.gamma * R
         returns.append(R)
     advantage = torch.tensor(returns[::-1], dtype=torch.float32) - values
-    loss = loss + (-(logps * advantage.detach()).sum() + 0.5 * (advantage ** 2).sum()
-                   - args.entropy_coef * entropy.sum())
-    return loss, float(np.sum(rewards))
+    policy_loss = -(logps * advantage.detach()).sum()
+    value_loss = 0.5 * (advantage ** 2).sum()
+    loss = policy_loss + value_loss - args.entropy_coef * entropy.sum()
+    return loss, (float(policy_loss), float(value_loss), float(entropy.sum()))
 
 
-def a3c_worker(rank, unit, shared, adam_state, counter, stop, errors):
-    """One Hogwild worker: rollouts on its own emulator, gradients applied to the shared model."""
+def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors):
+    """One Hogwild worker: rollouts on its own emulator, gradients applied to the shared model; the
+    sums of each interval's rewards and loss terms go to `stats` for the evaluator's metrics.csv."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us through `stop`
     try:
         common.init_worker()
-        args, name = unit["args"], unit["reward"]
-        common.seed_everything(unit["seed"] * 1000 + rank)
-        env, local = make_env(args), ActorCritic(name == "curiosity")
+        common.seed_everything(run.seed * 1000 + rank)
+        env = make_env(args)
+        local = ActorCritic(run.reward == "curiosity")
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
         device = common.pick_device(args.device)
         video_reward = None
-        if name == "proposed":
-            theta = load_internal_model(unit["model"], args.model_filters).to(device)
-            video_reward = VideoReward(name, theta, zeta=unit["zeta"])
-        elif name == "contrast":
-            theta_path, reference_path, sigma2 = unit["model"]
-            theta, reference = (load_internal_model(p, args.model_filters).to(device)
-                                for p in (theta_path, reference_path))
-            video_reward = VideoReward(name, theta, reference=reference, sigma2=sigma2)
-        (obs, info), hc, done = env.reset(), None, False
+        if run.reward == "proposed":  # calibration: zeta
+            theta = load_internal_model(run.model, args.model_filters).to(device)
+            video_reward = VideoReward(run.reward, theta, **run.calibration)
+        elif run.reward == "contrast":  # calibration: sigma^2
+            theta, reference = (load_internal_model(p, args.model_filters).to(device) for p in run.model)
+            video_reward = VideoReward(run.reward, theta, reference=reference, **run.calibration)
+        obs, info = env.reset()
+        hc = None
+        done = False
         while not stop.is_set() and counter.value < args.total_timesteps:
             local.load_state_dict(shared.state_dict())
             hc = None if hc is None else (hc[0].detach(), hc[1].detach())
-            rollout = {"obs": [obs], "actions": [], "logp": [], "value": [], "entropy": [], "game": []}
+            rollout = {"obs": [obs], "infos": [info], "actions": [], "logp": [], "value": [], "entropy": []}
             for _ in range(args.rollout_len):
                 logits, value, hc = local(torch.as_tensor(obs[None]), hc)
                 dist = torch.distributions.Categorical(logits=logits[0])
                 action = dist.sample()
-                obs, _, terminated, truncated, next_info = env.step(int(action))
-                game = game_reward(name, next_info, info) if name in ("position", "score") else 0.0
-                info, done = next_info, terminated or truncated
-                for key, v in (("obs", obs), ("actions", int(action)), ("logp", dist.log_prob(action)),
-                               ("value", value[0]), ("entropy", dist.entropy()), ("game", game)):
+                obs, _, terminated, truncated, info = env.step(int(action))
+                done = terminated or truncated
+                for key, v in (("obs", obs), ("infos", info), ("actions", int(action)),
+                               ("logp", dist.log_prob(action)), ("value", value[0]),
+                               ("entropy", dist.entropy())):
                     rollout[key].append(v)
                 if done:
                     break
             with torch.no_grad():  # a lost life ends the return; a cut episode (time limit) is bootstrapped
                 bootstrap = 0.0 if done and not truncated else float(local(torch.as_tensor(obs[None]), hc)[1])
-            loss, _ = a3c_update(args, name, local, rollout, bootstrap, video_reward)
+            rewards, icm_loss = rollout_rewards(args, run.reward, local, rollout, video_reward)
+            loss, terms = a3c_loss(args, rollout, rewards, bootstrap)
+            loss = icm_loss + loss
             local.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(local.parameters(), 40.0)  # noreward-rl: 40
@@ -654,18 +754,29 @@ def a3c_worker(rank, unit, shared, adam_state, counter, stop, errors):
             optimizer.step()
             with counter.get_lock():
                 counter.value += len(rollout["actions"])
+            with stats.get_lock():
+                for i, v in enumerate((len(rollout["actions"]), float(np.sum(rewards)), *terms)):
+                    stats[i] += v
             if done:
-                (obs, info), hc, done = env.reset(), None, False
+                obs, info = env.reset()
+                hc = None
+                done = False
         env.close()
     except BaseException:
         errors.put(f"worker {rank}: {traceback.format_exc()}")
         stop.set()
 
 
+# what the workers sum over each evaluation interval, for the evaluator's metrics.csv
+STATS = ["steps", "reward", "policy_loss", "value_loss", "entropy"]
+
+
 def greedy_episode(env, ac, stuck_limit=200):
     """Score: the furthest x Mario reaches with greedy actions. Game and policy are deterministic: one
     episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x."""
-    (obs, info), hc, since = env.reset(), None, 0
+    obs, info = env.reset()
+    hc = None
+    since = 0
     best = info["x_pos"]
     with torch.no_grad():
         while True:
@@ -676,26 +787,40 @@ def greedy_episode(env, ac, stuck_limit=200):
                 return best, bool(info["flag_get"])
 
 
-def a3c_evaluator(unit, shared, counter, stop, errors):
-    """Evaluates a snapshot of the shared policy each time the workers pass eval-every steps."""
+def a3c_evaluator(args, run, shared, counter, stats, stop, errors):
+    """Evaluates a snapshot of the shared policy each time the workers pass eval-every steps; logs the
+    interval's mean reward and loss terms per agent step from the workers' `stats`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         common.init_worker()
-        args = unit["args"]
-        env, ac = make_env(args), ActorCritic(unit["reward"] == "curiosity")
-        log = common.MetricsLog(unit["out"], ["step", "score", "flag", "snapshot_step", "seconds", "sps"])
-        start, last = time.time(), (0, time.time())
+        env = make_env(args)
+        ac = ActorCritic(run.reward == "curiosity")
+        log = common.MetricsLog(
+            run.out,
+            ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss", "entropy",
+             "seconds", "sps"],
+        )
+        start = time.time()
+        last_step = 0
+        last_time = start
         for step in sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps}):
             while counter.value < step and not stop.is_set():
                 time.sleep(0.05)
             if counter.value < step:
                 return  # stopped: the rows so far stay in metrics.partial.csv
-            snapshot, now = counter.value, time.time()
+            snapshot = counter.value
+            now = time.time()
             ac.load_state_dict(shared.state_dict())
+            with stats.get_lock():
+                sums = dict(zip(STATS, stats[:]))
+                stats[:] = [0.0] * len(STATS)
+            steps = sums.pop("steps") or float("nan")
+            means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
             x, flag = greedy_episode(env, ac)
-            log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot, seconds=round(now - start, 1),
-                    sps=(snapshot - last[0]) / max(now - last[1], 1e-9))
-            last = (snapshot, now)
+            log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot, **means,
+                    seconds=round(now - start, 1), sps=(snapshot - last_step) / max(now - last_time, 1e-9))
+            last_step = snapshot
+            last_time = now
         log.finish()
         env.close()
     except BaseException:
@@ -703,18 +828,22 @@ def a3c_evaluator(unit, shared, counter, stop, errors):
         stop.set()
 
 
-def train_run(unit, bar=None):
+def train_run(args, run, bar=None):
     """One (reward, seed) A3C run: `workers` Hogwild processes and the evaluator. Ctrl-C or an
     error in any of them stops them all (no orphans); the evaluated rows stay on disk."""
-    args = unit["args"]
     ctx = torch.multiprocessing.get_context("spawn")
     common.one_blas_thread_per_child()
-    common.seed_everything(unit["seed"])
-    shared = ActorCritic(unit["reward"] == "curiosity").share_memory()
-    state, counter, stop, errors = shared_adam_state(shared), ctx.Value("l", 0), ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=a3c_worker, args=(r, unit, shared, state, counter, stop, errors), daemon=True)
-             for r in range(args.workers)]
-    procs.append(ctx.Process(target=a3c_evaluator, args=(unit, shared, counter, stop, errors), daemon=True))
+    common.seed_everything(run.seed)
+    shared = ActorCritic(run.reward == "curiosity").share_memory()
+    state = shared_adam_state(shared)
+    counter = ctx.Value("l", 0)
+    stats = ctx.Array("d", len(STATS))
+    stop = ctx.Event()
+    errors = ctx.Queue()
+    procs = [ctx.Process(target=a3c_worker, args=(r, args, run, shared, state, counter, stats, stop, errors),
+                         daemon=True) for r in range(args.workers)]
+    procs.append(ctx.Process(target=a3c_evaluator, args=(args, run, shared, counter, stats, stop, errors),
+                             daemon=True))
     for p in procs:
         p.start()
     seen = 0
@@ -725,10 +854,10 @@ def train_run(unit, bar=None):
                 bar.update(min(counter.value, args.total_timesteps) - seen)
                 seen = min(counter.value, args.total_timesteps)
             if not errors.empty():
-                raise RuntimeError(f"{unit['reward']} seed {unit['seed']}: {errors.get()}")
+                raise RuntimeError(f"{run.reward} seed {run.seed}: {errors.get()}")
         failed = [p.exitcode for p in procs if p.exitcode != 0]
         if failed:
-            raise RuntimeError(f"{unit['reward']} seed {unit['seed']}: a process died (exit codes {failed})")
+            raise RuntimeError(f"{run.reward} seed {run.seed}: a process died (exit codes {failed})")
     finally:
         stop.set()
         for p in procs:
@@ -743,10 +872,11 @@ def train_run(unit, bar=None):
 # ---------------------------------------------------------------------------
 def prepare_reward(args, cache, exp_dir):
     """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
-    and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the model each curve reads."""
+    and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the models each curve reads
+    with their constants, and the videos' report."""
     demos, demo_key, report = expert_data(args, cache)
     path = train_internal_model(args, cache, demos, demo_key)
-    reference = train_reference(args, cache, demos) if "contrast" in args.reward_list else None
+    reference = train_reference(args, cache, demos) if "contrast" in args.rewards else None
     names = [path.name, reference.name if reference else ""]
     analysis = exp_dir / "reward_analysis.json"
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
@@ -756,8 +886,10 @@ def prepare_reward(args, cache, exp_dir):
         theta0 = load_internal_model(reference, args.model_filters).to(device) if reference else None
         results = dict(analyse_reward(args, model, demos, theta0), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
-    models = {"proposed": path, "contrast": (path, reference, results.get("sigma2"))}
-    return models, results["zeta"], report
+    # curve -> (model file(s), the reward's constants)
+    models = {"proposed": (path, {"zeta": results["zeta"]}),
+              "contrast": ((path, reference), {"sigma2": results.get("sigma2")})}
+    return models, report
 
 
 def main(args):
@@ -766,29 +898,43 @@ def main(args):
         require_mario()
         torch.set_num_threads(os.cpu_count() or 1)
         signal.signal(signal.SIGTERM, common.sigterm_as_interrupt)
-        models, zeta, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
+        models, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
-        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
-        bar = common.tqdm(total=len(units) * args.total_timesteps, desc=f"{len(units)} A3C runs", unit="step",
+
+        def model_for(name, seed):
+            return models.get(name, (None, {}))
+
+        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        bar = common.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs", unit="step",
                           mininterval=2 if sys.stderr.isatty() else 30)
-        for unit in units:
-            bar.set_postfix_str(f"{unit['reward']} seed {unit['seed']}")
-            train_run(dict(unit, zeta=zeta), bar)
+        for run in runs:
+            bar.set_postfix_str(f"{run.reward} seed {run.seed}")
+            train_run(args, run, bar)
         bar.close()
-    runs = common.gather_runs(exp_dir, args.reward_list)
-    if not runs:
+    finished = common.gather_runs(exp_dir, args.rewards)
+    if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
     levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
     text = common.plot_and_summarise(
-        exp_dir, runs, LABELS, levels,
-        "x position reached", "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
-        bounds=(0.0, np.inf), note=f"Score: the furthest x of one greedy episode (deterministic), after "
+        exp_dir,
+        finished,
+        LABELS,
+        levels,
+        "x position reached",
+        "Super Mario Bros. 1-1: performance of A3C with each reward",
+        lower_is_better=False,
+        bounds=(0.0, np.inf),
+        note=f"Score: the furthest x of one greedy episode (deterministic), after "
         f"{args.total_timesteps} agent steps of A3C with {args.workers} workers. reward_analysis.md: the "
-        "internal model's reward on expert and random play.")
-    rows = [f"| {LABELS[n]} | {s.mean():.0f} | {s[:, :len(st) // 2 + 1].mean():.0f} |" for n, (st, s) in runs.items()]
-    text += ("\nHow fast each curve learns: x reached, averaged over the evaluations (and seeds)\n\n| curve | all "
-             "evaluations | the first half of the run |\n|---|---|---|\n" + "\n".join(rows) + "\n")
+        "internal model's reward on expert and random play.",
+    )
+    rows = [f"| {LABELS[name]} | {scores.mean():.0f} | {scores[:, :len(steps) // 2 + 1].mean():.0f} |"
+            for name, (steps, scores) in finished.items()]
+    text += (
+        "\nHow fast each curve learns: x reached, averaged over the evaluations (and seeds)\n\n| curve | all "
+        "evaluations | the first half of the run |\n|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
     common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")

@@ -1,4 +1,4 @@
-"""Mover with obstacle: a point agent reaches a target around an obstacle, rewarded by an internal model (DDPG).
+"""Mover with obstacle: a point agent reaches a target past an obstacle, rewarded by an internal model (DDPG).
 
 Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for
 Reward Shaping", Section "Mover with Obstacle" and its figure "Performance for mover
@@ -12,6 +12,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -22,9 +23,14 @@ import torch.nn.functional as F
 
 import common
 
-CURVES = ["dense", "proposed", "proposed_pos", "contrast"]
-LABELS = {"dense": "dense (9)", "proposed": "proposed, next state (10)",
-          "proposed_pos": "proposed, next position (11)", "contrast": "contrast: theta vs random-play theta_0"}
+Curve = Literal["dense", "proposed", "proposed_pos", "contrast"]
+CURVES = get_args(Curve)
+LABELS = {
+    "dense": "dense (9)",
+    "proposed": "proposed, next state (10)",
+    "proposed_pos": "proposed, next position (11)",
+    "contrast": "contrast: theta vs random-play theta_0",
+}
 
 
 # ---------------------------------------------------------------------------
@@ -34,20 +40,20 @@ LABELS = {"dense": "dense (9)", "proposed": "proposed, next state (10)",
 class Args:
     exp_name: str = "mover"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
-    rewards: str = "all"
-    """comma list of curves to train (dense, proposed, proposed_pos, contrast) or 'all'"""
-    seeds: str = "1"
-    """comma list of seeds; each (reward, seed) is one independent run"""
+    rewards: tuple[Curve | Literal["all"], ...] = ("all",)
+    """curves to train, or all"""
+    seeds: tuple[int, ...] = (1,)
+    """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 40000
     """environment steps per RL run (the paper does not state its budget)"""
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = os.cpu_count() or 1
     """how many runs in parallel (one process and one core each)"""
-    device: str = "auto"
-    """auto, cpu or cuda (the nets here are small: cpu is usually fastest)"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where the networks run (they are small: cpu is usually fastest)"""
     demos: str = ""
-    """npz file of state trajectories ('states', (episodes, steps, 12), with 'lengths') instead of the generated ones"""
+    """npz file of states ('states', (episodes, steps, 12), and 'lengths') instead of the generated ones"""
     record_demos: str = ""
     """open a window, record demonstrations guided with the mouse into this npz file, and exit"""
     plot_only: bool = False
@@ -61,15 +67,15 @@ class Args:
     n_demos: int = 800
     """demonstrations made by the human-like demonstrator (paper: 800 human-guided)"""
     # internal models
-    model_input: str = "position"
-    """what theta reads: 'history' = the last model-window full states (paper), 'position' = s_t without the velocity"""
+    model_input: Literal["position", "history"] = "position"
+    """what theta reads: s_t without the velocity, or the last model-window full states (paper)"""
     model_window: int = 4
     """states the LSTM sees with --model-input history"""
     model_epochs: int = 5
     """training epochs of each internal model"""
     # rewards
     sigma_quantile: float = 0.5
-    """sigma of the Gaussian reward: the held-out expert error at this quantile gets reward 0.5 (paper: sigma fixed)"""
+    """sigma of the Gaussian reward: the held-out expert error at this quantile is paid 0.5 (paper: fixed)"""
     # DDPG
     gamma: float = 0.9
     """discount factor (not stated in the paper)"""
@@ -95,21 +101,11 @@ class Args:
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
 
-    @property
-    def reward_list(self):
-        return common.parse_list(self.rewards, CURVES, "rewards")
-
-    @property
-    def seed_list(self):
-        return common.parse_seeds(self.seeds)
-
-    def validate(self):
-        """Checks of this script's own options; common.check_contract checks the shared ones."""
+    def __post_init__(self):
+        common.check_args(self, CURVES)
         for name in ("n_demos", "model_window", "model_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
-        if self.model_input not in ("history", "position"):
-            raise ValueError("--model-input must be history or position")
         if not 0 < self.sigma_quantile < 1:
             raise ValueError("--sigma-quantile must be in (0, 1)")
 
@@ -121,9 +117,15 @@ RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", 
 # Environment: a point agent in a walled arena, a target and a circular obstacle (pymunk)
 # ---------------------------------------------------------------------------
 ARENA = 100.0  # pymunk units; the state is in arena units (divided by ARENA)
-AGENT_R, TARGET_R, OBSTACLE_R = 2.0, 3.0, 12.0
-DT, MAX_SPEED, GAIN = 0.1, 20.0, 5.0  # 2 units per step at most
-AGENT, OBSTACLE, TARGET = 1, 2, 3  # pymunk collision types
+AGENT_R = 2.0
+TARGET_R = 3.0
+OBSTACLE_R = 12.0
+DT = 0.1  # 2 units per step at most
+MAX_SPEED = 20.0
+GAIN = 5.0
+AGENT = 1  # pymunk collision types
+OBSTACLE = 2
+TARGET = 3
 POSITION = [0, 1, 4, 5, 6, 7, 8, 9, 10, 11]  # s without the velocity
 
 
@@ -147,7 +149,12 @@ class MoverEnv(gym.Env):
     def _build(self, agent, target, obstacle):
         self.space = space = pymunk.Space()
         corners = [(0, 0), (ARENA, 0), (ARENA, ARENA), (0, ARENA)]
-        space.add(*[pymunk.Segment(space.static_body, a, b, 1.0) for a, b in zip(corners, corners[1:] + corners[:1])])
+        space.add(
+            *[
+                pymunk.Segment(space.static_body, a, b, 1.0)
+                for a, b in zip(corners, corners[1:] + corners[:1])
+            ]
+        )
         self.body = pymunk.Body(1.0, float("inf"))
         self.body.position = tuple(agent)
         shape = pymunk.Circle(self.body, AGENT_R)
@@ -155,21 +162,25 @@ class MoverEnv(gym.Env):
         obstacle_shape = pymunk.Circle(space.static_body, OBSTACLE_R, tuple(obstacle))
         obstacle_shape.collision_type = OBSTACLE
         target_shape = pymunk.Circle(space.static_body, TARGET_R, tuple(target))
-        target_shape.collision_type, target_shape.sensor = TARGET, True
+        target_shape.collision_type = TARGET
+        target_shape.sensor = True
         space.add(self.body, shape, obstacle_shape, target_shape)
         self.events = set()
         space.on_collision(AGENT, OBSTACLE, begin=lambda *_: self.events.add("collision"))
         space.on_collision(AGENT, TARGET, begin=lambda *_: self.events.add("success"))
-        self.target, self.obstacle = np.array(target), np.array(obstacle)
+        self.target = np.array(target)
+        self.obstacle = np.array(obstacle)
 
     def _obs(self):
-        p, v = np.array(self.body.position), np.array(self.body.velocity) * DT
+        p = np.array(self.body.position)
+        v = np.array(self.body.velocity) * DT
         return (np.concatenate([p, v, self.target, self.obstacle, p - self.target, p - self.obstacle]) / ARENA
                 ).astype(np.float32)
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
-        rng, margin = self.np_random, 5.0
+        rng = self.np_random
+        margin = 5.0
         while True:  # three places that do not overlap, the obstacle away from the walls
             obstacle = rng.uniform(30, 70, 2)
             agent, target = rng.uniform(8, ARENA - 8, (2, 2))
@@ -191,7 +202,8 @@ class MoverEnv(gym.Env):
         speed = np.linalg.norm(velocity)
         self.body.velocity = tuple(velocity * min(1.0, MAX_SPEED / max(speed, 1e-9)))
         self.space.step(DT)
-        obs, info = self._obs(), self._info()
+        obs = self._obs()
+        info = self._info()
         reward = dense_reward(obs)
         return obs, reward, info["success"] or info["collision"], False, info
 
@@ -200,17 +212,16 @@ class MoverEnv(gym.Env):
         img = np.full((size, size, 3), 255, dtype=np.uint8)
         ys, xs = np.mgrid[0:size, 0:size]
         world = np.stack([(xs + 0.5), (size - ys - 0.5)], -1) * ARENA / size
-        for center, radius, color in ((self.obstacle, OBSTACLE_R, (230, 190, 30)), (self.target, TARGET_R, (220, 30, 30)),
-                                      (np.array(self.body.position), AGENT_R, (40, 90, 200))):
+        for center, radius, color in (
+            (self.obstacle, OBSTACLE_R, (230, 190, 30)),
+            (self.target, TARGET_R, (220, 30, 30)),
+            (np.array(self.body.position), AGENT_R, (40, 90, 200)),
+        ):
             img[np.linalg.norm(world - center, axis=-1) < radius] = color
         return img
 
 
 gym.register("InternalModelMover-v0", entry_point=MoverEnv, max_episode_steps=500)
-
-
-def make_env(args):
-    return gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
 
 
 # ---------------------------------------------------------------------------
@@ -222,20 +233,26 @@ class HumanLikeDemonstrator:
     now and then pausing. The agent follows the pointer (the position command)."""
 
     def __init__(self, env, rng):
-        self.env, self.rng = env, rng
+        self.env = env
+        self.rng = rng
         self.pointer = np.array(env.body.position)
         self.speed = rng.uniform(0.8, 1.8)  # units per step: slower than the agent's top speed
-        d, r = env.target - self.pointer, env.obstacle - self.pointer
+        d = env.target - self.pointer
+        r = env.obstacle - self.pointer
         shorter = -np.sign(d[0] * r[1] - d[1] * r[0]) or 1.0  # the side of the obstacle nearer the line
         self.side = shorter if rng.random() < 0.8 else -shorter
         self.clearance = OBSTACLE_R + AGENT_R + rng.uniform(4.0, 8.0)
-        self.wobble, self.pause = np.zeros(2), 0
+        self.wobble = np.zeros(2)
+        self.pause = 0
 
     def heading(self):
         """Unit direction: at the target, or past the obstacle along a tangent of a circle
         of radius `clearance` around it while the straight line would come too close."""
-        p, tgt, obs = self.pointer, self.env.target, self.env.obstacle
-        d, r = tgt - p, obs - p
+        p = self.pointer
+        tgt = self.env.target
+        obs = self.env.obstacle
+        d = tgt - p
+        r = obs - p
         t = np.clip(r @ d / max(d @ d, 1e-9), 0, 1)
         if np.linalg.norm(p + t * d - obs) > self.clearance:
             return d / max(np.linalg.norm(d), 1e-9)
@@ -259,8 +276,10 @@ class HumanLikeDemonstrator:
 
 def generate_demos(args, seed=12345):
     """Demonstrations, states only: (E, T_max, 12) padded, and lengths (E,)."""
-    env, rng = MoverEnv(), np.random.default_rng(seed)
-    episodes, outcomes = [], []
+    env = MoverEnv()
+    rng = np.random.default_rng(seed)
+    episodes = []
+    outcomes = []
     for i in range(args.n_demos):
         states, info = demonstrate(env, seed + i, rng, args.episode_len)
         episodes.append(states)
@@ -283,7 +302,9 @@ def demonstrate(env, seed, rng, steps):
 def random_play(args, episodes, seed, still=False):
     """Episodes of uniformly random position commands (theta_0's data: no expert), or of doing
     nothing (the command is the agent's own position, `still`); states only, a list."""
-    env, rng, out = MoverEnv(), np.random.default_rng(seed), []
+    env = MoverEnv()
+    rng = np.random.default_rng(seed)
+    out = []
     for i in range(episodes):
         states = [env.reset(seed=seed + i)[0]]
         for _ in range(args.episode_len):
@@ -309,24 +330,29 @@ class DemoRecorder:
 
     Every tick steps the env with the pointer as the position command; a finished episode
     (success, collision or time limit) is appended to FILE at once (atomically) and a new
-    one starts; an existing FILE is continued. Close the window to stop. Tests drive on_move and tick with synthetic events."""
+    one starts; an existing FILE is continued. Close the window to stop. Tests drive on_move and
+    tick with synthetic events."""
 
     def __init__(self, path, args, figure=None, seed=0):
         import matplotlib.pyplot as plt
 
-        self.path, self.args, self.env = Path(path), args, MoverEnv()
+        self.path = Path(path)
+        self.args = args
+        self.env = MoverEnv()
         self.fig = figure or plt.figure(figsize=(5, 5))
         self.ax = self.fig.add_axes([0, 0, 1, 1], xlim=(0, ARENA), ylim=(0, ARENA), aspect="equal")
         self.ax.set_axis_off()
         # an existing file is continued, never overwritten
         self.episodes = common.load_demos(self.path, dim=12) if self.path.exists() else []
-        self.seed, self.pointer = seed, None
+        self.seed = seed
+        self.pointer = None
         self.fig.canvas.mpl_connect("motion_notify_event", self.on_move)
         self.new_episode()
 
     def new_episode(self):
         obs, _ = self.env.reset(seed=self.seed + len(self.episodes))
-        self.states, self.pointer = [obs], np.array(self.env.body.position)
+        self.states = [obs]
+        self.pointer = np.array(self.env.body.position)
         self.ax.clear()
         self.ax.set_xlim(0, ARENA), self.ax.set_ylim(0, ARENA), self.ax.set_axis_off()
         import matplotlib.patches as patches
@@ -357,8 +383,10 @@ class DemoRecorder:
         import matplotlib.pyplot as plt
 
         if plt.get_backend().lower() in ("agg", "pdf", "svg", "ps", "cairo", "template"):
-            raise SystemExit(f"error: --record-demos needs a window, and matplotlib has no interactive backend "
-                             f"here ({plt.get_backend()}); run it on a desktop (or set MPLBACKEND=TkAgg)")
+            raise SystemExit(
+                f"error: --record-demos needs a window, and matplotlib has no interactive backend "
+                f"here ({plt.get_backend()}); run it on a desktop (or set MPLBACKEND=TkAgg)"
+            )
         timer = self.fig.canvas.new_timer(interval=int(DT * 1000))
         timer.add_callback(self.tick)
         timer.start()
@@ -416,11 +444,12 @@ def expert_data(args, cache):
 
 
 def train_models(args, cache, needed):
-    """Train (or load) theta and theta'; returns {name: (path, sigma)}, and for the contrast
-    curve (theta, theta_0, sigma^2)."""
+    """Train (or load) theta and theta'; returns {curve: (model file(s), the reward's constants)}: sigma
+    of the Gaussian from held-out expert errors; the contrast curve's (theta, theta_0) and sigma^2."""
     episodes, demo_key = expert_data(args, cache)
     held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
-    train, test = episodes[:-held_out] or episodes, episodes[-held_out:]
+    train = episodes[:-held_out] or episodes
+    test = episodes[-held_out:]
     out = {}
     names = needed - {"dense", "contrast"} | ({"proposed"} if "contrast" in needed else set())
     for name in sorted(names):
@@ -430,11 +459,20 @@ def train_models(args, cache, needed):
             common.seed_everything(0)
             inputs, window = model_inputs(args, train)
             x, y = common.make_windows(train, window, inputs=inputs)
-            flat_in, flat_out = np.concatenate(inputs), np.concatenate(train)[:, OUTPUTS[name]]
-            mean, std = flat_out.mean(0), flat_out.std(0) + 1e-6
-            model = InternalModel(flat_in.shape[1], len(OUTPUTS[name]), flat_in.mean(0), flat_in.std(0) + 1e-6, mean, std)
-            losses = common.fit(model, x, ((y[:, OUTPUTS[name]] - mean) / std).astype(np.float32), args.model_epochs,
-                                desc=f"train {name}")
+            flat_in = np.concatenate(inputs)
+            flat_out = np.concatenate(train)[:, OUTPUTS[name]]
+            mean = flat_out.mean(0)
+            std = flat_out.std(0) + 1e-6
+            model = InternalModel(
+                flat_in.shape[1], len(OUTPUTS[name]), flat_in.mean(0), flat_in.std(0) + 1e-6, mean, std
+            )
+            losses = common.fit(
+                model,
+                x,
+                ((y[:, OUTPUTS[name]] - mean) / std).astype(np.float32),
+                args.model_epochs,
+                desc=f"train {name}",
+            )
             print(f"{name}: trained on {len(x)} transitions, final loss {losses[-1]:.4f}")
             common.save_torch(path, model.state_dict())
         model = load_model(path)
@@ -444,7 +482,7 @@ def train_models(args, cache, needed):
         # Gaussian reward exp(-e / 2 sigma^2) = 0.5 at the chosen quantile of held-out expert errors
         sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
         print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
-        out[name] = (path, sigma)
+        out[name] = (path, {"sigma": sigma})
     if "contrast" in needed:
         out["contrast"] = train_reference(args, cache, out["proposed"][0], train, test)
     return out
@@ -460,9 +498,12 @@ def train_reference(args, cache, theta_path, train, test):
     path = cache / f"contrast_theta0_{key}.pt"
     theta = load_model(theta_path)
     if not path.exists():
-        random_path = cache / f"random_states_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
+        random_path = (
+            cache / f"random_states_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
+        )
         if not random_path.exists():  # cached like the demos
-            episodes, seed = [], 54321
+            episodes = []
+            seed = 54321
             while sum(len(e) - 1 for e in episodes) < n_transitions:
                 episodes += random_play(args, 1, seed + len(episodes))
             states, lengths = pad(episodes)
@@ -471,7 +512,9 @@ def train_reference(args, cache, theta_path, train, test):
         common.seed_everything(0)
         inputs, window = model_inputs(args, episodes)
         x, y = common.make_windows(episodes, window, inputs=inputs)
-        reference = InternalModel(theta.lstm.input_size, 12, theta.in_mean, theta.in_std, theta.mean, theta.std)
+        reference = InternalModel(
+            theta.lstm.input_size, 12, theta.in_mean, theta.in_std, theta.mean, theta.std
+        )
         start = time.time()
         losses = common.fit(reference, x, ((y - theta.mean.numpy()) / theta.std.numpy()).astype(np.float32),
                             args.model_epochs, desc="train theta_0")
@@ -481,13 +524,17 @@ def train_reference(args, cache, theta_path, train, test):
     inputs, window = model_inputs(args, test)
     x, y = common.make_windows(test, window, inputs=inputs)
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
-    print(f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert episodes)")
-    return theta_path, path, sigma2
+    print(
+        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
+        "episodes)"
+    )
+    return (theta_path, path), {"sigma2": sigma2}
 
 
 def load_model(path):
     state = common.load_torch(path)
-    n_in, n_out = len(state["in_mean"]), len(state["mean"])
+    n_in = len(state["in_mean"])
+    n_out = len(state["mean"])
     model = InternalModel(n_in, n_out, np.zeros(n_in), np.ones(n_in), np.zeros(n_out), np.ones(n_out))
     model.load_state_dict(state)
     return model.eval()
@@ -501,31 +548,61 @@ def dense_reward(next_obs):
     return -float(np.linalg.norm(next_obs[8:10])) + float(np.linalg.norm(next_obs[10:12]))
 
 
-class ShapedReward:
-    """(10) r = exp(-||s_{t+1} - theta(s_t)|| / 2 sigma1^2) and (11) the same with theta',
-    the next position; keeps the agent's own recent states (the model's window). The
-    contrast curve also reads theta_0 and sigma^2 (common.contrast_reward)."""
+class ShapedReward(gym.Wrapper):
+    """Replaces the env's reward by (10) r = exp(-||s_{t+1} - theta(s_t)|| / 2 sigma1^2) or (11) the same with
+    theta', the next position; keeps the agent's own recent states (the model's window). The contrast curve
+    also reads theta_0 and sigma^2 (common.contrast_reward). The dense curve (9) keeps the env's reward."""
 
-    def __init__(self, name, args, model=None, sigma=1.0, reference=None, sigma2=1.0):
-        self.name, self.args, self.model, self.sigma = name, args, model, sigma
-        self.reference, self.sigma2 = reference, sigma2
+    def __init__(self, env, name, args, model=None, sigma=1.0, reference=None, sigma2=1.0):
+        super().__init__(env)
+        self.name = name
+        self.args = args
+        self.model = model
+        self.sigma = sigma
+        self.reference = reference
+        self.sigma2 = sigma2
 
-    def reset(self, obs):
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.obs = obs
         self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
+        return obs, info
+
+    def step(self, action):
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2)
+            reward = float(common.contrast_reward(*self.error(self.obs, next_obs), self.sigma2))
+        elif self.name != "dense":  # (10), (11): r = exp(-e / 2 sigma^2)
+            reward = -float(common.psi_gaussian(self.error(self.obs, next_obs), self.sigma))
+        self.obs = next_obs
+        return next_obs, reward, terminated, truncated, info
 
     def error(self, obs, next_obs):
-        window = np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
+        """e = ||s_{t+1} - theta(s_t)|| (of the target the model predicts); (e, e_0) for the contrast."""
+        window = (
+            np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
+        )
         self.history.append(next_obs)
         if self.name == "contrast":  # theta and theta_0 both predict the next state
-            return [float(prediction_error(m, window, next_obs[None])[0]) for m in (self.model, self.reference)]
+            return [
+                float(prediction_error(m, window, next_obs[None])[0]) for m in (self.model, self.reference)
+            ]
         return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
 
-    def __call__(self, obs, action, next_obs):
-        if self.name == "dense":
-            return dense_reward(next_obs)
-        if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2)
-            return float(common.contrast_reward(*self.error(obs, next_obs), self.sigma2))
-        return -float(common.psi_gaussian(self.error(obs, next_obs), self.sigma))
+
+def make_env(args, run=None):
+    """The arena; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded) and
+    the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+    env = gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
+    if run is None:
+        return env
+    if run.reward == "contrast":
+        theta, reference = (load_model(path) for path in run.model)
+        env = ShapedReward(env, run.reward, args, theta, reference=reference, **run.calibration)
+    else:
+        model = load_model(run.model) if run.model else None
+        env = ShapedReward(env, run.reward, args, model, **run.calibration)
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
@@ -534,7 +611,11 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
     position). Writes reward_analysis.md; returns its rows' numbers."""
     expert = [demonstrate(MoverEnv(), seed + i, np.random.default_rng(seed + i), args.episode_len)[0]
               for i in range(episodes)]
-    sets = [expert, random_play(args, episodes, seed + 1000), random_play(args, episodes, seed + 2000, still=True)]
+    sets = [
+        expert,
+        random_play(args, episodes, seed + 1000),
+        random_play(args, episodes, seed + 2000, still=True),
+    ]
 
     def errors(model, outputs):
         out = []
@@ -546,22 +627,28 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
 
     rewards = {}
     for name in ("proposed", "proposed_pos"):
-        if name in models and name in args.reward_list:
-            path, sigma = models[name]
+        if name in models and name in args.rewards:
+            path, calibration = models[name]
+            sigma = calibration["sigma"]
             e = errors(load_model(path), OUTPUTS[name])
             rewards[f"{LABELS[name]}: exp(-e / 2 sigma^2), sigma = {sigma:.3f}"] = [
                 -common.psi_gaussian(v, sigma) for v in e]
     if "contrast" in models:
-        theta_path, reference_path, sigma2 = models["contrast"]
+        (theta_path, reference_path), calibration = models["contrast"]
+        sigma2 = calibration["sigma2"]
         e = errors(load_model(theta_path), OUTPUTS["proposed"])
         e0 = errors(load_model(reference_path), OUTPUTS["proposed"])
         rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
     if not rewards:
         return {}
-    text = (f"# Mover: what each internal-model reward pays\n\nModel input: {args.model_input}; {episodes} "
-            "fresh episodes each of the demonstrator, uniformly random commands and doing nothing (the command is "
-            "the agent's own position); reward per transition.\n\n"
-            + common.ranking_table(rewards, nothing="doing nothing") + "\n")
+    text = (
+        f"# Mover: what each internal-model reward pays\n\nModel input: {args.model_input}; {episodes} "
+        "fresh episodes each of the demonstrator, uniformly random commands and doing nothing (the command "
+        "is "
+        "the agent's own position); reward per transition.\n\n"
+        + common.ranking_table(rewards, nothing="doing nothing")
+        + "\n"
+    )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return rewards
@@ -594,7 +681,10 @@ class Critic(nn.Module):
 
 class OUNoise:
     def __init__(self, size, theta, sigma, rng):
-        self.size, self.theta, self.sigma, self.rng = size, theta, sigma, rng
+        self.size = size
+        self.theta = theta
+        self.sigma = sigma
+        self.rng = rng
         self.reset()
 
     def reset(self):
@@ -607,14 +697,24 @@ class OUNoise:
 
 class ReplayBuffer:
     def __init__(self, size, obs_dim, act_dim):
-        self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
-        self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
-        self.dones, self.size, self.pos, self.full = np.zeros(size, np.float32), size, 0, False
+        self.obs = np.zeros((size, obs_dim), np.float32)
+        self.next_obs = np.zeros((size, obs_dim), np.float32)
+        self.actions = np.zeros((size, act_dim), np.float32)
+        self.rewards = np.zeros(size, np.float32)
+        self.dones = np.zeros(size, np.float32)
+        self.size = size
+        self.pos = 0
+        self.full = False
 
     def add(self, obs, next_obs, action, reward, done):
         i = self.pos
-        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
-        self.pos, self.full = (i + 1) % self.size, self.full or i + 1 == self.size
+        self.obs[i] = obs
+        self.next_obs[i] = next_obs
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.dones[i] = done
+        self.pos = (i + 1) % self.size
+        self.full = self.full or i + 1 == self.size
 
     def sample(self, n, rng, device):
         idx = rng.integers(0, self.size if self.full else self.pos, n)
@@ -622,34 +722,33 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
-def train_run(unit):
+def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    args, name, seed, model, out = unit["args"], unit["reward"], unit["seed"], unit["model"], Path(unit["out"])
     device = common.pick_device(args.device)
-    common.seed_everything(seed)
-    rng = np.random.default_rng(seed)
-    env = make_env(args)
-    env.action_space.seed(seed)
-    log = common.MetricsLog(out, ["step", "score", "steps_to_target", "collisions", "train_return", "sps"])
-
-    if name == "contrast":
-        reward_fn = ShapedReward(name, args, load_model(model[0]), reference=load_model(model[1]), sigma2=model[2])
-    elif model:
-        reward_fn = ShapedReward(name, args, load_model(model[0]), model[1])
-    else:
-        reward_fn = ShapedReward(name, args)
-    actor, critic = Actor(12, 2).to(device), Critic(12, 2).to(device)
-    actor_target, critic_target = Actor(12, 2).to(device), Critic(12, 2).to(device)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    env = make_env(args, run)
+    env.action_space.seed(run.seed)
+    log = common.MetricsLog(run.out, ["step", "score", "steps_to_target", "collisions", "train_return",
+                                      "reward_mean", "critic_loss", "actor_loss", "q_mean", "sps"])
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    actor = Actor(obs_dim, act_dim).to(device)
+    critic = Critic(obs_dim, act_dim).to(device)
+    actor_target = Actor(obs_dim, act_dim).to(device)
+    critic_target = Critic(obs_dim, act_dim).to(device)
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), 12, 2)
-    noise = OUNoise(2, args.ou_theta, args.ou_sigma, rng)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
+    noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
 
-    obs, info = env.reset(seed=seed)
-    reward_fn.reset(obs)
-    episode_return, last_return, start = 0.0, float("nan"), time.time()
+    obs, _ = env.reset(seed=run.seed)
+    train_return = float("nan")
+    reward_sum = 0.0  # of the training rewards since the last evaluation
+    updates = []  # (critic_loss, actor_loss, q_mean) of each update since the last evaluation
+    start = time.time()
     for global_step in range(args.total_timesteps):
         if global_step < args.learning_starts:
             action = env.action_space.sample()
@@ -657,23 +756,23 @@ def train_run(unit):
             with torch.no_grad():
                 action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
             action = np.clip(action + noise(), -1, 1).astype(np.float32)
-        next_obs, _, terminated, truncated, info = env.step(action)
-        reward = reward_fn(obs, action, next_obs)
-        rb.add(obs, next_obs, action, reward, terminated)  # truncation bootstraps: only terminations are "done"
-        episode_return += reward
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        # truncation bootstraps: only terminations are "done"
+        rb.add(obs, next_obs, action, reward, terminated)
+        reward_sum += reward
         obs = next_obs
         if terminated or truncated:
-            obs, info = env.reset()
-            reward_fn.reset(obs)
+            train_return = float(info["episode"]["r"])
+            obs, _ = env.reset()
             noise.reset()
-            last_return, episode_return = episode_return, 0.0
 
         if global_step >= args.learning_starts:
             b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
             with torch.no_grad():
                 next_q = critic_target(b_next, actor_target(b_next)).view(-1)
                 target_q = b_rew + args.gamma * (1 - b_done) * next_q
-            critic_loss = F.mse_loss(critic(b_obs, b_act).view(-1), target_q)
+            q = critic(b_obs, b_act).view(-1)
+            critic_loss = F.mse_loss(q, target_q)
             critic_opt.zero_grad()
             critic_loss.backward()
             critic_opt.step()
@@ -685,11 +784,17 @@ def train_run(unit):
                 for net, target in ((actor, actor_target), (critic, critic_target)):
                     for p, tp in zip(net.parameters(), target.parameters()):
                         tp.lerp_(p, args.tau)
+            updates.append(torch.stack([critic_loss, actor_loss, q.mean()]).detach())
 
         if (global_step + 1) % args.eval_every == 0:
             score, steps, collisions = evaluate(actor, args, device)
+            losses = torch.stack(updates).mean(0).tolist() if updates else [float("nan")] * 3
             log.log(step=global_step + 1, score=score, steps_to_target=steps, collisions=collisions,
-                    train_return=last_return, sps=(global_step + 1) / (time.time() - start))
+                    train_return=train_return, reward_mean=reward_sum / args.eval_every,
+                    critic_loss=losses[0], actor_loss=losses[1], q_mean=losses[2],
+                    sps=(global_step + 1) / (time.time() - start))
+            reward_sum = 0.0
+            updates = []
             common.report_progress(args.eval_every)
     log.finish()
     return score
@@ -707,7 +812,8 @@ def evaluate(policy, args, device, episodes=None):
     n = episodes or args.eval_episodes
     envs = [MoverEnv() for _ in range(n)]
     obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
-    steps, result = np.full(n, args.episode_len), np.zeros((n, 2), bool)
+    steps = np.full(n, args.episode_len)
+    result = np.zeros((n, 2), bool)
     active = np.ones(n, bool)
     for t in range(args.episode_len):
         with torch.no_grad():
@@ -715,7 +821,8 @@ def evaluate(policy, args, device, episodes=None):
         for i in np.flatnonzero(active):
             obs[i], _, done, _, info = envs[i].step(actions[i])
             if done:
-                active[i], result[i] = False, (info["success"], info["collision"])
+                active[i] = False
+                result[i] = (info["success"], info["collision"])
                 steps[i] = t + 1 if info["success"] else args.episode_len
         if not active.any():
             break
@@ -746,21 +853,33 @@ def main(args):
     exp_dir = Path(args.run_dir) / args.exp_name
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
-        models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.reward_list))
+        models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.rewards))
         analyse_rewards(args, models, exp_dir)
-        units = common.plan_units(exp_dir, args, RUN_CONTROL, lambda name, seed: models.get(name))
-        if units:
-            total = len(units) * (args.total_timesteps // args.eval_every * args.eval_every)
-            common.run_units(train_run, units, min(args.workers, len(units)), total)
-    runs = common.gather_runs(exp_dir, args.reward_list)
-    if not runs:
+
+        def model_for(name, seed):
+            return models.get(name, (None, {}))
+
+        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        if runs:
+            total = len(runs) * (args.total_timesteps // args.eval_every * args.eval_every)
+            common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+    finished = common.gather_runs(exp_dir, args.rewards)
+    if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(
-        exp_dir, runs, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
-        "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
-        note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most {args.episode_len} "
-             f"steps) that reach the target, after {args.total_timesteps} training steps; "
-             f"metrics.csv also holds steps_to_target and collisions.")
+        exp_dir,
+        finished,
+        LABELS,
+        {"demonstrator": demonstrator_level(args)},
+        "success rate",
+        "Mover with obstacle: performance of RL with each reward",
+        lower_is_better=False,
+        bounds=(0.0, 1.0),
+        note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
+             f"{args.episode_len} "
+        f"steps) that reach the target, after {args.total_timesteps} training steps; "
+        f"metrics.csv also holds steps_to_target and collisions.",
+    )
     print(text)
     print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 

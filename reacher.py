@@ -11,6 +11,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -20,34 +21,41 @@ import torch.nn.functional as F
 
 import common
 
-CURVES = ["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc"]
-LABELS = {"dense": "dense (4)", "sparse": "sparse (5)", "pm": "PM, state-action (6)",
-          "gm": "GM, baseline (7)", "proposed": "proposed (8)", "contrast": "contrast: theta vs random-play theta_0",
-          "bc": "behaviour cloning"}
+Curve = Literal["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc"]
+CURVES = get_args(Curve)
+LABELS = {
+    "dense": "dense (4)",
+    "sparse": "sparse (5)",
+    "pm": "PM, state-action (6)",
+    "gm": "GM, baseline (7)",
+    "proposed": "proposed (8)",
+    "contrast": "contrast: theta vs random-play theta_0",
+    "bc": "behaviour cloning",
+}
 NEEDS_ACTIONS = {"pm", "bc"}  # the only curves that read the expert's actions
 
 
 # ---------------------------------------------------------------------------
-# Args
+# Args (README, "Deviations", says why a default differs from the paper)
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
     exp_name: str = "reacher"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
-    rewards: str = "all"
-    """comma list of curves to train (dense, sparse, pm, gm, proposed, contrast, bc) or 'all'"""
-    seeds: str = "1"
-    """comma list of seeds; each (reward, seed) is one independent run"""
+    rewards: tuple[Curve | Literal["all"], ...] = ("all",)
+    """curves to train, or all"""
+    seeds: tuple[int, ...] = (1,)
+    """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 30000
     """environment steps per RL run (the paper does not state its budget)"""
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = os.cpu_count() or 1
     """how many runs in parallel (one process and one core each)"""
-    device: str = "auto"
-    """auto, cpu or cuda (the nets here are small: cpu is usually fastest)"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where the networks run (they are small: cpu is usually fastest)"""
     demos: str = ""
-    """npz file of expert state trajectories ('states', (episodes, steps, 7)) to use instead of the generated ones"""
+    """npz file of expert states ('states', (episodes, steps, 7)) to use instead of the generated ones"""
     plot_only: bool = False
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
@@ -59,12 +67,12 @@ class Args:
     """steps per episode (paper: 400)"""
     # expert demonstrations
     n_demos: int = 500
-    """expert episodes to generate (paper: 2000; 500 gives the same model error in a quarter of the time)"""
+    """expert episodes to generate (paper: 2000)"""
     expert_gain: float = 0.3
     """proportional gain of the analytic expert (fraction of the joint error closed per step)"""
     # internal models
-    model_input: str = "position"
-    """what theta reads: 'history' = the last model-window full states (paper), 'position' = s_t without its joint velocities"""
+    model_input: Literal["position", "history"] = "position"
+    """what theta reads: s_t without its joint velocities, or the last model-window full states (paper)"""
     model_window: int = 4
     """states the LSTM sees with --model-input history: s_{t-3..t} predicts s_{t+1}"""
     model_epochs: int = 5
@@ -73,12 +81,12 @@ class Args:
     """measure ||s_{t+1} - theta(s_t)|| in units of the expert states' std (paper: raw units)"""
     # rewards
     action_cost: float = 0.01
-    """weight w of r_env = -w ||a||_2 (paper: 1, which makes dense RL stand still in our units)"""
+    """weight w of r_env = -w ||a||_2 (paper: 1)"""
     calibrate: bool = True
     """model-based rewards use tanh(e / c), c = median error of random actions (paper: c = 1)"""
     # DDPG
     gamma: float = 0.5
-    """discount factor (not stated in the paper; DDPG's 0.99 stops the proposed reward from working: README)"""
+    """discount factor (not stated in the paper)"""
     tau: float = 0.005
     """target network soft-update rate"""
     actor_lr: float = 1e-4
@@ -101,21 +109,11 @@ class Args:
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
 
-    @property
-    def reward_list(self):
-        return common.parse_list(self.rewards, CURVES, "rewards")
-
-    @property
-    def seed_list(self):
-        return common.parse_seeds(self.seeds)
-
-    def validate(self):
-        """Checks of this script's own options; common.check_contract checks the shared ones."""
+    def __post_init__(self):
+        common.check_args(self, CURVES)
         for name in ("n_demos", "model_window", "model_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
-        if self.model_input not in ("history", "position"):
-            raise ValueError("--model-input must be history or position")
 
 
 # Settings that do not change what a run computes (they are left out of its cache key).
@@ -125,7 +123,8 @@ RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", 
 # ---------------------------------------------------------------------------
 # Environment: 2-DoF planar arm, links 0.1 and 0.11, theta_dot = 0.05 a
 # ---------------------------------------------------------------------------
-L1, L2 = 0.1, 0.11
+L1 = 0.1
+L2 = 0.11
 SPEED = 0.05  # theta_dot = 0.05 a (paper)
 POSITION = [0, 1, 2, 5, 6]  # s without the joint velocities: p2, theta2, target
 TARGET_RANGE = 0.27  # target x, y ~ U[-0.27, 0.27] (paper)
@@ -177,7 +176,9 @@ class ReacherEnv(gym.Env):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         theta2 = np.clip(self.theta2 + SPEED * action[1], -np.pi, np.pi)
         self.theta_dot = np.array([SPEED * action[0], theta2 - self.theta2])
-        self.theta1 = float(np.arctan2(np.sin(self.theta1 + self.theta_dot[0]), np.cos(self.theta1 + self.theta_dot[0])))
+        self.theta1 = float(
+            np.arctan2(np.sin(self.theta1 + self.theta_dot[0]), np.cos(self.theta1 + self.theta_dot[0]))
+        )
         self.theta2 = float(theta2)
         d = self.distance()
         return self._obs(), -d, False, False, {"distance": d}
@@ -198,10 +199,6 @@ class ReacherEnv(gym.Env):
 
 
 gym.register("InternalModelReacher-v0", entry_point=ReacherEnv, max_episode_steps=400)
-
-
-def make_env(args):
-    return gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
 
 
 # ---------------------------------------------------------------------------
@@ -239,7 +236,8 @@ def generate_demos(args, seed=12345, episodes=None):
 def generate_random_play(args, episodes, seed, still=False):
     """Episodes of uniformly random actions (theta_0's data: no expert), or of doing nothing
     (a = 0, `still`); states only (E, T+1, 7)."""
-    env, rng = ReacherEnv(), np.random.default_rng(seed)
+    env = ReacherEnv()
+    rng = np.random.default_rng(seed)
     states = np.zeros((episodes, args.episode_len + 1, 7), np.float32)
     for i in range(episodes):
         states[i, 0], _ = env.reset(seed=seed + i)
@@ -338,7 +336,8 @@ def expert_data(args, cache):
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
         return states, actions, "file-" + common.file_hash(args.demos)
     key = common.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
-    states_path, actions_path = cache / f"expert_states_{key}.npz", cache / f"expert_actions_{key}.npz"
+    states_path = cache / f"expert_states_{key}.npz"
+    actions_path = cache / f"expert_actions_{key}.npz"
     if not states_path.exists() or not actions_path.exists():
         states, actions, final = generate_demos(args)
         print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
@@ -356,13 +355,17 @@ def train_models(args, cache, needed):
     if actions is not None and [len(a) for a in actions] != [len(s) - 1 for s in states]:
         raise common.DemoError("expert actions do not match the states (need one action per transition)")
     if needed & NEEDS_ACTIONS and actions is None:
-        raise common.DemoError(f"{args.demos}: no 'actions' array; curves {sorted(needed & NEEDS_ACTIONS)} need them")
+        raise common.DemoError(
+            f"{args.demos}: no 'actions' array; curves {sorted(needed & NEEDS_ACTIONS)} need them"
+        )
     flat = np.concatenate(states)
-    mean, std = flat.mean(0), flat.std(0) + 1e-6
+    mean = flat.mean(0)
+    std = flat.std(0) + 1e-6
     sa = None if actions is None else [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
-    paths, features = {}, POSITION if args.model_input == "position" else list(range(7))
+    paths = {}
+    features = POSITION if args.model_input == "position" else list(range(7))
     jobs = [(name, 0) for name in sorted(needed - {"dense", "sparse", "bc", "contrast"})]
-    jobs += [("bc", seed) for seed in args.seed_list if "bc" in needed]  # one BC policy per seed
+    jobs += [("bc", seed) for seed in args.seeds if "bc" in needed]  # one BC policy per seed
     for name, seed in jobs:
         parts = [name, demo_key, args.model_window, args.model_epochs,
                  args.model_input if name in ("proposed", "bc") else ""] + ([seed] if name == "bc" else [])
@@ -383,9 +386,13 @@ def train_models(args, cache, needed):
             x = common.make_windows([s[1:] for s in states], 1)[0]
             y = x[:, -1]
         else:  # bc: the actor trained on expert state-action pairs
-            model, x, y = BCPolicy(features), np.concatenate([s[:-1] for s in states]), np.concatenate(actions)
+            model = BCPolicy(features)
+            x = np.concatenate([s[:-1] for s in states])
+            y = np.concatenate(actions)
         target = y if name == "bc" else (y - mean) / std
-        losses = common.fit(model, x, target.astype(np.float32), args.model_epochs, seed=seed, desc=f"train {name}")
+        losses = common.fit(
+            model, x, target.astype(np.float32), args.model_epochs, seed=seed, desc=f"train {name}"
+        )
         print(f"{name}: trained on {len(x)} samples, final loss {losses[-1]:.5f}")
         common.save_torch(path, model.state_dict())
     if "contrast" in needed:
@@ -413,7 +420,8 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
     sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2).
     Returns (theta, theta_0, sigma^2)."""
     held_out = max(1, len(states) // 10)
-    train, test = states[:-held_out] or states, states[-held_out:]
+    train = states[:-held_out] or states
+    test = states[-held_out:]
     random_key = common.config_hash("random", len(train), args.episode_len)
     random_path = cache / f"random_states_{random_key}.npz"
     if not random_path.exists():
@@ -421,7 +429,9 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
     random_play = common.load_demos(random_path, "states", dim=7)
     paths = []
     for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
-        key = common.config_hash("contrast", name, data_key, args.model_input, args.model_window, args.model_epochs)
+        key = common.config_hash(
+            "contrast", name, data_key, args.model_input, args.model_window, args.model_epochs
+        )
         path = cache / f"contrast_{name}_{key}.pt"
         paths.append(path)
         if path.exists():
@@ -430,19 +440,27 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
         model = next_state_model(args, mean, std)
         x, y = model_windows(args, episodes)
         start = time.time()
-        losses = common.fit(model, x, ((y - mean) / std).astype(np.float32), args.model_epochs, desc=f"train {name}")
+        losses = common.fit(
+            model, x, ((y - mean) / std).astype(np.float32), args.model_epochs, desc=f"train {name}"
+        )
         print(f"contrast {name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, "
               f"final loss {losses[-1]:.5f}")
         common.save_torch(path, model.state_dict())
     x, y = model_windows(args, test)
-    sigma2 = common.contrast_sigma2(prediction_error(load_model("proposed", paths[0]), x, y, args.standardize))
-    print(f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert episodes)")
+    sigma2 = common.contrast_sigma2(
+        prediction_error(load_model("proposed", paths[0]), x, y, args.standardize)
+    )
+    print(
+        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
+        "episodes)"
+    )
     return paths[0], paths[1], sigma2
 
 
 def load_model(name, path):
     """Rebuild a cached model; its statistics are buffers restored with the weights."""
-    zeros, ones = np.zeros(7), np.ones(7)
+    zeros = np.zeros(7)
+    ones = np.ones(7)
     state = common.load_torch(path)
     n_in = len(state["in_mean"]) if "in_mean" in state else 7
     model = {"proposed": lambda: InternalModel(n_in, 7, np.zeros(n_in), np.ones(n_in), zeros, ones),
@@ -454,31 +472,58 @@ def load_model(name, path):
 
 
 # ---------------------------------------------------------------------------
-# Reward functions of the figure, r_t(s_t, a_t, s_{t+1}); the paper's equation numbers
+# Reward functions of the figure, r_t(s_t, a_t, s_{t+1}), as a gymnasium wrapper; the paper's equation numbers
 # ---------------------------------------------------------------------------
-class ShapedReward:
-    """r_t for one curve; keeps the agent's own recent states (the model's window) in an episode.
+class ShapedReward(gym.Wrapper):
+    """Replaces the env's reward by one curve's r_t; keeps the agent's own recent states (the model's window).
 
-    `c` divides the model error inside tanh (paper: c = 1): with --calibrate it is the
-    median error of uniformly random actions, so that tanh does not saturate for every
-    action that is not the expert's (see README, "Deviations"). The contrast curve also
-    reads the reference model theta_0 and sigma^2 (common.contrast_reward)."""
+    `c` divides the model error inside tanh (paper: c = 1; --calibrate: the median error of uniformly random
+    actions, README "Deviations"). The contrast curve also reads theta_0 and sigma^2. info["model_error"]: e.
+    """
 
-    def __init__(self, name, args, model=None, c=1.0, reference=None, sigma2=1.0):
-        self.name, self.args, self.model, self.c = name, args, model, c
-        self.reference, self.sigma2 = reference, sigma2
+    def __init__(self, env, name, args, model=None, c=1.0, reference=None, sigma2=1.0):
+        super().__init__(env)
+        self.name = name
+        self.args = args
+        self.model = model
+        self.c = c
+        self.reference = reference
+        self.sigma2 = sigma2
 
-    def reset(self, obs):
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.obs = obs
         self.history = deque([obs] * self.args.model_window, maxlen=self.args.model_window)
         self.sa_history = None  # padded with (s_0, a_0) at the first step, as in training
+        return obs, info
+
+    def step(self, action):
+        next_obs, _, terminated, truncated, info = self.env.step(action)
+        r_env = -self.args.action_cost * float(np.linalg.norm(action))  # r_env = -w ||a_t||_2
+        if self.name == "dense":  # (4) r = -||p_ee - p_tgt|| + r_env
+            reward = -info["distance"] + r_env
+        elif self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
+            reward = -float(common.psi_tanh(info["distance"], 100.0)) + r_env
+        else:
+            e = self.error(self.obs, action, next_obs)
+            info["model_error"] = e
+            if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), + r_env
+                reward = float(common.contrast_reward(*e, self.sigma2)) + r_env
+            elif self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
+                reward = -float(common.psi_tanh(e, 1.0, self.c)) + r_env
+            else:  # (6) pm and (8) proposed: r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env
+                reward = -float(common.psi_tanh(e, 10.0, self.c)) + r_env
+        self.obs = next_obs
+        return next_obs, reward, terminated, truncated, info
 
     def error(self, obs, action, next_obs):
-        """e = ||s_{t+1} - model(...)|| for the model-based curves."""
+        """e = ||s_{t+1} - model(...)|| for the model-based curves; (e, e_0) for the contrast curve."""
         window = np.stack(self.history)[None]
         self.history.append(next_obs)
         if self.name == "pm":  # theta_{+a} reads state-action pairs
             pair = np.concatenate([obs, action]).astype(np.float32)
-            self.sa_history = self.sa_history or deque([pair] * self.args.model_window, maxlen=self.args.model_window)
+            if self.sa_history is None:
+                self.sa_history = deque([pair] * self.args.model_window, maxlen=self.args.model_window)
             self.sa_history.append(pair)
             window = np.stack(self.sa_history)[None]
         elif self.name == "gm":  # theta_g reconstructs s_{t+1} from s_{t+1}
@@ -490,40 +535,51 @@ class ShapedReward:
             return e
         return e, float(prediction_error(self.reference, window, next_obs[None], self.args.standardize)[0])
 
-    def __call__(self, obs, action, next_obs, distance):
-        r_env = -self.args.action_cost * float(np.linalg.norm(action))  # r_env = -||a_t||_2 (weight: Args)
-        if self.name == "dense":  # (4) r = -||p_ee - p_tgt|| + r_env
-            return -distance + r_env
-        if self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
-            return -float(common.psi_tanh(distance, 100.0)) + r_env
-        e = self.error(obs, action, next_obs)
-        if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), + r_env
-            return float(common.contrast_reward(*e, self.sigma2)) + r_env
-        if self.name == "pm":  # (6) r = -10 tanh(||s_{t+1} - theta_{+a}(s_t, a_t)||) + r_env
-            return -float(common.psi_tanh(e, 10.0, self.c)) + r_env
-        if self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
-            return -float(common.psi_tanh(e, 1.0, self.c)) + r_env
-        # proposed, (8) r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env
-        return -float(common.psi_tanh(e, 10.0, self.c)) + r_env
+
+def make_env(args, run=None):
+    """The arm; for a training run, with the run's reward r_t in place of the env's (ShapedReward, its
+    model(s) loaded) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+    env = gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
+    if run is None:
+        return env
+    if run.reward == "contrast":
+        theta, reference = (load_model("proposed", path) for path in run.model)
+        env = ShapedReward(env, run.reward, args, theta, reference=reference, **run.calibration)
+    else:
+        model = load_model(run.reward, run.model) if run.model else None
+        env = ShapedReward(env, run.reward, args, model, **run.calibration)
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 def calibrate(name, model, args, episodes=10, seed=20_000):
     """Median model error of uniformly random actions (the c of ShapedReward)."""
-    rng, errors = np.random.default_rng(seed), []
-    reward = ShapedReward(name, args, model)
+    rng = np.random.default_rng(seed)
+    env = ShapedReward(ReacherEnv(), name, args, model)
+    errors = []
     for i in range(episodes):
-        env = ReacherEnv()
-        obs, _ = env.reset(seed=seed + i)
-        reward.reset(obs)
+        env.reset(seed=seed + i)
         for _ in range(args.episode_len):
-            action = rng.uniform(-1, 1, 2).astype(np.float32)
-            next_obs, *_ = env.step(action)
-            errors.append(reward.error(obs, action, next_obs))
-            obs = next_obs
+            *_, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            errors.append(info["model_error"])
     return float(np.median(errors))
 
 
-def analyse_rewards(args, paths, exp_dir, episodes=20, seed=30_000):
+def calibrated(args, paths):
+    """{curve: (model file(s), the reward's constants)}: c of tanh for the model-based curves
+    (--calibrate), sigma^2 for the contrast pair."""
+    models = {}
+    for name, path in paths.items():
+        if name == "contrast":
+            theta, reference, sigma2 = path
+            models[name] = ((theta, reference), {"sigma2": sigma2})
+        elif name in ("pm", "gm", "proposed") and args.calibrate:
+            models[name] = (path, {"c": calibrate(name, load_model(name, path), args)})
+        else:
+            models[name] = (path, {})
+    return models
+
+
+def analyse_rewards(args, models, exp_dir, episodes=20, seed=30_000):
     """What each internal-model reward of this command pays on fresh episodes that no model saw:
     the analytic expert, uniformly random actions, and doing nothing (a = 0). Model terms only
     (r_env is the same for every curve). Writes reward_analysis.md; returns its rows' numbers."""
@@ -539,24 +595,29 @@ def analyse_rewards(args, paths, exp_dir, episodes=20, seed=30_000):
         return out
 
     rewards = {}
-    if "proposed" in paths:
-        theta = load_model("proposed", paths["proposed"])
-        c = calibrate("proposed", theta, args) if args.calibrate else 1.0
-        e = errors(theta)
+    if "proposed" in models:
+        path, calibration = models["proposed"]
+        c = calibration.get("c", 1.0)
+        e = errors(load_model("proposed", path))
         rewards[f"proposed (8), as trained: -10 tanh(e / c), c = {c:.3f}"] = [-10 * np.tanh(v / c) for v in e]
         if args.calibrate:
             rewards["proposed (8), paper's psi: -10 tanh(e)"] = [-10 * np.tanh(v) for v in e]
-    if "contrast" in paths:
-        theta_path, reference_path, sigma2 = paths["contrast"]
+    if "contrast" in models:
+        (theta_path, reference_path), calibration = models["contrast"]
+        sigma2 = calibration["sigma2"]
         e = errors(load_model("proposed", theta_path))
         e0 = errors(load_model("proposed", reference_path))
         rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
     if not rewards:
         return {}
-    text = (f"# Reacher: what each internal-model reward pays\n\nModel input: {args.model_input}; "
-            f"{episodes} fresh episodes of {args.episode_len} steps each of the analytic expert, uniformly random "
-            "actions and doing nothing (a = 0); reward per transition, model term only (r_env left out).\n\n"
-            + common.ranking_table(rewards, nothing="doing nothing") + "\n")
+    text = (
+        f"# Reacher: what each internal-model reward pays\n\nModel input: {args.model_input}; "
+        f"{episodes} fresh episodes of {args.episode_len} steps each of the analytic expert, uniformly "
+        "random "
+        "actions and doing nothing (a = 0); reward per transition, model term only (r_env left out).\n\n"
+        + common.ranking_table(rewards, nothing="doing nothing")
+        + "\n"
+    )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return rewards
@@ -567,7 +628,10 @@ def analyse_rewards(args, paths, exp_dir, episodes=20, seed=30_000):
 # ---------------------------------------------------------------------------
 class OUNoise:
     def __init__(self, size, theta, sigma, rng):
-        self.size, self.theta, self.sigma, self.rng = size, theta, sigma, rng
+        self.size = size
+        self.theta = theta
+        self.sigma = sigma
+        self.rng = rng
         self.reset()
 
     def reset(self):
@@ -580,14 +644,24 @@ class OUNoise:
 
 class ReplayBuffer:
     def __init__(self, size, obs_dim, act_dim):
-        self.obs, self.next_obs = np.zeros((size, obs_dim), np.float32), np.zeros((size, obs_dim), np.float32)
-        self.actions, self.rewards = np.zeros((size, act_dim), np.float32), np.zeros(size, np.float32)
-        self.dones, self.size, self.pos, self.full = np.zeros(size, np.float32), size, 0, False
+        self.obs = np.zeros((size, obs_dim), np.float32)
+        self.next_obs = np.zeros((size, obs_dim), np.float32)
+        self.actions = np.zeros((size, act_dim), np.float32)
+        self.rewards = np.zeros(size, np.float32)
+        self.dones = np.zeros(size, np.float32)
+        self.size = size
+        self.pos = 0
+        self.full = False
 
     def add(self, obs, next_obs, action, reward, done):
         i = self.pos
-        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i] = obs, next_obs, action, reward, done
-        self.pos, self.full = (i + 1) % self.size, self.full or i + 1 == self.size
+        self.obs[i] = obs
+        self.next_obs[i] = next_obs
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.dones[i] = done
+        self.pos = (i + 1) % self.size
+        self.full = self.full or i + 1 == self.size
 
     def sample(self, n, rng, device):
         idx = rng.integers(0, self.size if self.full else self.pos, n)
@@ -595,42 +669,45 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
-def train_run(unit):
+def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    args, name, seed, model_path, out = unit["args"], unit["reward"], unit["seed"], unit["model"], Path(unit["out"])
+    out = Path(run.out)
     device = common.pick_device(args.device)
-    common.seed_everything(seed)
-    rng = np.random.default_rng(seed)
-    env = make_env(args)
-    env.action_space.seed(seed)
-    log = common.MetricsLog(out, ["step", "score", "dense_return", "train_return", "sps"])
-
-    if name == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        score, dense_return = evaluate(load_model("bc", model_path), args, device)
-        log.log(step=0, score=score, dense_return=dense_return, train_return=float("nan"), sps=0.0)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    log = common.MetricsLog(
+        out,
+        ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
+         "q_mean", "sps"],
+    )
+    if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        score, dense_return = evaluate(load_model("bc", run.model), args, device)
+        log.log(
+            step=0, score=score, dense_return=dense_return, **dict.fromkeys(log.columns[3:], float("nan"))
+        )
         log.finish()
         return score
 
-    if name == "contrast":
-        theta_path, reference_path, sigma2 = model_path
-        reward_fn = ShapedReward(name, args, load_model("proposed", theta_path),
-                                 reference=load_model("proposed", reference_path), sigma2=sigma2)
-    else:
-        model = load_model(name, model_path) if model_path else None
-        c = calibrate(name, model, args) if model is not None and args.calibrate else 1.0
-        reward_fn = ShapedReward(name, args, model, c)
-    actor, critic = Actor(7, 2).to(device), Critic(7, 2).to(device)
-    actor_target, critic_target = Actor(7, 2).to(device), Critic(7, 2).to(device)
+    env = make_env(args, run)
+    env.action_space.seed(run.seed)
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    actor = Actor(obs_dim, act_dim).to(device)
+    critic = Critic(obs_dim, act_dim).to(device)
+    actor_target = Actor(obs_dim, act_dim).to(device)
+    critic_target = Critic(obs_dim, act_dim).to(device)
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), 7, 2)
-    noise = OUNoise(2, args.ou_theta, args.ou_sigma, rng)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
+    noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
 
-    obs, info = env.reset(seed=seed)
-    reward_fn.reset(obs)
-    episode_return, last_return, start = 0.0, float("nan"), time.time()
+    obs, _ = env.reset(seed=run.seed)
+    train_return = float("nan")
+    reward_sum = 0.0  # of the training rewards since the last evaluation
+    updates = []  # (critic_loss, actor_loss, q_mean) of each update since the last evaluation
+    start = time.time()
     for global_step in range(args.total_timesteps):
         if global_step < args.learning_starts:
             action = env.action_space.sample()
@@ -638,23 +715,23 @@ def train_run(unit):
             with torch.no_grad():
                 action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
             action = np.clip(action + noise(), -1, 1).astype(np.float32)
-        next_obs, _, terminated, truncated, info = env.step(action)
-        reward = reward_fn(obs, action, next_obs, info["distance"])
-        rb.add(obs, next_obs, action, reward, terminated)  # truncation bootstraps: only terminations are "done"
-        episode_return += reward
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        # truncation bootstraps: only terminations are "done"
+        rb.add(obs, next_obs, action, reward, terminated)
+        reward_sum += reward
         obs = next_obs
         if terminated or truncated:
-            obs, info = env.reset()
-            reward_fn.reset(obs)
+            train_return = float(info["episode"]["r"])
+            obs, _ = env.reset()
             noise.reset()
-            last_return, episode_return = episode_return, 0.0
 
         if global_step >= args.learning_starts:
             b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
             with torch.no_grad():
                 next_q = critic_target(b_next, actor_target(b_next)).view(-1)
                 target_q = b_rew + args.gamma * (1 - b_done) * next_q
-            critic_loss = F.mse_loss(critic(b_obs, b_act).view(-1), target_q)
+            q = critic(b_obs, b_act).view(-1)
+            critic_loss = F.mse_loss(q, target_q)
             critic_opt.zero_grad()
             critic_loss.backward()
             critic_opt.step()
@@ -666,11 +743,16 @@ def train_run(unit):
                 for net, target in ((actor, actor_target), (critic, critic_target)):
                     for p, tp in zip(net.parameters(), target.parameters()):
                         tp.lerp_(p, args.tau)
+            updates.append(torch.stack([critic_loss, actor_loss, q.mean()]).detach())
 
         if (global_step + 1) % args.eval_every == 0:
             score, dense_return = evaluate(actor, args, device)
-            log.log(step=global_step + 1, score=score, dense_return=dense_return, train_return=last_return,
-                    sps=(global_step + 1) / (time.time() - start))
+            losses = torch.stack(updates).mean(0).tolist() if updates else [float("nan")] * 3
+            log.log(step=global_step + 1, score=score, dense_return=dense_return, train_return=train_return,
+                    reward_mean=reward_sum / args.eval_every, critic_loss=losses[0], actor_loss=losses[1],
+                    q_mean=losses[2], sps=(global_step + 1) / (time.time() - start))
+            reward_sum = 0.0
+            updates = []
             common.report_progress(args.eval_every)
     if args.gif:
         save_gif(actor, args, device, out / "policy.gif")
@@ -701,7 +783,10 @@ def evaluate(actor, args, device):
 def reference_levels(args):
     """Scores of the analytic expert and of doing nothing, on the evaluation seeds."""
     levels = {}
-    for label, act in (("expert", lambda env: expert_action(env, args.expert_gain)), ("no action", lambda env: np.zeros(2))):
+    for label, act in (
+        ("expert", lambda env: expert_action(env, args.expert_gain)),
+        ("no action", lambda env: np.zeros(2)),
+    ):
         envs = [ReacherEnv() for _ in range(args.eval_episodes)]
         for i, env in enumerate(envs):
             env.reset(seed=EVAL_SEED + i)
@@ -733,19 +818,23 @@ def main(args):
     exp_dir = Path(args.run_dir) / args.exp_name
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
-        needed = set(args.reward_list)
-        paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", needed)
-        analyse_rewards(args, paths, exp_dir)
-        units = common.plan_units(exp_dir, args, RUN_CONTROL,
-                                  lambda name, seed: paths.get(("bc", seed) if name == "bc" else name))
-        if units:
-            total = sum(args.total_timesteps // args.eval_every * args.eval_every for u in units if u["reward"] != "bc")
-            common.run_units(train_run, units, min(args.workers, len(units)), total)
-    runs = common.gather_runs(exp_dir, args.reward_list)
-    if not runs:
+        paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", set(args.rewards))
+        models = calibrated(args, paths)
+        analyse_rewards(args, models, exp_dir)
+
+        def model_for(name, seed):
+            return models.get(("bc", seed) if name == "bc" else name, (None, {}))
+
+        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        if runs:
+            steps = args.total_timesteps // args.eval_every * args.eval_every
+            total = steps * sum(run.reward != "bc" for run in runs)
+            common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+    finished = common.gather_runs(exp_dir, args.rewards)
+    if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(
-        exp_dir, runs, LABELS, reference_levels(args), "final distance to target",
+        exp_dir, finished, LABELS, reference_levels(args), "final distance to target",
         "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
         note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
              f"evaluation episodes of {args.episode_len} steps, after {args.total_timesteps} training steps.")

@@ -120,28 +120,25 @@ def test_unfinished_runs_are_not_gathered(tmp_path):
 
 @dataclasses.dataclass
 class _PlanArgs:
-    rewards: str = "proposed"
-    seeds: str = "1"
+    rewards: tuple = ("proposed",)
+    seeds: tuple = (1,)
     force: bool = False
     learning_rate: float = 0.1
 
-    @property
-    def reward_list(self):
-        return ["proposed"]
-
-    @property
-    def seed_list(self):
-        return [1]
-
 
 def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_a_setting_changes(tmp_path):
-    control, model = {"rewards", "seeds", "force"}, Path("cache") / "model_0123abcd.pt"
-    first = common.plan_units(tmp_path / "exp", _PlanArgs(), control, lambda name, seed: (model, 0.5))
-    assert len(first) == 1
-    (Path(first[0]["out"]) / "metrics.csv").write_text("step,score\n0,1\n")
+    control = {"rewards", "seeds", "force"}
+    model = Path("cache") / "model_0123abcd.pt"
+
+    def plan(model, sigma, args=_PlanArgs()):
+        return common.plan_runs(tmp_path / "exp", args, control, lambda name, seed: (model, {"sigma": sigma}))
+
+    first = plan(model, 0.5)
+    out = str(tmp_path / "exp" / "proposed" / "seed1")
+    assert first == [common.Run("proposed", 1, out, model, {"sigma": 0.5})]
+    (Path(first[0].out) / "metrics.csv").write_text("step,score\n0,1\n")
     # the same run, its model named by an absolute path (another --run-dir spelling): reused
-    assert common.plan_units(tmp_path / "exp", _PlanArgs(), control, lambda name, seed: (tmp_path / model, 0.5)) == []
-    assert len(common.plan_units(tmp_path / "exp", _PlanArgs(), control, lambda name, seed: (model, 0.7))) == 1
-    (Path(first[0]["out"]) / "metrics.csv").write_text("step,score\n0,1\n")  # that run finished too
-    assert len(common.plan_units(tmp_path / "exp", _PlanArgs(learning_rate=0.2), control,
-                                 lambda name, seed: (model, 0.7))) == 1
+    assert plan(tmp_path / model, 0.5) == []
+    assert len(plan(model, 0.7)) == 1  # a changed calibration constant reruns
+    (Path(first[0].out) / "metrics.csv").write_text("step,score\n0,1\n")  # that run finished too
+    assert len(plan(model, 0.7, _PlanArgs(learning_rate=0.2))) == 1

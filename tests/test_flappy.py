@@ -63,7 +63,10 @@ def test_collisions_end_the_episode_with_minus_one():
             break
     assert terminated and reward == -1.0 and env.y + flappy.BIRD_H >= flappy.GROUND_Y - 1
     env.reset(seed=2)
-    env.pipes[0] = [flappy.BIRD_X + 10, 250]  # the bird (y = 244) inside the upper pipe's column, above the gap
+    env.pipes[0] = [
+        flappy.BIRD_X + 10,
+        250,
+    ]  # the bird (y = 244) inside the upper pipe's column, above the gap
     _, reward, terminated, *_ = env.step(1)
     assert terminated and reward == -1.0
     env.reset(seed=2)
@@ -97,7 +100,9 @@ def test_bird_is_found_in_frames_within_a_pixel(scale):
             frame = frame.reshape(256, 2, 144, 2, 3).mean((1, 3)).round().astype(np.uint8)
         elif scale == 3:  # a larger video, 864 x 1536
             frame = frame.repeat(3, 0).repeat(3, 1)
-        errors.append(abs(flappy.bird_position(frame) - (env.y + flappy.BIRD_H / 2) / flappy.HEIGHT) * flappy.HEIGHT)
+        errors.append(
+            abs(flappy.bird_position(frame) - (env.y + flappy.BIRD_H / 2) / flappy.HEIGHT) * flappy.HEIGHT
+        )
     assert max(errors) <= 1.0, errors
 
 
@@ -155,7 +160,8 @@ def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
     gray, found, _ = flappy.process_videos([video])
     assert gray[0].shape == (31, 80, 80)
     env.reset(seed=5)
-    assert np.abs(gray[0][0].astype(int) - env.reset(seed=5)[0][-1]).max() <= 1  # the same 80x80 frame as the env's
+    # the same 80x80 frame as the env's
+    assert np.abs(gray[0][0].astype(int) - env.reset(seed=5)[0][-1]).max() <= 1
     assert np.abs(found[0] * flappy.HEIGHT - (np.array(heights) + flappy.BIRD_H / 2)).max() <= 1.0
     for name, arrays, message in (("float.npz", {"frames": big.astype(np.float32)}, "uint8"),
                                   ("key.npz", {"video": big}, "no array named 'frames'"),
@@ -186,7 +192,8 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
     """From the same states of fresh expert episodes: the reward of the expert's action
     against the reward of the other action (the counterfactual next frame)."""
     args, _, model, _, _ = small_model
-    reward, env, expert = flappy.ProposedReward(model, args), flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
+    reward = flappy.ShapedReward(flappy.FlappyBirdEnv(), "proposed", args, model).model_reward
+    env, expert = flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
     good, bad = [], []
     for seed in (50_000, 50_001):  # held out: the demos use seeds from 12345 on
         obs, _ = env.reset(seed=seed)
@@ -212,7 +219,10 @@ def test_contrast_reward_ranks_expert_above_random_flapping(small_model, tmp_pat
     models = {"contrast": flappy.train_reference(args, cache, demos, theta)}
     rewards = flappy.analyse_rewards(args, demos, models, tmp_path)
     expert, random_play, never = rewards["contrast, as trained: k(e) - k(e_0)"]
-    print(f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, never {never.mean():.4f}")
+    print(
+        f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, never "
+        f"{never.mean():.4f}"
+    )
     assert common.auc(expert, random_play) > 0.75  # chance: 0.5
     assert expert.mean() > 0.1 and abs(never.mean()) < 0.1 * expert.mean()  # never flapping: about nothing
 
@@ -237,20 +247,23 @@ def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
 
 
 def run_cli(*argv, cwd):
-    return subprocess.run([sys.executable, "flappy.py", *argv], cwd=cwd, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "flappy.py", *argv], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
 
 
 def test_cli_rejects_bad_values(repo_root, tmp_path):
-    for argv, message in ((["--rewards", "game,nope"], "unknown ['nope']"), (["--sigma", "0"], "--sigma"),
-                          (["--train-frequency", "0"], "at least 1"), (["--demos", "missing.npz"], "no such file")):
+    for argv, message in ((["--rewards", "game", "nope"], "'nope'"), (["--sigma", "0"], "--sigma"),
+                          (["--train-frequency", "0"], "at least 1"),
+                          (["--demos", "missing.npz"], "no such file")):
         out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
 
 
 def test_end_to_end_tiny_run(repo_root, tmp_path):
-    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200", "--eval-every", "300",
-            "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2", "--model-epochs", "1", "--bc-epochs", "1",
-            "--workers", "2", "--batch-size", "8"]
+    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
+            "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2",
+            "--model-epochs", "1", "--bc-epochs", "1", "--workers", "2", "--batch-size", "8"]
     out = run_cli(*argv, cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "flappy"
@@ -267,8 +280,9 @@ def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
     from PIL import Image  # pillow comes with matplotlib
 
     frames = never_flap_video(4)
-    Image.fromarray(frames[0]).save(tmp_path / "v.gif", save_all=True, append_images=[Image.fromarray(f) for f in frames[1:]],
-                                    duration=33)
+    Image.fromarray(frames[0]).save(
+        tmp_path / "v.gif", save_all=True, append_images=[Image.fromarray(f) for f in frames[1:]], duration=33
+    )
     try:
         import imageio  # noqa: F401
     except ImportError:

@@ -13,7 +13,9 @@ import common
 import mario
 
 HAVE_GAME = sys.version_info >= (3, 13) and importlib.util.find_spec("gym_super_mario_bros") is not None
-needs_game = pytest.mark.skipif(not HAVE_GAME, reason="gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
+needs_game = pytest.mark.skipif(
+    not HAVE_GAME, reason="gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed"
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +39,9 @@ def test_wrappers_shapes_dtypes_and_actions(env):
 
 @needs_game
 def test_an_action_is_held_for_six_frames_and_frames_are_copies():
-    six, one = mario.make_env(mario.Args(), stack=False), mario.make_env(replace(mario.Args(), action_repeat=1),
-                                                                         stack=False)
+    six, one = mario.make_env(mario.Args(), stack=False), mario.make_env(
+        replace(mario.Args(), action_repeat=1), stack=False
+    )
     first, _ = six.reset()
     one.reset()
     kept = [six.step(mario.RIGHT_B)[0] for _ in range(10)]
@@ -97,7 +100,7 @@ def test_videos_of_another_size_are_usable_and_bad_ones_refused(tmp_path):
 
 
 def test_cli_rejects_bad_values(repo_root, tmp_path):
-    for argv, message in ((["--rewards", "nope"], "unknown ['nope']"), (["--demo-skip", "0"], "at least 1")):
+    for argv, message in ((["--rewards", "nope"], "'nope'"), (["--demo-skip", "0"], "at least 1")):
         out = subprocess.run([sys.executable, "mario.py", *argv, "--run-dir", str(tmp_path)], cwd=repo_root,
                              capture_output=True, text=True, timeout=120)
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
@@ -116,8 +119,13 @@ def test_the_3d_cnn_predicts_a_frame_and_the_rewards_follow_the_paper():
 
 @pytest.mark.skipif(sys.version_info >= (3, 13), reason="only an older Python lacks the game")
 def test_on_an_older_python_mario_says_in_one_line_what_it_needs(repo_root, tmp_path):
-    out = subprocess.run([sys.executable, "mario.py", "--run-dir", str(tmp_path)], cwd=repo_root, capture_output=True,
-                         text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "mario.py", "--run-dir", str(tmp_path)],
+        cwd=repo_root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 1 and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and "needs Python 3.13" in out.stderr
 
@@ -148,7 +156,8 @@ def test_the_shared_adam_state_is_shared_between_worker_processes():
     assert [p.exitcode for p in procs] == [0, 0]
     assert all(float(s["step"]) == 10 for s in state)  # both workers' 5 steps advanced one counter
     assert all(float(s["exp_avg_sq"].abs().sum()) > 0 for s in state)
-    assert all(not mario.torch.equal(b, p) for b, p in zip(before, model.parameters()))  # the shared weights moved
+    # the shared weights moved
+    assert all(not mario.torch.equal(b, p) for b, p in zip(before, model.parameters()))
 
 
 def test_icm_losses_go_down_on_a_fixed_batch():
@@ -178,21 +187,25 @@ def test_each_reward_on_a_scripted_transition(env):
     obs2, _, _, _, moved = env.step(mario.RIGHT_B)  # moving right
     env.reset()
     still = env.step(mario.NOOP)[4]  # standing still at the start
-    assert mario.game_reward("position", moved, info1) == 1.0 and mario.game_reward("position", still, info0) == 0.0
+    assert (
+        mario.game_reward("position", moved, info1) == 1.0
+        and mario.game_reward("position", still, info0) == 0.0
+    )
     assert mario.game_reward("score", moved, info1) == 0.0 == mario.game_reward("score", still, info0)
     agent = mario.ActorCritic(curiosity=True)
-    rollout = {"obs": [obs1, obs2], "actions": [mario.RIGHT_B], "logp": [mario.torch.zeros(())],
-               "value": [mario.torch.zeros(())], "entropy": [mario.torch.zeros(())], "game": [1.0]}
-    _, curiosity = mario.a3c_update(args, "curiosity", agent, rollout, 0.0)
+    rollout = {"obs": [obs1, obs2], "infos": [info1, moved], "actions": [mario.RIGHT_B]}
+    assert mario.rollout_rewards(args, "position", agent, rollout)[0].tolist() == [1.0]
+    curiosity = mario.rollout_rewards(args, "curiosity", agent, rollout)[0].sum()
     _, forward = agent.icm.losses(*(mario.torch.as_tensor(o[None]) for o in (obs1, obs2)),
                                   mario.torch.as_tensor([mario.RIGHT_B]))
     assert curiosity == pytest.approx(args.icm_eta * float(forward[0].detach()), rel=1e-5) and curiosity > 0
     theta = mario.InternalModel(filters=4)
     e = float(mario.prediction_error(theta, obs1[None], obs2[-1][None])[0])
     for zeta, want in ((e + 0.01, 0.01), (e - 0.01, 0.0)):  # the hinge: only an error below zeta pays
-        _, proposed = mario.a3c_update(args, "proposed", agent, rollout, 0.0,
-                                           mario.VideoReward("proposed", theta, zeta=zeta))
-        assert proposed == pytest.approx(want, abs=1e-6)
+        proposed, _ = mario.rollout_rewards(
+            args, "proposed", agent, rollout, mario.VideoReward("proposed", theta, zeta)
+        )
+        assert proposed.sum() == pytest.approx(want, abs=1e-6)
 
 
 @needs_game
@@ -200,14 +213,16 @@ def test_a_failing_worker_stops_the_run_with_its_error(tmp_path):
     bad = tmp_path / "internal_model.pt"
     bad.write_bytes(b"not a model")
     args = replace(mario.Args(), workers=2, total_timesteps=10 ** 6, rollout_len=5)
-    unit = dict(args=args, reward="proposed", seed=1, model=bad, out=str(tmp_path / "run"), zeta=0.02)
-    with pytest.raises(RuntimeError, match="(?s)proposed seed 1: worker .*internal_model.pt: not a readable model"):
-        mario.train_run(unit)
+    run = common.Run("proposed", 1, str(tmp_path / "run"), bad, {"zeta": 0.02})
+    with pytest.raises(
+        RuntimeError, match="(?s)proposed seed 1: worker .*internal_model.pt: not a readable model"
+    ):
+        mario.train_run(args, run)
     assert not mario.torch.multiprocessing.active_children()  # no orphans
 
 
-TINY = ["--workers", "2", "--rollout-len", "10", "--episode-len", "60", "--n-videos", "2", "--search-budget", "100",
-        "--model-filters", "4", "--model-epochs", "1", "--random-episodes", "1", "--seeds", "1"]
+TINY = ["--workers", "2", "--rollout-len", "10", "--episode-len", "60", "--n-videos", "2", "--search-budget",
+        "100", "--model-filters", "4", "--model-epochs", "1", "--random-episodes", "1", "--seeds", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +232,8 @@ def tiny_dir(tmp_path_factory):
 
 @needs_game
 def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo_root, tiny_dir):
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40", "--eval-every", "20"]
+    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40",
+            "--eval-every", "20"]
     out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     exp = tiny_dir / "mario"
@@ -226,15 +242,20 @@ def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo
     for name in mario.CURVES:
         metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
-        assert (metrics["snapshot_step"] >= metrics["step"]).all() and (exp / name / "seed1" / "config.json").exists()
+        assert (metrics["snapshot_step"] >= metrics["step"]).all() and (
+            exp / name / "seed1" / "config.json"
+        ).exists()
+        assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
     again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
-    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(mario.CURVES)
+    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(
+        mario.CURVES
+    )
 
 
 @needs_game
 def test_ctrl_c_stops_every_process_of_the_run_and_keeps_the_evaluated_rows(repo_root, tiny_dir):
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped", "--rewards",
-            "position", "--total-timesteps", "1000000", "--eval-every", "20"]
+    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
+            "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
     proc = subprocess.Popen(argv, cwd=repo_root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     partial = tiny_dir / "stopped" / "position" / "seed1" / "metrics.partial.csv"
@@ -245,7 +266,8 @@ def test_ctrl_c_stops_every_process_of_the_run_and_keeps_the_evaluated_rows(repo
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err, err[-3000:]
     assert len(partial.read_text().splitlines()) >= 4 and not (partial.parent / "metrics.csv").exists()
-    deadline = time.time() + 15  # no worker or evaluator outlives the run (multiprocessing's helper leaves at once)
+    # no worker or evaluator outlives the run (multiprocessing's helper leaves at once)
+    deadline = time.time() + 15
     while _group(proc.pid) and time.time() < deadline:
         time.sleep(0.2)
     assert not _group(proc.pid), [Path(f"/proc/{pid}/cmdline").read_bytes()[:200] for pid in _group(proc.pid)]
@@ -268,8 +290,8 @@ def small_analysis(tmp_path_factory):
     """A small internal model (8 filters, 3 epochs) on 3 short search videos, and its reward analysis."""
     if not HAVE_GAME:
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
-    args = replace(mario.Args(), n_videos=3, search_budget=400, model_filters=8, model_epochs=3, random_episodes=2,
-                   episode_len=400)
+    args = replace(mario.Args(), n_videos=3, search_budget=400, model_filters=8, model_epochs=3,
+                   random_episodes=2, episode_len=400)
     cache = tmp_path_factory.mktemp("cache")
     demos, key, _ = mario.expert_data(args, cache)
     model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key), args.model_filters)
@@ -282,11 +304,15 @@ def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small
     assert 0 < zeta < 0.2
     # zeta comes from the first 100 steps; 300 steps of standing still earn under 1 % of 300 * zeta
     assert 0 <= small_analysis["proposed"]["standing_still_300_steps"] < 0.01 * 300 * zeta
-    assert small_analysis["naive"]["standing_still_300_steps"] > 0.9 * 300  # what the threshold is for (paper)
+    # what the threshold is for (paper)
+    assert small_analysis["naive"]["standing_still_300_steps"] > 0.9 * 300
 
 
-@pytest.mark.xfail(strict=True, reason="measured, not reproduced: the model predicts a still screen better than expert "
-                   "play, so the hinge calibrated on standing still pays expert play almost nothing (README)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured, not reproduced: the model predicts a still screen better than expert "
+    "play, so the hinge calibrated on standing still pays expert play almost nothing (README)",
+)
 def test_the_reward_ranks_held_out_expert_play_above_random_play(small_analysis):
     assert small_analysis["proposed"]["margin"] > 0 and small_analysis["proposed"]["auc"] > 0.5
 
@@ -294,7 +320,9 @@ def test_the_reward_ranks_held_out_expert_play_above_random_play(small_analysis)
 def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_still(small_analysis):
     """theta' (expert videos) against theta_0 (random play from the start): what the hinge cannot do."""
     contrast = small_analysis["contrast"]
-    print({k: contrast[k] for k in ("expert_mean", "random_mean", "auc_ties_half", "standing_still_300_steps")})
+    print(
+        {k: contrast[k] for k in ("expert_mean", "random_mean", "auc_ties_half", "standing_still_300_steps")}
+    )
     # a small, weak pair (the full-size one: README): still ranked the right way round, where the
     # hinge's strict AUC is about 0 and the naive reward pays standing still about 1 a step
     assert contrast["auc_ties_half"] > 0.6 and contrast["expert_mean"] > contrast["random_mean"]

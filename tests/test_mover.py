@@ -26,7 +26,11 @@ def test_env_passes_check_env_and_renders():
     env = gym.make("InternalModelMover-v0").unwrapped
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
-    assert obs.shape == (12,) and np.allclose(obs[8:10], obs[0:2] - obs[4:6]) and np.allclose(obs[10:12], obs[0:2] - obs[6:8])
+    assert (
+        obs.shape == (12,)
+        and np.allclose(obs[8:10], obs[0:2] - obs[4:6])
+        and np.allclose(obs[10:12], obs[0:2] - obs[6:8])
+    )
     img = env.render()
     assert img.shape == (200, 200, 3) and (img != 255).any()
 
@@ -54,7 +58,10 @@ def test_collision_and_success_are_detected():
         if np.linalg.norm(p + t * d - env.obstacle) > mover.OBSTACLE_R + 5:
             _, info = drive(env, env.target)
             assert info["success"] and not info["collision"]
-            assert np.linalg.norm(np.array(env.body.position) - env.target) < mover.TARGET_R + mover.AGENT_R + 2.5
+            assert (
+                np.linalg.norm(np.array(env.body.position) - env.target)
+                < mover.TARGET_R + mover.AGENT_R + 2.5
+            )
 
 
 def test_walls_stop_the_agent():
@@ -105,27 +112,27 @@ def test_recorder_saves_a_valid_demo_file_from_synthetic_mouse_events(tmp_path):
             recorder.tick()
     episodes = common.load_demos(path, dim=12)
     assert len(episodes) == 2 and all(len(e) > 10 for e in episodes)
-    assert len(mover.DemoRecorder(path, mover.Args(), figure=plt.figure()).episodes) == 2  # continued, not lost
-    assert all(np.linalg.norm(e[-1, 8:10]) < (mover.TARGET_R + mover.AGENT_R + 2.5) / mover.ARENA for e in episodes)
+    # continued, not lost
+    assert len(mover.DemoRecorder(path, mover.Args(), figure=plt.figure()).episodes) == 2
+    assert all(
+        np.linalg.norm(e[-1, 8:10]) < (mover.TARGET_R + mover.AGENT_R + 2.5) / mover.ARENA for e in episodes
+    )
 
 
 def test_position_model_reward_ranks_expert_above_random(tmp_path):
     args = replace(mover.Args(), n_demos=200, model_epochs=5)
-    (path, sigma), = mover.train_models(args, tmp_path, {"proposed_pos"}).values()
-    model = mover.load_model(path)
-    env, rng = mover.MoverEnv(), np.random.default_rng(0)
+    (path, calibration), = mover.train_models(args, tmp_path, {"proposed_pos"}).values()
+    env = mover.ShapedReward(mover.MoverEnv(), "proposed_pos", args, mover.load_model(path), **calibration)
+    rng = np.random.default_rng(0)
 
     def rewards(policy):
-        out, reward = [], mover.ShapedReward("proposed_pos", args, model, sigma)
+        out = []
         for seed in range(60_000, 60_010):  # held out: demos use seeds from 12345
-            obs, _ = env.reset(seed=seed)
-            reward.reset(obs)
-            demonstrator = mover.HumanLikeDemonstrator(env, rng)
+            env.reset(seed=seed)
+            demonstrator = mover.HumanLikeDemonstrator(env.unwrapped, rng)
             for _ in range(40):
-                action = policy(demonstrator)
-                next_obs, _, done, *_ = env.step(action)
-                out.append(reward(obs, action, next_obs))
-                obs = next_obs
+                _, reward, done, *_ = env.step(policy(demonstrator))
+                out.append(reward)
                 if done:
                     break
         return np.array(out)
@@ -137,37 +144,57 @@ def test_position_model_reward_ranks_expert_above_random(tmp_path):
 
 
 def test_cli_bad_values_and_demo_file(repo_root, tmp_path):
-    out = subprocess.run([sys.executable, "mover.py", "--rewards", "sparse"], cwd=repo_root, capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 2 and "unknown ['sparse']" in out.stderr
+    out = subprocess.run(
+        [sys.executable, "mover.py", "--rewards", "sparse"],
+        cwd=repo_root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2 and "'sparse'" in out.stderr
     bad = tmp_path / "bad.npz"
     np.savez(bad, states=np.zeros((2, 5, 7)))
-    out = subprocess.run([sys.executable, "mover.py", "--demos", str(bad), "--run-dir", str(tmp_path)], cwd=repo_root,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "mover.py", "--demos", str(bad), "--run-dir", str(tmp_path)],
+        cwd=repo_root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 1 and "needs 12" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_end_to_end_tiny_run(repo_root, tmp_path):
-    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200", "--eval-every", "300",
-            "--eval-episodes", "2", "--n-demos", "20", "--model-epochs", "1", "--workers", "2"]
+    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
+            "--eval-every", "300", "--eval-episodes", "2", "--n-demos", "20", "--model-epochs", "1",
+            "--workers", "2"]
     out = subprocess.run([sys.executable, "mover.py", *argv], cwd=repo_root, capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "mover"
     for name in mover.CURVES:
         metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert metrics["step"].tolist() == [300, 600] and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
-    assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (exp / "summary.md").read_text()
+        assert (
+            metrics["step"].tolist() == [300, 600]
+            and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
+        )
+        assert np.isfinite(metrics["critic_loss"]).all() and np.isfinite(metrics["reward_mean"]).all()
+    assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (
+        exp / "summary.md"
+    ).read_text()
 
 
 def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little(tmp_path):
     """theta (demonstrator) against theta_0 (random commands), the default input: fresh demonstrator
     transitions rank above random ones, and doing nothing earns little of what the expert earns."""
-    args = replace(mover.Args(), n_demos=200, model_epochs=3, rewards="contrast")
+    args = replace(mover.Args(), n_demos=200, model_epochs=3, rewards=("contrast",))
     models = mover.train_models(args, tmp_path, {"contrast"})
     rewards = mover.analyse_rewards(args, models, tmp_path, episodes=10)
     expert, random_play, still = rewards["contrast, as trained: k(e) - k(e_0)"]
-    print(f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still {still.mean():.4f}")
+    print(
+        f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still "
+        f"{still.mean():.4f}"
+    )
     assert common.auc(expert, random_play) > 0.7  # chance: 0.5
     # the paper's reward (10) pays doing nothing about half of what the expert earns (README)
     assert still.mean() < 0.2 * expert.mean()

@@ -62,23 +62,19 @@ def small_models(tmp_path_factory):
     cache, out = tmp_path_factory.mktemp("cache"), {}
     for model_input in ("position", "history"):
         args = replace(reacher.Args(), n_demos=100, model_epochs=10, model_input=model_input)
-        args.validate()
         out[model_input] = args, reacher.train_models(args, cache, {"proposed"})
     return out
 
 
 def model_errors(args, name, model, policy, seeds, steps=60):
-    """The model errors e that ShapedReward sees along fresh episodes of `policy`."""
-    reward, errors = reacher.ShapedReward(name, args, model), []
+    """The model errors e that the ShapedReward wrapper sees along fresh episodes of `policy`."""
+    env = reacher.ShapedReward(reacher.ReacherEnv(), name, args, model)
+    errors = []
     for seed in seeds:
-        env = reacher.ReacherEnv()
-        obs, _ = env.reset(seed=seed)
-        reward.reset(obs)
+        env.reset(seed=seed)
         for _ in range(steps):
-            action = np.asarray(policy(env), np.float32)
-            next_obs, *_ = env.step(action)
-            errors.append(reward.error(obs, action, next_obs))
-            obs = next_obs
+            *_, info = env.step(np.asarray(policy(env.unwrapped), np.float32))
+            errors.append(info["model_error"])
     return np.array(errors)
 
 
@@ -89,10 +85,12 @@ def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     c = reacher.calibrate("proposed", model, args, episodes=2)
     rng = np.random.default_rng(0)
     seeds = range(50_000, 50_020)  # held out: the demos use seeds from 12345 on
-    r_expert = -common.psi_tanh(model_errors(args, "proposed", model, lambda env: reacher.expert_action(env, 0.3),
-                                             seeds), 10.0, c)
-    r_random = -common.psi_tanh(model_errors(args, "proposed", model, lambda env: rng.uniform(-1, 1, 2), seeds),
-                                10.0, c)
+    r_expert = -common.psi_tanh(
+        model_errors(args, "proposed", model, lambda env: reacher.expert_action(env, 0.3), seeds), 10.0, c
+    )
+    r_random = -common.psi_tanh(
+        model_errors(args, "proposed", model, lambda env: rng.uniform(-1, 1, 2), seeds), 10.0, c
+    )
     assert r_expert.mean() > r_random.mean() + 2.0  # rewards lie in [-10, 0]
     assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75  # AUC of the ranking (chance: 0.5)
 
@@ -119,9 +117,12 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
                    episode_len=100)
     for out in ("a", "b"):
-        reacher.train_run(dict(args=args, reward="dense", seed=3, model=None, out=str(tmp_path / out)))
+        reacher.train_run(args, common.Run("dense", 3, str(tmp_path / out)))
     a, b = ((tmp_path / out / "metrics.csv").read_text() for out in ("a", "b"))
-    strip = lambda text: [line.rsplit(",", 1)[0] for line in text.splitlines()]  # sps is wall time
+
+    def strip(text):
+        return [line.rsplit(",", 1)[0] for line in text.splitlines()]  # sps is wall time
+
     assert strip(a) == strip(b) and len(a.splitlines()) == 3
 
 
@@ -131,7 +132,7 @@ def run_cli(*argv, cwd):
 
 
 def test_cli_rejects_bad_values(repo_root, tmp_path):
-    for argv, message in ((["--rewards", "dense,nope"], "unknown ['nope']"), (["--seeds", "x"], "--seeds"),
+    for argv, message in ((["--rewards", "dense", "nope"], "'nope'"), (["--seeds", "x"], "--seeds"),
                           (["--total-timesteps", "0"], "at least 1"), (["--device", "tpu"], "--device")):
         out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
@@ -146,8 +147,9 @@ def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
 
 
 def test_end_to_end_tiny_run(repo_root, tmp_path):
-    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200", "--eval-every", "300",
-            "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20", "--model-epochs", "1", "--workers", "2"]
+    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
+            "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20",
+            "--model-epochs", "1", "--workers", "2"]
     out = run_cli(*argv, "--gif", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "reacher"
@@ -157,6 +159,8 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert (exp / "figure.png").stat().st_size > 10_000
     assert (exp / "proposed" / "seed1" / "policy.gif").read_bytes()[:3] == b"GIF"
     assert "proposed (8)" in (exp / "summary.md").read_text()
+    header = (exp / "proposed" / "seed1" / "metrics.csv").read_text().splitlines()[0]
+    assert header.split(",")[4:8] == ["reward_mean", "critic_loss", "actor_loss", "q_mean"]
     again = run_cli(*argv, "--rewards", "dense", cwd=repo_root)  # finished runs are reused, not retrained
     assert again.returncode == 0 and "reused" in again.stdout
 
@@ -177,8 +181,9 @@ def session_alive(sid):
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig):
-    argv = ["--run-dir", str(tmp_path), "--rewards", "dense,sparse", "--total-timesteps", "50000", "--eval-every",
-            "200", "--eval-episodes", "1", "--episode-len", "100", "--n-demos", "5", "--workers", "2"]
+    argv = ["--run-dir", str(tmp_path), "--rewards", "dense", "sparse", "--total-timesteps", "50000",
+            "--eval-every", "200", "--eval-episodes", "1", "--episode-len", "100", "--n-demos", "5",
+            "--workers", "2"]
     proc = subprocess.Popen([sys.executable, "reacher.py", *argv], cwd=repo_root, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 120
@@ -198,7 +203,9 @@ def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_pa
     args = replace(reacher.Args(), n_demos=10, episode_len=50)
     states, actions, _ = reacher.generate_demos(args)
     common.save_npz(tmp_path / "demos.npz", states=states, actions=actions)
-    paths = reacher.train_models(replace(args, demos=str(tmp_path / "demos.npz"), model_epochs=1), tmp_path, {"bc"})
+    paths = reacher.train_models(
+        replace(args, demos=str(tmp_path / "demos.npz"), model_epochs=1), tmp_path, {"bc"}
+    )
     assert paths[("bc", 1)].exists()
     common.save_npz(tmp_path / "nan.npz", states=states, actions=np.full_like(actions, np.nan))
     with pytest.raises(common.DemoError, match="NaN"):
@@ -209,12 +216,15 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
     """theta (expert) against theta_0 (random actions), the paper's input: fresh expert transitions
     rank above random ones, and doing nothing earns no more than random actions."""
     args = replace(reacher.Args(), n_demos=60, model_epochs=5, model_input="history")
-    paths = reacher.train_models(args, tmp_path, {"contrast"})
+    models = reacher.calibrated(args, reacher.train_models(args, tmp_path, {"contrast"}))
     # the first 40 steps of fresh episodes, where the expert still moves (it then rests on the target,
     # which both models predict: the contrast pays that about nothing, as it pays doing nothing)
-    rewards = reacher.analyse_rewards(replace(args, episode_len=40), paths, tmp_path, episodes=20)
+    rewards = reacher.analyse_rewards(replace(args, episode_len=40), models, tmp_path, episodes=20)
     expert, random_play, still = rewards["contrast, as trained: k(e) - k(e_0)"]
-    print(f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still {still.mean():.4f}")
+    print(
+        f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still "
+        f"{still.mean():.4f}"
+    )
     assert common.auc(expert, random_play) > 0.75  # chance: 0.5; with the velocity-free input 0.07 (README)
     # doing nothing earns no more than random play (the paper's reward pays it far more: README)
     assert still.mean() <= np.median(random_play) + 0.01 * (expert.mean() - np.median(random_play))
