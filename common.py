@@ -10,6 +10,7 @@ runs; the figure and summary.
 import csv
 import ctypes
 import dataclasses
+import fcntl
 import functools
 import hashlib
 import json
@@ -20,8 +21,11 @@ import random
 import signal
 import sys
 import tempfile
+import zipfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+from queue import Empty
 
 import numpy as np
 import torch
@@ -41,7 +45,7 @@ def run_main(cls, main):
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         main(args)
-    except DemoError as err:
+    except (DemoError, OSError) as err:  # a bad file, or a folder that cannot be written
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
         raise SystemExit(
@@ -54,16 +58,32 @@ def check_args(args, curves):
     repeated curves and seeds count once, and bad values raise ValueError."""
     args.rewards = tuple(curves) if "all" in args.rewards else tuple(dict.fromkeys(args.rewards))
     args.seeds = tuple(dict.fromkeys(args.seeds))
-    if not args.rewards or not args.seeds or min(args.seeds) < 0:
-        raise ValueError("--rewards and --seeds need at least one value each; seeds are non-negative")
+    if not args.rewards or not args.seeds:
+        raise ValueError("--rewards and --seeds need at least one value each")
+    if not 0 <= min(args.seeds) <= max(args.seeds) < 2 ** 32:
+        raise ValueError("--seeds must be integers from 0 to 2^32 - 1 (numpy's seed range)")
     for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
                  "eval_episodes"):
         if getattr(args, name, 1) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+    for name in ("learning_rate", "actor_lr", "critic_lr", "tau"):
+        if not getattr(args, name, 1) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive")
+    if args.eval_every > args.total_timesteps:
+        raise ValueError(f"--eval-every ({args.eval_every}) must be at most --total-timesteps "
+                         f"({args.total_timesteps}): a run is scored at each evaluation")
     if not 0 <= getattr(args, "gamma", 0) < 1:
         raise ValueError("--gamma must be in [0, 1)")
     if args.demos and not Path(args.demos).is_file():
         raise ValueError(f"--demos {args.demos}: no such file")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available here (use --device cpu)")
+    run_dir = Path(args.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--run-dir {run_dir}: a file, not a folder")
+    existing = next(p for p in [run_dir, *run_dir.absolute().parents] if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--run-dir {run_dir}: {existing} is not a folder that can be written to")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,18 +208,7 @@ def load_demos(path, key="states", dim=None):
     Raises DemoError with a one-line reason for anything else.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DemoError(f"{path}: no such file")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if key not in data.files:
-                raise DemoError(f"{path}: no array named '{key}' (found: {', '.join(data.files) or 'none'})")
-            arr = data[key]
-            lengths = data["lengths"] if "lengths" in data.files else None
-    except DemoError:
-        raise
-    except Exception as err:  # zip, header or pickle errors: all mean "not a usable npz"
-        raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+    arr, lengths = read_npz(path, key)
     if arr.dtype.kind not in "fiu":
         raise DemoError(f"{path}: '{key}' has dtype {arr.dtype}, expected a numeric array")
     if arr.ndim == 2:
@@ -208,10 +217,36 @@ def load_demos(path, key="states", dim=None):
         raise DemoError(f"{path}: '{key}' has shape {arr.shape}, expected (episodes, steps, {dim or 'dim'})")
     if dim is not None and arr.shape[2] != dim:
         raise DemoError(f"{path}: '{key}' has {arr.shape[2]} values per step, this experiment needs {dim}")
-    episodes = [ep.astype(np.float32) for ep in split_episodes(path, arr, lengths, "episode")]
+    episodes = split_episodes(path, arr, lengths, "episode")
     if not all(np.isfinite(ep).all() for ep in episodes):  # the padding after `lengths` may hold anything
         raise DemoError(f"{path}: '{key}' contains NaN or infinite values")
-    return episodes
+    if any(np.abs(ep).max() > np.finfo(np.float32).max for ep in episodes if ep.dtype.kind == "f"):
+        raise DemoError(f"{path}: '{key}' has values beyond float32's range (about 3.4e38)")
+    return [ep.astype(np.float32) for ep in episodes]
+
+
+def read_npz(path, key):
+    """The array `key` and the optional `lengths` of an npz file (no pickle), or a DemoError."""
+    if not path.is_file():
+        raise DemoError(f"{path}: no such file")
+    if not zipfile.is_zipfile(path):
+        raise DemoError(f"{path}: not an .npz file (a zip of .npy arrays, as numpy.savez writes)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if key not in data.files:
+                raise DemoError(f"{path}: no array named '{key}' (found: {', '.join(data.files) or 'none'})")
+            arr = data[key]
+            lengths = data["lengths"] if "lengths" in data.files else None
+    except DemoError:
+        raise
+    except ValueError as err:
+        if "pickle" in str(err):  # an object array: never unpickled
+            message = f"'{key}' or 'lengths' holds Python objects; save numeric arrays"
+            raise DemoError(f"{path}: {message}") from None
+        raise DemoError(f"{path}: not a readable .npz file ({err})") from None
+    except Exception as err:  # zip or header errors
+        raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+    return arr, lengths
 
 
 def load_videos(path):
@@ -237,18 +272,7 @@ def load_videos(path):
         except Exception as err:
             raise DemoError(f"{path}: not a readable video ({type(err).__name__}: {err})") from None
     else:
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                if "frames" not in data.files:
-                    raise DemoError(
-                        f"{path}: no array named 'frames' (found: {', '.join(data.files) or 'none'})"
-                    )
-                frames = data["frames"]
-                lengths = data["lengths"] if "lengths" in data.files else None
-        except DemoError:
-            raise
-        except Exception as err:
-            raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
+        frames, lengths = read_npz(path, "frames")
     if frames.dtype != np.uint8:
         raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
     rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
@@ -265,7 +289,7 @@ def load_videos(path):
         raise DemoError(
             f"{path}: frames of {frames.shape[2]}x{frames.shape[3]} pixels are too small to be a video"
         )
-    return [video for video in split_episodes(path, frames, lengths, "video") if len(video)]
+    return split_episodes(path, frames, lengths, "video")
 
 
 def split_episodes(path, arr, lengths, what):
@@ -275,10 +299,13 @@ def split_episodes(path, arr, lengths, what):
         lengths = np.full(len(arr), arr.shape[1])
     if lengths.shape != (len(arr),) or lengths.dtype.kind not in "iu" or (lengths > arr.shape[1]).any():
         raise DemoError(f"{path}: 'lengths' must be {len(arr)} integers <= {arr.shape[1]}")
-    episodes = [arr[i, :n] for i, n in enumerate(lengths)]
-    if sum(max(len(ep) - 1, 0) for ep in episodes) < 1:
-        raise DemoError(f"{path}: no transition (every {what} has fewer than 2 steps)")
-    return episodes
+    short = np.flatnonzero(lengths < 2)
+    if len(short):
+        others = f" ({len(short)} such)" if len(short) > 1 else ""
+        first = short[0]
+        raise DemoError(f"{path}: {what} {first} has {lengths[first]} steps; each {what} needs at least 2 "
+                        f"(one transition){others}")
+    return [arr[i, :n] for i, n in enumerate(lengths)]
 
 
 def gray_resize(rgb, size):
@@ -392,22 +419,31 @@ def contrast_analysis_rows(e, e0, sigma2):
 # Runs: one metrics CSV per (reward, seed) run, planned once, run in parallel processes with one progress bar
 # ---------------------------------------------------------------------------
 class MetricsLog:
-    """Rows go to metrics.partial.csv as they come; finish() makes it metrics.csv."""
+    """One run's evaluations. Rows go to metrics.partial.csv as they come, and the wall-clock
+    columns (`timing`) to timing.partial.csv, so that one seed gives a byte-identical metrics.csv;
+    finish() renames both, and the run's config.partial.json, into place: until then the
+    previous result of the run, if any, stays whole."""
 
-    def __init__(self, run_dir, columns):
+    def __init__(self, run_dir, columns, timing=("sps",)):
         self.dir = Path(run_dir)
-        self.columns = columns
+        self.columns = [c for c in columns if c not in timing]
+        self.timing = ["step", *timing]
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.partial = self.dir / "metrics.partial.csv"
-        with open(self.partial, "w", newline="") as fh:
-            csv.writer(fh).writerow(columns)
+        for name, cols in (("metrics", self.columns), ("timing", self.timing)):
+            with open(self.dir / f"{name}.partial.csv", "w", newline="") as fh:
+                csv.writer(fh).writerow(cols)
 
     def log(self, **row):
-        with open(self.partial, "a", newline="") as fh:
-            csv.writer(fh).writerow([_fmt(row[c]) for c in self.columns])
+        """One evaluation's row; a column the row leaves out is NaN (a BC run has no losses)."""
+        for name, cols in (("metrics", self.columns), ("timing", self.timing)):
+            with open(self.dir / f"{name}.partial.csv", "a", newline="") as fh:
+                csv.writer(fh).writerow([_fmt(row.get(c, float("nan"))) for c in cols])
 
     def finish(self):
-        os.replace(self.partial, self.dir / "metrics.csv")
+        os.replace(self.dir / "timing.partial.csv", self.dir / "timing.csv")
+        os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
+        if (self.dir / "config.partial.json").exists():
+            os.replace(self.dir / "config.partial.json", self.dir / "config.json")
 
 
 def _fmt(v):
@@ -420,29 +456,54 @@ def read_metrics(path):
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
 
 
+def settings(args, run_control):
+    """The options that change what a run computes: every Args field but `run_control`."""
+    return {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control}
+
+
+_locks = {}  # run folder -> its lock file, held (fcntl) by the process that planned it, until that one ends
+
+
 def plan_runs(exp_dir, args, run_control, model_for):
     """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
-    same settings (config.json) unless --force. model_for(reward, seed) -> (model, calibration)."""
-    config = {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control}
+    same settings (config.json) unless --force, and runs that another command is running now (their
+    lock). model_for(reward, seed) -> (model, calibration). The previous result of a rerun stays
+    until the new one has finished (MetricsLog.finish)."""
     runs = []
     for name in args.rewards:
         for seed in args.seeds:
             out = Path(exp_dir) / name / f"seed{seed}"
+            out.mkdir(parents=True, exist_ok=True)
+            if not _lock(out):
+                print(f"{name} seed {seed}: another command is running it now, skipped (give this command "
+                      "again when that one has ended to plot it)")
+                continue
             model, calibration = model_for(name, seed)
-            cfg = json.dumps(
-                dict(config, reward=name, seed=seed, model=_model_id(model), calibration=calibration),
-                indent=1,
-            )
+            config = dict(settings(args, run_control), reward=name, seed=seed, model=_model_id(model),
+                          calibration=calibration)
+            cfg = json.dumps(config, indent=1)
             cfg_path = out / "config.json"
             finished = (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg
             if finished and not args.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
                 continue
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "metrics.csv").unlink(missing_ok=True)
-            atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(cfg))
+            atomic_write(out / "config.partial.json", lambda tmp: Path(tmp).write_text(cfg))
             runs.append(Run(name, seed, str(out), model, calibration))
     return runs
+
+
+def _lock(out):
+    """Hold the run folder's lock for the rest of this process; False if another process holds it."""
+    if out.resolve() in _locks:
+        return True
+    fh = open(out / ".lock", "w")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        return False
+    _locks[out.resolve()] = fh
+    return True
 
 
 def _model_id(model):
@@ -492,8 +553,7 @@ def run_parallel(fn, args, runs, workers, total_steps):
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     one_blas_thread_per_child()
     ctx = mp.get_context("spawn")
-    manager = ctx.Manager()
-    queue = manager.Queue()
+    queue = ctx.Queue()  # not a Manager: no server process to outlive a killed parent
     results = [None] * len(runs)
     bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
@@ -503,24 +563,38 @@ def run_parallel(fn, args, runs, workers, total_steps):
         pending = set(futures)
         while pending:
             done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            while not queue.empty():
-                bar.update(queue.get())
+            _drain(queue, bar)
             for f in done:
                 results[futures[f]] = f.result()  # re-raises a worker's error here
+    except BrokenProcessPool:
+        _stop(pool)
+        raise SystemExit("error: a worker process died (killed, or out of memory?); finished runs are kept, "
+                         "the same command redoes the others") from None
     except BaseException:
-        # Ctrl-C or an error: stop the workers at once; the queue is not read again, nothing waits on the pool
-        for p in list(pool._processes.values()):
-            p.terminate()
-        pool.shutdown(wait=False, cancel_futures=True)
+        _stop(pool)  # Ctrl-C or an error: stop the workers at once
         raise
     else:
         pool.shutdown(wait=True)
-        while not queue.empty():
-            bar.update(queue.get())
+        _drain(queue, bar)
     finally:
         bar.close()
-        manager.shutdown()
     return results
+
+
+def _drain(queue, bar):
+    """The steps the workers reported since the last look, onto the progress bar."""
+    while True:
+        try:
+            bar.update(queue.get_nowait())
+        except Empty:
+            return
+
+
+def _stop(pool):
+    """Stop every worker now; the queue is not read again and nothing waits on the pool."""
+    for p in list(pool._processes.values()):
+        p.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 # ---------------------------------------------------------------------------
@@ -542,12 +616,19 @@ def mean_ci(values, axis=0):
     return mean, t * values.std(axis=axis, ddof=1) / math.sqrt(n)
 
 
-def gather_runs(exp_dir, names, column="score"):
-    """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/."""
+def gather_runs(exp_dir, names, wanted=None, column="score"):
+    """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/; with
+    `wanted` (settings()), only the runs made with those settings: the others are named and left out."""
     out = {}
     for name in names:
-        curves = [read_metrics(p) for p in sorted(Path(exp_dir, name).glob("seed*/metrics.csv"))]
-        curves = [c for c in curves if c]
+        curves = []
+        for path in sorted(Path(exp_dir, name).glob("seed*/metrics.csv")):
+            config = json.loads(path.with_name("config.json").read_text()) if wanted is not None else {}
+            differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
+            if differ:
+                print(f"{path.parent}: made with other settings ({', '.join(sorted(differ))}), not plotted")
+            elif read_metrics(path):
+                curves.append(read_metrics(path))
         if curves:
             n = min(len(c["step"]) for c in curves)
             out[name] = (curves[0]["step"][:n], np.stack([c[column][:n] for c in curves]))

@@ -234,13 +234,18 @@ def bird_position(rgb):
     """The bird's centre height as a fraction of the screen height, found by image processing:
     the mean row of yellow pixels (red and green high, blue low: no pipe, sky or ground is)
     in the column band where the bird flies, above the ground. NaN where none are seen."""
+    rows = bird_rows(rgb)
+    return (rows.mean() + 0.5) / len(rgb) if len(rows) else float("nan")
+
+
+def bird_rows(rgb):
+    """The rows of the yellow pixels in the column band where the bird flies, above the ground."""
     h, w = rgb.shape[:2]
     band = rgb[:int(h * GROUND_Y / HEIGHT), int(w * 0.15):int(w * 0.36)].astype(np.int16)
     r = band[..., 0]
     g = band[..., 1]
     b = band[..., 2]
-    rows = np.nonzero((r > 170) & (g > 120) & (b < 110) & (r - b > 100))[0]
-    return (rows.mean() + 0.5) / h if len(rows) else float("nan")
+    return np.nonzero((r > 170) & (g > 120) & (b < 110) & (r - b > 100))[0]
 
 
 gym.register("InternalModelFlappyBird-v0", entry_point=FlappyBirdEnv, max_episode_steps=1000)
@@ -349,6 +354,18 @@ def process_videos(episodes, actions=None, source="demos"):
                 f"{source}: video {k}: no bird found in {missing.sum()} of {len(y)} frames "
                 "(yellow pixels where the bird flies): is it a Flappy Bird video?"
             )
+        # the yellow must be one bird: rows within about its height, moving as the game's physics allow
+        spread = []  # of the yellow rows, in screen heights
+        for frame in video:
+            rows = bird_rows(frame)
+            spread.append(np.ptp(rows) / len(frame) if len(rows) else 0.0)
+        not_bird = (np.array(spread) > 2 * BIRD_H / HEIGHT).mean()
+        jump = np.abs(np.diff(y[~missing])) if (~missing).sum() > 1 else np.zeros(1)
+        if not_bird > 0.05 or jump.max() > 2 * max(MAX_FALL, -FLAP_SPEED) / HEIGHT:
+            raise common.DemoError(
+                f"{source}: video {k}: the yellow found is not one bird in {not_bird:.0%} of the frames, "
+                f"and it jumps by up to {jump.max() * HEIGHT:.0f} px between frames (the game allows "
+                f"{max(MAX_FALL, -FLAP_SPEED)}): is it a Flappy Bird video?")
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         gray.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in video]))
@@ -379,7 +396,8 @@ def expert_data(args, cache):
             actions = None
             if Path(args.demos).suffix == ".npz":
                 with np.load(args.demos, allow_pickle=False) as data:
-                    actions = data["actions"] if "actions" in data.files else None
+                    has_actions = "actions" in data.files
+                actions = common.read_npz(Path(args.demos), "actions")[0] if has_actions else None
             source = args.demos
         else:
             frames, lengths, actions, steps = generate_demos(args)
@@ -741,8 +759,7 @@ def train_run(args, run):
                      for k in data.files if k != "lengths"}
         policy = train_bc(demos, args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
-        log.log(step=0, score=score, pipes=pipes, epsilon=0.0, **dict.fromkeys(
-            ["train_return", "reward_mean", "td_loss", "q_mean", "sps"], float("nan")))
+        log.log(step=0, score=score, pipes=pipes, epsilon=0.0)
         log.finish()
         return score
 
@@ -875,7 +892,7 @@ def main(args):
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
             common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = common.gather_runs(exp_dir, args.rewards)
+    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(

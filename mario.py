@@ -795,11 +795,9 @@ def a3c_evaluator(args, run, shared, counter, stats, stop, errors):
         common.init_worker()
         env = make_env(args)
         ac = ActorCritic(run.reward == "curiosity")
-        log = common.MetricsLog(
-            run.out,
-            ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss", "entropy",
-             "seconds", "sps"],
-        )
+        columns = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
+                   "entropy", "seconds", "sps"]
+        log = common.MetricsLog(run.out, columns, timing=("seconds", "sps"))
         start = time.time()
         last_step = 0
         last_time = start
@@ -911,7 +909,7 @@ def main(args):
             bar.set_postfix_str(f"{run.reward} seed {run.seed}")
             train_run(args, run, bar)
         bar.close()
-    finished = common.gather_runs(exp_dir, args.rewards)
+    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []

@@ -863,7 +863,7 @@ def main(args):
         if runs:
             total = len(runs) * (args.total_timesteps // args.eval_every * args.eval_every)
             common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = common.gather_runs(exp_dir, args.rewards)
+    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(

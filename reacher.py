@@ -682,9 +682,7 @@ def train_run(args, run):
     )
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
         score, dense_return = evaluate(load_model("bc", run.model), args, device)
-        log.log(
-            step=0, score=score, dense_return=dense_return, **dict.fromkeys(log.columns[3:], float("nan"))
-        )
+        log.log(step=0, score=score, dense_return=dense_return)
         log.finish()
         return score
 
@@ -830,7 +828,7 @@ def main(args):
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
             common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = common.gather_runs(exp_dir, args.rewards)
+    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = common.plot_and_summarise(

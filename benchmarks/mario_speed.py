@@ -35,14 +35,22 @@ def main():
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds per measurement")
     seconds = parser.parse_args().seconds
     torch.set_num_threads(1)
-    args, rng = mario.Args(), np.random.default_rng(0)
+    args = mario.Args()
+    rng = np.random.default_rng(0)
     raw = mario.make_env(args, stack=False).unwrapped  # one emulator frame per step
     raw.reset()
-    step_raw = lambda: raw.step(0b10000010)[2] and raw.reset()  # right + B held (nes-py's button bits)
+
+    def step_raw():  # right + B held (nes-py's button bits)
+        return raw.step(0b10000010)[2] and raw.reset()
+
     env = mario.make_env(args)
     env.reset()
-    step_env = lambda: env.step(int(rng.integers(14)))[2] and env.reset()
-    net, obs = mario.ActorCritic(), torch.as_tensor(env.reset()[0][None])
+
+    def step_env():
+        return env.step(int(rng.integers(14)))[2] and env.reset()
+
+    net = mario.ActorCritic()
+    obs = torch.as_tensor(env.reset()[0][None])
 
     def a3c_step():  # one forward with the graph kept, and a twentieth of a rollout's backward
         loss = sum(net(obs)[1].sum() for _ in range(20))
@@ -50,7 +58,10 @@ def main():
 
     theta = mario.InternalModel(args.model_filters).eval()
     batch = np.repeat(obs.numpy(), 20, axis=0)
-    reward_batch = lambda: mario.prediction_error(theta, batch, batch[:, -1])
+
+    def reward_batch():
+        return mario.prediction_error(theta, batch, batch[:, -1])
+
     print("| what | per second |\n|---|---|")
     print(f"| emulator frames (unwrapped, right+B) | {rate(step_raw, seconds):.0f} |")
     print(f"| agent steps (wrappers, random actions) | {rate(step_env, seconds):.0f} |")

@@ -1,4 +1,6 @@
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -76,13 +78,16 @@ def test_load_demos_ragged_with_lengths(tmp_path):
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda p: p.write_text("not a zip"), "not a readable .npz"),
+    (lambda p: p.write_text("not a zip"), "not an .npz file"),  # not "pickled data"
     (lambda p: np.savez(p, other=np.zeros((3, 7))), "no array named 'states'"),
     (lambda p: np.savez(p, states=np.zeros((2, 5, 6))), "this experiment needs 7"),
     (lambda p: np.savez(p, states=np.full((2, 5, 7), np.nan)), "NaN"),
-    (lambda p: np.savez(p, states=np.zeros((3, 1, 7))), "no transition"),
+    (lambda p: np.savez(p, states=np.zeros((3, 1, 7))), "episode 0 has 1 steps"),
+    (lambda p: np.savez(p, states=np.zeros((2, 5, 7)), lengths=np.array([5, 1])), "episode 1 has 1 steps"),
+    (lambda p: np.savez(p, states=np.zeros((2, 5, 7)), lengths=np.array([5, -2])), "episode 1 has -2 steps"),
+    (lambda p: np.savez(p, states=np.full((2, 5, 7), 1e300)), "beyond float32"),  # finite: not called NaN
     (lambda p: np.savez(p, states=np.array([["a"] * 7] * 3)), "dtype"),
-    (lambda p: np.savez(p, states=np.array([{"x": 1}], dtype=object)), "not a readable .npz"),
+    (lambda p: np.savez(p, states=np.array([{"x": 1}], dtype=object)), "Python objects"),
     (lambda p: np.savez(p, states=np.zeros(7)), "shape"),
     (lambda p: np.savez(p, states=np.zeros((2, 5, 7)), lengths=np.array([9, 2])), "lengths"),
 ])
@@ -126,6 +131,12 @@ class _PlanArgs:
     learning_rate: float = 0.1
 
 
+def finish(run):
+    log = common.MetricsLog(run.out, ["step", "score"])
+    log.log(step=0, score=1.0)
+    log.finish()
+
+
 def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_a_setting_changes(tmp_path):
     control = {"rewards", "seeds", "force"}
     model = Path("cache") / "model_0123abcd.pt"
@@ -136,9 +147,49 @@ def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_
     first = plan(model, 0.5)
     out = str(tmp_path / "exp" / "proposed" / "seed1")
     assert first == [common.Run("proposed", 1, out, model, {"sigma": 0.5})]
-    (Path(first[0].out) / "metrics.csv").write_text("step,score\n0,1\n")
+    finish(first[0])
     # the same run, its model named by an absolute path (another --run-dir spelling): reused
     assert plan(tmp_path / model, 0.5) == []
     assert len(plan(model, 0.7)) == 1  # a changed calibration constant reruns
-    (Path(first[0].out) / "metrics.csv").write_text("step,score\n0,1\n")  # that run finished too
+    finish(first[0])  # that run finished too
     assert len(plan(model, 0.7, _PlanArgs(learning_rate=0.2))) == 1
+
+
+def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):
+    """An interrupted rerun (a changed setting, --force) leaves the previous finished result whole, and a
+    second command planning a run that the first one holds skips it with one line."""
+    model = Path("cache") / "model_0123abcd.pt"
+    (run,) = common.plan_runs(tmp_path / "exp", _PlanArgs(), {"rewards", "seeds", "force"},
+                              lambda name, seed: (model, {}))
+    log = common.MetricsLog(run.out, ["step", "score", "sps"])
+    log.log(step=1, score=0.5, sps=100.0)
+    log.finish()
+    out = Path(run.out)
+    assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n" and (out / "timing.csv").exists()
+    first_config = (out / "config.json").read_text()
+    # this process holds the run's lock: a second command (another process) skips it
+    other = subprocess.run([sys.executable, "-c", PLAN_AGAIN, str(tmp_path / "exp")], capture_output=True,
+                           text=True, cwd=Path(__file__).parent.parent, timeout=60)
+    assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
+    common._locks.pop(out.resolve()).close()  # the first command ends
+    (rerun,) = common.plan_runs(tmp_path / "exp", _PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"},
+                                lambda name, seed: (model, {}))
+    common.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
+    assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n"  # the old result, whole
+    assert (out / "config.json").read_text() == first_config
+    capsys.readouterr()
+    wanted = common.settings(_PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"})
+    assert common.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
+    assert "made with other settings (learning_rate)" in capsys.readouterr().out
+    common._locks.pop(out.resolve()).close()
+
+
+PLAN_AGAIN = """
+import sys
+from pathlib import Path
+import common
+from tests.test_common import _PlanArgs
+runs = common.plan_runs(sys.argv[1], _PlanArgs(), {"rewards", "seeds", "force"},
+                        lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
+assert runs == []
+"""

@@ -171,7 +171,7 @@ def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
         with pytest.raises(common.DemoError, match=message):
             common.load_videos(tmp_path / name)
     (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 not really")
-    with pytest.raises(common.DemoError, match="not a readable"):
+    with pytest.raises(common.DemoError, match="not an .npz file"):
         common.load_videos(tmp_path / "broken.npz")
     with pytest.raises(common.DemoError, match="no bird found"):
         flappy.process_videos([np.zeros((10, 512, 288, 3), np.uint8)])
@@ -244,6 +244,16 @@ def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
     args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), run_dir=str(tmp_path))
     with pytest.raises(common.DemoError, match="needs the expert's actions"):
         flappy.main(args)
+
+
+def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_path):
+    noise = np.random.default_rng(0).integers(0, 256, (20, flappy.HEIGHT, flappy.WIDTH, 3), dtype=np.uint8)
+    with pytest.raises(common.DemoError, match="not one bird in 100% of the frames"):
+        flappy.process_videos([noise], source="noise.npz")
+    np.savez(tmp_path / "video.npz", frames=never_flap_video(0), actions=np.array([None] * 5, dtype=object))
+    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), run_dir=str(tmp_path))
+    with pytest.raises(common.DemoError, match="holds Python objects"):
+        flappy.expert_data(args, tmp_path)
 
 
 def run_cli(*argv, cwd):

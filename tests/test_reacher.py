@@ -118,12 +118,8 @@ def test_same_seed_gives_identical_metrics(tmp_path):
                    episode_len=100)
     for out in ("a", "b"):
         reacher.train_run(args, common.Run("dense", 3, str(tmp_path / out)))
-    a, b = ((tmp_path / out / "metrics.csv").read_text() for out in ("a", "b"))
-
-    def strip(text):
-        return [line.rsplit(",", 1)[0] for line in text.splitlines()]  # sps is wall time
-
-    assert strip(a) == strip(b) and len(a.splitlines()) == 3
+    a, b = ((tmp_path / out / "metrics.csv").read_bytes() for out in ("a", "b"))
+    assert a == b and len(a.splitlines()) == 3  # byte-identical: the wall-clock sps is in timing.csv
 
 
 def run_cli(*argv, cwd):
@@ -136,6 +132,31 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
                           (["--total-timesteps", "0"], "at least 1"), (["--device", "tpu"], "--device")):
         out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(total_timesteps=5), "--eval-every .2000. must be at most --total-timesteps .5."),
+    (dict(seeds=(2 ** 32,)), "--seeds must be integers from 0 to 2.32 - 1"),
+    (dict(seeds=(-1,)), "--seeds must be integers"),
+    (dict(actor_lr=-1e-4), "--actor-lr must be positive"),
+    (dict(tau=0.0), "--tau must be positive"),
+    (dict(run_dir=__file__), "a file, not a folder"),
+    (dict(run_dir=f"{__file__}/runs"), "is not a folder that can be written to"),
+])
+def test_bad_settings_are_refused_before_anything_is_built(bad, message):
+    with pytest.raises(ValueError, match=message):
+        reacher.Args(**bad)
+
+
+@pytest.mark.skipif(reacher.torch.cuda.is_available(), reason="a GPU is here")
+def test_device_cuda_without_a_gpu_is_refused_at_once():
+    with pytest.raises(ValueError, match="no CUDA device"):
+        reacher.Args(device="cuda")
+
+
+def test_repeated_curves_and_seeds_count_once():
+    args = reacher.Args(rewards=("dense", "dense", "sparse"), seeds=(3, 1, 3))
+    assert args.rewards == ("dense", "sparse") and args.seeds == (3, 1)
 
 
 def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
