@@ -200,8 +200,10 @@ def session_alive(sid):
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig):
+    """Ctrl-C (the whole group), kill, and kill -9 of the main process only (what the OOM killer does):
+    no process of the run survives it, and no unfinished run looks finished."""
     argv = ["--run-dir", str(tmp_path), "--rewards", "dense", "sparse", "--total-timesteps", "50000",
             "--eval-every", "200", "--eval-episodes", "1", "--episode-len", "100", "--n-demos", "5",
             "--workers", "2"]
@@ -211,10 +213,18 @@ def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tm
     while len(list(tmp_path.glob("reacher/*/seed1/metrics.partial.csv"))) < 2 and time.time() < deadline:
         time.sleep(0.2)
     time.sleep(1.0)
-    os.killpg(proc.pid, sig) if sig == signal.SIGINT else proc.send_signal(sig)  # Ctrl-C hits the whole group
+    if sig == signal.SIGINT:
+        os.killpg(proc.pid, sig)  # Ctrl-C hits the whole group
+    else:
+        proc.send_signal(sig)  # the main process only
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err
-    time.sleep(0.5)
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+    else:
+        assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err
+    deadline = time.time() + 10  # the workers die with their parent (PR_SET_PDEATHSIG)
+    while session_alive(proc.pid) and time.time() < deadline:
+        time.sleep(0.2)
     assert not session_alive(proc.pid)
     for name in ("dense", "sparse"):
         assert not (tmp_path / "reacher" / name / "seed1" / "metrics.csv").exists()
