@@ -99,8 +99,7 @@ class Run:
 
 
 def pick_device(name):
-    if name == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("error: --device cuda but no CUDA device is available")
+    """auto, cpu or cuda (Args refuses cuda where there is none)."""
     return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
 
 
@@ -124,22 +123,9 @@ def file_hash(path):
 # reference theta_0 that predicts the same target from the same input, trained the same way on uniformly
 # random actions. One definition and one calibration for all four scripts.
 # ---------------------------------------------------------------------------
-def psi_linear(e, k=1.0):
-    return k * e
-
-
-def psi_tanh(e, k=1.0, c=1.0):
-    return k * np.tanh(e / c)
-
-
 def psi_gaussian(e, sigma):
     """The paper writes r = exp(-||.|| / 2 sigma^2) (the norm, not its square): psi = -that."""
     return -np.exp(-e / (2.0 * sigma ** 2))
-
-
-def psi_hinge(e, zeta):
-    """Mario's thresholded reward r = max(0, -e + zeta), i.e. psi = -max(0, zeta - e)."""
-    return -np.maximum(0.0, zeta - e)
 
 
 def contrast_sigma2(expert_errors):

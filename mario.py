@@ -433,8 +433,8 @@ def load_internal_model(path, filters):
 # Reward functions; the paper's equation numbers
 # ---------------------------------------------------------------------------
 def proposed_reward(e, zeta):
-    """(17) r = max(0, -||s'_{t+1} - theta'(s_t)|| + zeta)."""
-    return -common.psi_hinge(e, zeta)
+    """(17) r = max(0, -||s'_{t+1} - theta'(s_t)|| + zeta): psi is the thresholded hinge."""
+    return np.maximum(0.0, zeta - e)
 
 
 class VideoReward:
@@ -457,7 +457,7 @@ class VideoReward:
 
 def naive_reward(e):
     """The naive linear variant the paper tried first: r = -||s'_{t+1} - theta'(s_t)|| + 1."""
-    return 1.0 - common.psi_linear(e)
+    return 1.0 - e
 
 
 def game_reward(name, info, prev):
@@ -508,7 +508,9 @@ def analyse_reward(args, model, demos, reference=None):
         env, lambda obs, rng: int(rng.integers(len(ACTIONS))), args.random_episodes
     )
     env.close()
-    expert, still, random_play = (errors_of(model, sets[k]) for k in ("expert", "still", "random"))
+    expert = errors_of(model, sets["expert"])
+    still = errors_of(model, sets["still"])
+    random_play = errors_of(model, sets["random"])
     zeta = float(still[:100].min())
     # the error of predicting "nothing moves" (the last frame again)
     copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))
@@ -524,16 +526,15 @@ def analyse_reward(args, model, demos, reference=None):
     per_step = {"proposed": [proposed_reward(e, zeta) for e in (expert, random_play, still)],
                 "naive": [naive_reward(e) for e in (expert, random_play, still)]}
     if reference is not None:
-        sigma2 = out["sigma2"] = common.contrast_sigma2(expert)
+        sigma2 = common.contrast_sigma2(expert)
+        out["sigma2"] = sigma2
         e0 = [errors_of(reference, sets[k]) for k in ("expert", "random", "still")]
-        e = [expert, random_play, still]
         out["reference_error_median"] = {
             k: float(np.median(v)) for k, v in zip(("expert", "random", "still"), e0)
         }
-        per_step["contrast"] = [common.contrast_reward(*p, sigma2) for p in zip(e, e0)]
-        per_step["theta_alone"] = [np.exp(-v ** 2 / (2 * sigma2)) for v in e]
-        per_step["log_likelihood_ratio"] = [common.log_likelihood_ratio(*p, sigma2) for p in zip(e, e0)]
-        per_step["tanh_log_likelihood_ratio"] = [np.tanh(v) for v in per_step["log_likelihood_ratio"]]
+        key_of = {label: key for key, label in RANKED.items()}
+        rows = common.contrast_analysis_rows([expert, random_play, still], e0, sigma2)  # as every script's
+        per_step.update({key_of[label]: v for label, v in rows.items()})
     for name, (re, rr, rs) in per_step.items():
         out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()),
                      "margin": float(re.mean() - rr.mean()), "auc": float((re[:, None] > rr[None, :]).mean()),

@@ -9,16 +9,11 @@ import pytest
 import common
 
 
-def test_psi_family():
+def test_psi_gaussian():
     e = np.array([0.0, 0.5, 100.0])
-    assert np.allclose(common.psi_linear(e, 2.0), [0.0, 1.0, 200.0])
-    assert np.allclose(common.psi_tanh(e, 10.0), [0.0, 10 * np.tanh(0.5), 10.0])  # saturates at k
-    assert np.allclose(common.psi_tanh(e, 1.0, c=0.5)[1], np.tanh(1.0))
     # r = -psi: Gaussian reward is 1 for a perfect prediction and falls towards 0
     r = -common.psi_gaussian(e, sigma=0.5)
     assert r[0] == 1.0 and 0 < r[1] < 1 and r[2] < 1e-12
-    # hinge: r = max(0, zeta - e)
-    assert np.allclose(-common.psi_hinge(np.array([0.01, 0.025, 0.5]), 0.025), [0.015, 0.0, 0.0])
 
 
 def test_contrast_reward_signs_on_synthetic_transitions():

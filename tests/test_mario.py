@@ -115,6 +115,8 @@ def test_the_3d_cnn_predicts_a_frame_and_the_rewards_follow_the_paper():
     assert e.shape == (3,) and (e > 0).all() and (e <= 1).all()
     assert np.allclose(mario.proposed_reward(np.array([0.01, 0.03, 0.05]), 0.03), [0.02, 0.0, 0.0])
     assert np.allclose(mario.naive_reward(np.array([0.0, 0.2])), [1.0, 0.8])
+    # hinge: r = max(0, zeta - e)
+    assert np.allclose(mario.proposed_reward(np.array([0.01, 0.025, 0.5]), 0.025), [0.015, 0.0, 0.0])
 
 
 @pytest.mark.skipif(sys.version_info >= (3, 13), reason="only an older Python lacks the game")
