@@ -3,8 +3,8 @@
 In the order a reader of a script meets them: the command line (tyro) and a Run; the reward
 r_t = -psi(||s_{t+1} - theta(s_t)||) of the paper and ours, the contrast; demonstration files
 (npz, no pickle, validated) and atomic writes; the internal models' windows and fit loop; the
-ranking of what a reward pays; metrics, the planning and the parallel running of the (reward, seed)
-runs; the figure and summary.
+ranking of what a reward pays; metrics, checkpoints to resume from, the planning and the parallel
+running of the (reward, seed) runs, here or on a SLURM cluster; the figure and summary.
 """
 
 import csv
@@ -13,11 +13,13 @@ import dataclasses
 import fcntl
 import functools
 import hashlib
+import importlib
 import json
 import math
 import multiprocessing as mp
 import os
 import random
+import shlex
 import signal
 import sys
 import tempfile
@@ -26,6 +28,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from queue import Empty
+from typing import Literal
 
 import numpy as np
 import torch
@@ -49,7 +52,7 @@ def run_main(cls, main):
         raise SystemExit(f"error: {err}") from None
     except KeyboardInterrupt:
         raise SystemExit(
-            "interrupted: finished runs are kept; the same command redoes the unfinished ones"
+            "interrupted: finished runs are kept; the same command resumes the others from their checkpoints"
         ) from None
 
 
@@ -76,8 +79,15 @@ def check_args(args, curves):
         raise ValueError("--gamma must be in [0, 1)")
     if args.demos and not Path(args.demos).is_file():
         raise ValueError(f"--demos {args.demos}: no such file")
-    if args.device == "cuda" and not torch.cuda.is_available():
+    if args.device == "cuda" and not torch.cuda.is_available() and args.launcher == "local":
         raise ValueError("--device cuda: no CUDA device is available here (use --device cpu)")
+    if args.wait and args.launcher != "slurm":
+        raise ValueError("--wait waits for SLURM jobs: give it with --launcher slurm")
+    for name in ("time", "cpus", "parallel"):
+        if (getattr(args.slurm, name) or 1) < 1:
+            raise ValueError(f"--slurm.{name} must be at least 1")
+    if args.slurm.gpus < 0 or args.slurm.mem_gb <= 0:
+        raise ValueError("--slurm.gpus must be at least 0 and --slurm.mem-gb positive")
     run_dir = Path(args.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise ValueError(f"--run-dir {run_dir}: a file, not a folder")
@@ -410,14 +420,20 @@ class MetricsLog:
     finish() renames both, and the run's config.partial.json, into place: until then the
     previous result of the run, if any, stays whole."""
 
-    def __init__(self, run_dir, columns, timing=("sps",)):
+    def __init__(self, run_dir, columns, timing=("sps",), resume_step=None):
         self.dir = Path(run_dir)
         self.columns = [c for c in columns if c not in timing]
         self.timing = ["step", *timing]
         self.dir.mkdir(parents=True, exist_ok=True)
         for name, cols in (("metrics", self.columns), ("timing", self.timing)):
-            with open(self.dir / f"{name}.partial.csv", "w", newline="") as fh:
-                csv.writer(fh).writerow(cols)
+            path = self.dir / f"{name}.partial.csv"
+            rows = [cols]
+            if resume_step is not None and path.exists():  # a resumed run keeps the rows of its checkpoint
+                with open(path, newline="") as fh:
+                    old = list(csv.reader(fh))
+                rows += [r for r in old[1:] if old[0] == cols and len(r) == len(cols) and
+                         float(r[0]) <= resume_step]
+            atomic_write(path, lambda tmp: _write_rows(tmp, rows))
 
     def log(self, **row):
         """One evaluation's row; a column the row leaves out is NaN (a BC run has no losses)."""
@@ -430,10 +446,98 @@ class MetricsLog:
         os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
         if (self.dir / "config.partial.json").exists():
             os.replace(self.dir / "config.partial.json", self.dir / "config.json")
+        remove_checkpoint(self.dir)  # a finished run does not resume
+
+
+def _write_rows(path, rows):
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
 
 
 def _fmt(v):
     return f"{v:.6g}" if isinstance(v, float) else v
+
+
+# A run's checkpoint, written at its evaluations (DDPG and DQN: at the first episode start after one):
+# networks, optimizers, RNG states and the values of its loop in checkpoint.pt (torch, no pickle of
+# objects), the replay memory in replay/<slots written>.npz, each file only the slots written since
+# the one before. The same command resumes from it; for DDPG and DQN the result is the same metrics.csv.
+def rng_state(generator):
+    """A numpy Generator's state, a dict of ints that torch.load(weights_only=True) reads back."""
+    return generator.bit_generator.state
+
+
+def save_checkpoint(out, step, modules, rngs, replay=None, **values):
+    """Atomically: `modules` (nets and optimizers, by name), the `rngs` (numpy Generators, by name),
+    torch's RNG, the new slots of `replay` (a buffer whose numpy arrays have one row per slot and
+    that counts its slot writes in `writes`), and `values` (numbers, tensors, dicts of them)."""
+    out = Path(out)
+    state = {"config": _config_text(out), "step": step, "values": values, "torch_rng": torch.get_rng_state(),
+             "modules": {k: m.state_dict() for k, m in modules.items()},
+             "rngs": {k: rng_state(g) for k, g in rngs.items()}}
+    if replay is not None:
+        saved = max([n for n in _replay_files(out) if n <= replay.writes], default=0)
+        if replay.writes > saved:
+            n = min(replay.writes - saved, replay.size)
+            slots = np.arange(replay.writes - n, replay.writes) % replay.size
+            save_npz(out / "replay" / f"{replay.writes}.npz", slots=slots,
+                     **{k: v[slots] for k, v in vars(replay).items() if isinstance(v, np.ndarray)})
+        state["replay"] = {k: v for k, v in vars(replay).items() if not isinstance(v, np.ndarray)}
+    save_torch(out / "checkpoint.pt", state)
+
+
+def load_checkpoint(out, modules, rngs, replay=None):
+    """Restore in place what save_checkpoint wrote, if the run's settings are those of its checkpoint;
+    returns (step, values), or None (no usable checkpoint: its files are removed, the run starts anew)."""
+    out = Path(out)
+    try:
+        state = load_torch(out / "checkpoint.pt")
+    except FileNotFoundError:
+        state = None
+    except Exception as err:  # written atomically, so only a foreign or damaged file gets here
+        print(f"{out}: checkpoint.pt cannot be read ({type(err).__name__}), the run starts anew")
+        state = None
+    if state is None or state["config"] != _config_text(out):
+        remove_checkpoint(out)
+        return None
+    for k, m in modules.items():
+        m.load_state_dict(state["modules"][k])
+    for k, g in rngs.items():
+        g.bit_generator.state = state["rngs"][k]
+    torch.set_rng_state(state["torch_rng"])
+    if replay is not None:
+        writes = state["replay"]["writes"]
+        for n in sorted(_replay_files(out)):  # oldest first: a later file overwrites the slots it reuses
+            if n > writes:  # written after the checkpoint, by the run that was stopped
+                (out / "replay" / f"{n}.npz").unlink()
+                continue
+            with np.load(out / "replay" / f"{n}.npz", allow_pickle=False) as data:
+                for k in data.files:
+                    if k != "slots":
+                        getattr(replay, k)[data["slots"]] = data[k]
+        vars(replay).update(state["replay"])
+    print(f"{out}: resumed from step {state['step']} (its checkpoint)")
+    return state["step"], state["values"]
+
+
+def remove_checkpoint(out):
+    out = Path(out)
+    for n in _replay_files(out):
+        (out / "replay" / f"{n}.npz").unlink()
+    for path in (out / "checkpoint.pt", out / "replay"):
+        if path.is_dir():
+            path.rmdir()
+        elif path.exists():
+            path.unlink()
+
+
+def _replay_files(out):
+    return [int(p.stem) for p in (Path(out) / "replay").glob("*.npz") if p.stem.isdigit()]
+
+
+def _config_text(out):
+    path = Path(out) / "config.partial.json"
+    return path.read_text() if path.exists() else ""
 
 
 def read_metrics(path):
@@ -454,7 +558,7 @@ def plan_runs(exp_dir, args, run_control, model_for):
     """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
     same settings (config.json) unless --force, and runs that another command is running now (their
     lock). model_for(reward, seed) -> (model, calibration). The previous result of a rerun stays
-    until the new one has finished (MetricsLog.finish)."""
+    until the new one has finished (MetricsLog.finish); --force also drops a run's checkpoint."""
     runs = []
     for name in args.rewards:
         for seed in args.seeds:
@@ -473,6 +577,8 @@ def plan_runs(exp_dir, args, run_control, model_for):
             if finished and not args.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
                 continue
+            if args.force:
+                remove_checkpoint(out)
             atomic_write(out / "config.partial.json", lambda tmp: Path(tmp).write_text(cfg))
             runs.append(Run(name, seed, str(out), model, calibration))
     return runs
@@ -534,8 +640,8 @@ def report_progress(steps):
 def run_parallel(fn, args, runs, workers, total_steps):
     """Run fn(args, run) for every Run in `workers` processes; returns the results in order.
 
-    Ctrl-C stops every worker; finished runs keep their files, unfinished ones leave
-    only a metrics.partial.csv that the next run overwrites."""
+    Ctrl-C stops every worker; finished runs keep their files, unfinished ones their checkpoint
+    (load_checkpoint), from which the same command resumes them."""
     signal.signal(signal.SIGTERM, sigterm_as_interrupt)
     one_blas_thread_per_child()
     ctx = mp.get_context("spawn")
@@ -555,7 +661,7 @@ def run_parallel(fn, args, runs, workers, total_steps):
     except BrokenProcessPool:
         _stop(pool)
         raise SystemExit("error: a worker process died (killed, or out of memory?); finished runs are kept, "
-                         "the same command redoes the others") from None
+                         "the same command resumes the others from their last checkpoint") from None
     except BaseException:
         _stop(pool)  # Ctrl-C or an error: stop the workers at once
         raise
@@ -581,6 +687,114 @@ def _stop(pool):
     for p in list(pool._processes.values()):
         p.terminate()
     pool.shutdown(wait=False, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------
+# On a cluster: the runs of a command as one SLURM job array, through submitit (README, "On a cluster")
+# ---------------------------------------------------------------------------
+@dataclasses.dataclass
+class Slurm:
+    """--launcher slurm: each (reward, seed) run one task of a SLURM job array (submitit)."""
+
+    partition: str | None = None
+    """SLURM partition; None: the cluster's default"""
+    time: int = 240
+    """minutes per job; a run that needs longer is requeued at its time limit and resumes"""
+    cpus: int | None = None
+    """CPUs per run; None: 1 (mario.py: --workers, its A3C workers)"""
+    gpus: int = 0
+    """GPUs per run (with --device cuda)"""
+    mem_gb: float = 8.0
+    """memory per run, GB"""
+    parallel: int = 256
+    """array tasks running at once"""
+    cluster: Literal["slurm", "local"] = "slurm"
+    """local: submitit's stand-in that runs the jobs as processes here (tests, a dry run)"""
+    sbatch_only: bool = False
+    """print the sbatch script of the array and submit nothing"""
+
+
+class ClusterRun:
+    """One run as a submitit job: run(train_run) of `script` in a fresh process, under the run's lock.
+    Preempted or at its time limit, submitit calls checkpoint(): the job is requeued and the run resumes
+    from its own checkpoint. `fields`: the script's Args as a dict (a class of __main__ is not importable
+    in the job)."""
+
+    def __init__(self, script, fields, run):
+        self.script = script
+        self.fields = fields
+        self.run = run
+
+    def __call__(self):
+        sys.stdout.reconfigure(line_buffering=True)
+        module = importlib.import_module(self.script)
+        args = module.Args(**self.fields)
+        if not _lock(Path(self.run.out)):
+            print(f"{self.run.reward} seed {self.run.seed}: another command is running it now, skipped")
+            return "skipped"
+        if self.script != "mario":
+            init_worker()  # one thread (mario's train_run starts its own processes)
+        module.train_run(args, self.run)
+        return "finished"
+
+    def checkpoint(self, *args, **kwargs):
+        import submitit
+        return submitit.helpers.DelayedSubmission(self, *args, **kwargs)
+
+
+def sbatch_parameters(args, cpus):
+    """What sbatch is asked for, in submitit's SlurmExecutor names; SLURM warns a job 120 s before its time
+    limit (USR2), submitit then requeues it."""
+    return {"job_name": args.exp_name, "partition": args.slurm.partition, "time": args.slurm.time,
+            "cpus_per_task": cpus, "gpus_per_node": args.slurm.gpus or None,
+            "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel, "signal_delay_s": 120,
+            "stderr_to_stdout": True}
+
+
+def run_on_cluster(args, runs, script, cpus):
+    """--launcher slurm: submit `runs` as one job array, each job one ClusterRun with `cpus` CPUs. Returns
+    True once they have finished (--wait), False when the figure is to be drawn later (--plot-only)."""
+    if not runs:
+        return True
+    try:
+        import submitit
+    except ImportError:
+        raise SystemExit("error: --launcher slurm needs submitit: pip install submitit") from None
+    folder = Path(args.run_dir).absolute() / args.exp_name / "slurm"
+    params = sbatch_parameters(args, cpus)
+    if args.slurm.sbatch_only:
+        command = f"{shlex.quote(sys.executable)} -u -m submitit.core._submit {shlex.quote(str(folder))}"
+        print(submitit.slurm.slurm._make_sbatch_string(command, folder, map_count=len(runs), **params))
+        return False
+    if args.slurm.cluster == "slurm":
+        executor = submitit.SlurmExecutor(folder)
+        executor.update_parameters(**params)
+    else:
+        executor = submitit.LocalExecutor(folder)
+        executor.update_parameters(timeout_min=args.slurm.time, stderr_to_stdout=True)
+    # the jobs import the script and common from this folder, wherever they start
+    here = str(Path(__file__).resolve().parent)
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name != "slurm"}
+    fields.update(launcher="local", wait=False)
+    for lock in _locks.values():  # each job takes its run's lock
+        lock.close()
+    _locks.clear()
+    with executor.batch():
+        jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]
+    ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array has one; the local stand-in, one a job
+    print(f"submitted {len(jobs)} runs as {args.slurm.cluster} job{' array' if len(ids) == 1 else 's'} "
+          f"{', '.join(ids)}; their logs: {folder}")
+    if not args.wait:
+        print(f"when they have finished, draw the figure: python {shlex.join(sys.argv)} --plot-only")
+        return False
+    for job in jobs:
+        try:
+            job.result()
+        except Exception as err:  # submitit's FailedJobError or UncompletedJobError
+            why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise SystemExit(f"error: job {job.job_id} failed ({why}); its log: {job.paths.stdout}") from None
+    return True
 
 
 # ---------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import functools
 import os
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -54,6 +54,11 @@ class Args:
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
     """rerun runs that already finished with the same settings"""
+    launcher: Literal["local", "slurm"] = "local"
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
+    wait: bool = False
+    """with --launcher slurm: wait for the jobs, then draw the figure"""
+    slurm: common.Slurm = field(default_factory=common.Slurm)
     # environment
     episode_len: int = 1000
     """steps per episode at most (paper: 1000)"""
@@ -110,7 +115,8 @@ class Args:
             raise ValueError("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
 
 
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", "force"}
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
+               "plot_only", "force"}
 
 
 # ---------------------------------------------------------------------------
@@ -699,9 +705,11 @@ class FrameReplay:
         self.size = size
         self.pos = 0
         self.count = 0
+        self.writes = 0  # in all: a checkpoint saves the slots written since the one before
 
     def _write(self, frame, t):
         i = self.pos
+        self.writes += 1
         self.frames[i] = frame
         self.t[i] = t
         self.has_next[i] = False
@@ -746,14 +754,13 @@ def epsilon(args, step):
 
 def train_run(args, run):
     """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
+    out = Path(run.out)
     device = common.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    log = common.MetricsLog(
-        run.out,
-        ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"],
-    )
+    columns = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        log = common.MetricsLog(out, columns)
         with np.load(run.model, allow_pickle=False) as data:
             demos = {k: [data[k][i, :m - (k == "actions")] for i, m in enumerate(data["lengths"])]
                      for k in data.files if k != "lengths"}
@@ -761,7 +768,7 @@ def train_run(args, run):
         score, pipes = evaluate(policy, args, device)
         log.log(step=0, score=score, pipes=pipes, epsilon=0.0)
         log.finish()
-        return score
+        return
 
     env = make_env(args, run)
     env.action_space.seed(run.seed)
@@ -776,8 +783,25 @@ def train_run(args, run):
     train_return = float("nan")
     reward_sum = 0.0  # of the training rewards since the last evaluation
     updates = []  # (td_loss, q_mean) of each update since the last evaluation
-    start = time.time()
-    for global_step in range(args.total_timesteps):
+    first_step = 0
+    seconds = 0.0  # of training before this process: sps counts them
+    # a stopped run resumes from its checkpoint, at the start of an episode (README, "Bad input and
+    # interrupted runs"): the same metrics.csv as a run that was never stopped
+    nets = {"q_network": q_network, "target_network": target_network, "optimizer": optimizer}
+    rngs = {"rng": rng, "action_space": env.action_space.np_random}
+    resumed = common.load_checkpoint(out, nets, rngs, rb)
+    if resumed:
+        first_step, saved = resumed
+        env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
+        obs, _ = env.reset()  # the episode that started at the checkpoint, started again (rb holds its frame)
+        train_return = saved["train_return"]
+        reward_sum = saved["reward_sum"]
+        updates = list(saved["updates"])
+        seconds = saved["seconds"]
+    log = common.MetricsLog(out, columns, resume_step=first_step if resumed else None)
+    checkpoint_due = False
+    start = time.time() - seconds
+    for global_step in range(first_step, args.total_timesteps):
         eps = epsilon(args, global_step)
         if rng.random() < eps:
             action = int(env.action_space.sample())
@@ -790,6 +814,7 @@ def train_run(args, run):
         obs = next_obs
         if terminated or truncated:
             train_return = float(info["episode"]["r"])
+            reset_rng = common.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             rb.start(obs)
 
@@ -814,9 +839,15 @@ def train_run(args, run):
                     sps=(global_step + 1) / (time.time() - start))
             reward_sum = 0.0
             updates = []
+            checkpoint_due = True
             common.report_progress(args.eval_every)
+        if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
+            common.save_checkpoint(
+                out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
+                reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 2),
+                seconds=time.time() - start)
+            checkpoint_due = False
     log.finish()
-    return score
 
 
 # ---------------------------------------------------------------------------
@@ -888,7 +919,10 @@ def main(args):
             return models.get(name, (None, {}))
 
         runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        if runs:
+        if args.launcher == "slurm":
+            if not common.run_on_cluster(args, runs, "flappy", args.slurm.cpus or 1):
+                return  # submitted: --plot-only draws the figure once the jobs have finished
+        elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
             common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)

@@ -15,7 +15,7 @@ import sys
 import time
 import traceback
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -57,6 +57,11 @@ class Args:
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
     """rerun runs that already finished with the same settings"""
+    launcher: Literal["local", "slurm"] = "local"
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
+    wait: bool = False
+    """with --launcher slurm: wait for the jobs, then draw the figure"""
+    slurm: common.Slurm = field(default_factory=common.Slurm)
     # environment
     episode_len: int = 2000
     """agent steps per episode at most (the game's own timer ends 1-1 after about 1600)"""
@@ -97,6 +102,8 @@ class Args:
     """agent steps between greedy evaluations of the shared model (a separate process)"""
 
     def __post_init__(self):
+        if self.launcher == "slurm" and self.slurm.cpus:  # a job's CPUs are its run's A3C workers
+            self.workers = self.slurm.cpus
         common.check_args(self, CURVES)
         at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
                                   "model_epochs", "random_episodes", "rollout_len"), 1)
@@ -110,7 +117,8 @@ class Args:
 LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
           "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
 # what does not change a run's result (not in its config.json); workers do, for A3C
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "device", "plot_only", "force", "random_episodes"}
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "plot_only", "force",
+               "random_episodes"}
 
 
 # ---------------------------------------------------------------------------
@@ -788,9 +796,10 @@ def greedy_episode(env, ac, stuck_limit=200):
                 return best, bool(info["flag_get"])
 
 
-def a3c_evaluator(args, run, shared, counter, stats, stop, errors):
+def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, resumed):
     """Evaluates a snapshot of the shared policy each time the workers pass eval-every steps; logs the
-    interval's mean reward and loss terms per agent step from the workers' `stats`."""
+    interval's mean reward and loss terms per agent step from the workers' `stats`, and checkpoints the
+    snapshot with Adam's state. `resumed`: (step, values) of the checkpoint the run resumes from, or None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         common.init_worker()
@@ -798,18 +807,23 @@ def a3c_evaluator(args, run, shared, counter, stats, stop, errors):
         ac = ActorCritic(run.reward == "curiosity")
         columns = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
                    "entropy", "seconds", "sps"]
-        log = common.MetricsLog(run.out, columns, timing=("seconds", "sps"))
-        start = time.time()
-        last_step = 0
-        last_time = start
+        first_step, saved = resumed or (-1, {"seconds": 0.0})
+        log = common.MetricsLog(run.out, columns, timing=("seconds", "sps"),
+                                resume_step=first_step if resumed else None)
+        start = time.time() - saved["seconds"]
+        last_step = counter.value
+        last_time = time.time()
         for step in sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps}):
+            if step <= first_step:
+                continue
             while counter.value < step and not stop.is_set():
                 time.sleep(0.05)
             if counter.value < step:
-                return  # stopped: the rows so far stay in metrics.partial.csv
+                return  # stopped: the rows so far stay in metrics.partial.csv, the last checkpoint too
             snapshot = counter.value
             now = time.time()
             ac.load_state_dict(shared.state_dict())
+            adam = [{k: v.clone() for k, v in s.items()} for s in adam_state]
             with stats.get_lock():
                 sums = dict(zip(STATS, stats[:]))
                 stats[:] = [0.0] * len(STATS)
@@ -818,6 +832,9 @@ def a3c_evaluator(args, run, shared, counter, stats, stop, errors):
             x, flag = greedy_episode(env, ac)
             log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot, **means,
                     seconds=round(now - start, 1), sps=(snapshot - last_step) / max(now - last_time, 1e-9))
+            if step < args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
+                common.save_checkpoint(run.out, step, {"model": ac}, {}, adam=adam, counter=snapshot,
+                                       seconds=now - start)
             last_step = snapshot
             last_time = now
         log.finish()
@@ -836,13 +853,21 @@ def train_run(args, run, bar=None):
     shared = ActorCritic(run.reward == "curiosity").share_memory()
     state = shared_adam_state(shared)
     counter = ctx.Value("l", 0)
+    # a stopped run resumes from the shared model and Adam of its last evaluation (README, "Bad input and
+    # interrupted runs"); the workers' emulators start the level again
+    resumed = common.load_checkpoint(run.out, {"model": shared}, {})
+    if resumed:
+        for s, saved in zip(state, resumed[1]["adam"]):
+            for k, v in saved.items():
+                s[k].copy_(v)
+        counter.value = resumed[1]["counter"]
     stats = ctx.Array("d", len(STATS))
     stop = ctx.Event()
     errors = ctx.Queue()
     procs = [ctx.Process(target=a3c_worker, args=(r, args, run, shared, state, counter, stats, stop, errors),
                          daemon=True) for r in range(args.workers)]
-    procs.append(ctx.Process(target=a3c_evaluator, args=(args, run, shared, counter, stats, stop, errors),
-                             daemon=True))
+    procs.append(ctx.Process(target=a3c_evaluator, daemon=True,
+                             args=(args, run, shared, state, counter, stats, stop, errors, resumed)))
     for p in procs:
         p.start()
     seen = 0
@@ -904,12 +929,16 @@ def main(args):
             return models.get(name, (None, {}))
 
         runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        bar = common.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs", unit="step",
-                          mininterval=2 if sys.stderr.isatty() else 30)
-        for run in runs:
-            bar.set_postfix_str(f"{run.reward} seed {run.seed}")
-            train_run(args, run, bar)
-        bar.close()
+        if args.launcher == "slurm":  # one job a run, as many CPUs as A3C workers
+            if not common.run_on_cluster(args, runs, "mario", args.workers):
+                return  # submitted: --plot-only draws the figure once the jobs have finished
+        else:
+            bar = common.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs",
+                              unit="step", mininterval=2 if sys.stderr.isatty() else 30)
+            for run in runs:
+                bar.set_postfix_str(f"{run.reward} seed {run.seed}")
+                train_run(args, run, bar)
+            bar.close()
     finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")

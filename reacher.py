@@ -9,7 +9,7 @@ runs/reacher/figure.png and runs/reacher/summary.md; README.md explains the curv
 import os
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -60,6 +60,11 @@ class Args:
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
     """rerun runs that already finished with the same settings"""
+    launcher: Literal["local", "slurm"] = "local"
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
+    wait: bool = False
+    """with --launcher slurm: wait for the jobs, then draw the figure"""
+    slurm: common.Slurm = field(default_factory=common.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy next to its metrics.csv"""
     # environment
@@ -117,7 +122,8 @@ class Args:
 
 
 # Settings that do not change what a run computes (they are left out of its cache key).
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "workers", "device", "plot_only", "force", "gif"}
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
+               "plot_only", "force", "gif"}
 
 
 # ---------------------------------------------------------------------------
@@ -657,9 +663,11 @@ class ReplayBuffer:
         self.size = size
         self.pos = 0
         self.full = False
+        self.writes = 0  # in all: a checkpoint saves the slots written since the one before
 
     def add(self, obs, next_obs, action, reward, done):
         i = self.pos
+        self.writes += 1
         self.obs[i] = obs
         self.next_obs[i] = next_obs
         self.actions[i] = action
@@ -680,16 +688,14 @@ def train_run(args, run):
     device = common.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    log = common.MetricsLog(
-        out,
-        ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
-         "q_mean", "sps"],
-    )
+    columns = ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
+               "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        log = common.MetricsLog(out, columns)
         score, dense_return = evaluate(load_model("bc", run.model), args, device)
         log.log(step=0, score=score, dense_return=dense_return)
         log.finish()
-        return score
+        return
 
     env = make_env(args, run)
     env.action_space.seed(run.seed)
@@ -710,8 +716,26 @@ def train_run(args, run):
     train_return = float("nan")
     reward_sum = 0.0  # of the training rewards since the last evaluation
     updates = []  # (critic_loss, actor_loss, q_mean) of each update since the last evaluation
-    start = time.time()
-    for global_step in range(args.total_timesteps):
+    first_step = 0
+    seconds = 0.0  # of training before this process: sps counts them
+    # a stopped run resumes from its checkpoint, at the start of an episode (README, "Bad input and
+    # interrupted runs"): the same metrics.csv as a run that was never stopped
+    nets = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
+            "actor_opt": actor_opt, "critic_opt": critic_opt}
+    rngs = {"rng": rng, "action_space": env.action_space.np_random}
+    resumed = common.load_checkpoint(out, nets, rngs, rb)
+    if resumed:
+        first_step, saved = resumed
+        env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
+        obs, _ = env.reset()  # the episode that started at the checkpoint, started again
+        train_return = saved["train_return"]
+        reward_sum = saved["reward_sum"]
+        updates = list(saved["updates"])
+        seconds = saved["seconds"]
+    log = common.MetricsLog(out, columns, resume_step=first_step if resumed else None)
+    checkpoint_due = False
+    start = time.time() - seconds
+    for global_step in range(first_step, args.total_timesteps):
         if global_step < args.learning_starts:
             action = env.action_space.sample()
         else:
@@ -725,6 +749,7 @@ def train_run(args, run):
         obs = next_obs
         if terminated or truncated:
             train_return = float(info["episode"]["r"])
+            reset_rng = common.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             noise.reset()
 
@@ -756,11 +781,17 @@ def train_run(args, run):
                     q_mean=losses[2], sps=(global_step + 1) / (time.time() - start))
             reward_sum = 0.0
             updates = []
+            checkpoint_due = True
             common.report_progress(args.eval_every)
+        if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
+            common.save_checkpoint(
+                out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
+                reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 3),
+                seconds=time.time() - start)
+            checkpoint_due = False
     if args.gif:
         save_gif(actor, args, device, out / "policy.gif")
     log.finish()
-    return score
 
 
 # ---------------------------------------------------------------------------
@@ -829,7 +860,10 @@ def main(args):
             return models.get(("bc", seed) if name == "bc" else name, (None, {}))
 
         runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        if runs:
+        if args.launcher == "slurm":
+            if not common.run_on_cluster(args, runs, "reacher", args.slurm.cpus or 1):
+                return  # submitted: --plot-only draws the figure once the jobs have finished
+        elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
             common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)

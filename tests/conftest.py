@@ -8,6 +8,53 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """A test that calls a script's main() in this process leaves torch at one thread a core, which makes
+    the small networks of the next tests several times slower here: back to one."""
+    yield
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="session")
 def repo_root():
     return Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def assert_resumes_identically(monkeypatch, capsys):
+    """check(train_run, args, reward, tmp_path): a run stopped as a kill would at the worst moment (its
+    second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first
+    checkpoint and ends with the metrics.csv of a run that was never stopped."""
+    import common
+
+    def check(train_run, args, reward, tmp_path, seed=3):
+        whole = common.Run(reward, seed, str(tmp_path / "whole"))
+        stopped = common.Run(reward, seed, str(tmp_path / "stopped"))
+        train_run(args, whole)
+        save_torch = common.save_torch
+        checkpoints = []
+
+        def stop_at_second_checkpoint(path, obj):
+            if Path(path).name == "checkpoint.pt":
+                checkpoints.append(obj["step"])
+                if len(checkpoints) == 2:
+                    raise KeyboardInterrupt
+            save_torch(path, obj)
+
+        monkeypatch.setattr(common, "save_torch", stop_at_second_checkpoint)
+        with pytest.raises(KeyboardInterrupt):
+            train_run(args, stopped)
+        monkeypatch.setattr(common, "save_torch", save_torch)
+        out = Path(stopped.out)
+        assert (out / "checkpoint.pt").exists() and not (out / "metrics.csv").exists()
+        logged = (out / "metrics.partial.csv").read_text().splitlines()
+        assert int(float(logged[-1].split(",")[0])) > checkpoints[0]  # rows after the checkpoint: dropped
+        capsys.readouterr()
+        train_run(args, stopped)
+        assert f"resumed from step {checkpoints[0]}" in capsys.readouterr().out
+        assert (out / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
+        assert not (out / "checkpoint.pt").exists() and not (out / "replay").exists()  # finished: removed
+        return checkpoints
+
+    return check

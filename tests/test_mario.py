@@ -255,24 +255,59 @@ def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo
 
 
 @needs_game
-def test_ctrl_c_stops_every_process_of_the_run_and_keeps_the_evaluated_rows(repo_root, tiny_dir):
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
-            "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
-    proc = subprocess.Popen(argv, cwd=repo_root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tiny_dir):
+    """submitit's local executor runs the code path of --launcher slurm (one job a run, --workers CPUs)."""
+    argv = [sys.executable, "mario.py", *TINY[:-2], "--run-dir", str(tiny_dir), "--exp-name", "cluster",
+            "--rewards", "position", "--seeds", "1", "2", "--total-timesteps", "40", "--eval-every", "20"]
+    out = subprocess.run([*argv, "--launcher", "slurm", "--slurm.cluster", "local", "--wait"], cwd=repo_root,
+                         capture_output=True, text=True, timeout=400)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "submitted 2 runs" in out.stdout and "| Δposition (dense) |" in out.stdout
+    local = tiny_dir / "mario" / "position" / "seed1"  # the local run of the tiny test above
+    for seed in (1, 2):
+        run = tiny_dir / "cluster" / "position" / f"seed{seed}"
+        assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
+        assert list(common.read_metrics(run / "metrics.csv")["step"]) == [0, 20, 40]
+    gathered = subprocess.run([*argv, "--plot-only"], cwd=repo_root, capture_output=True, text=True, timeout=400)
+    assert gathered.returncode == 0 and "| 2 |" in gathered.stdout
+
+
+def interrupt_after_rows(argv, cwd, partial, rows):
+    """Start the command, Ctrl-C it once metrics.partial.csv holds `rows` evaluations; its stdout."""
+    proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    partial = tiny_dir / "stopped" / "position" / "seed1" / "metrics.partial.csv"
     deadline = time.time() + 300
-    while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) < 4):
+    while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) <= rows):
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err, err[-3000:]
-    assert len(partial.read_text().splitlines()) >= 4 and not (partial.parent / "metrics.csv").exists()
     # no worker or evaluator outlives the run (multiprocessing's helper leaves at once)
     deadline = time.time() + 15
     while _group(proc.pid) and time.time() < deadline:
         time.sleep(0.2)
     assert not _group(proc.pid), [Path(f"/proc/{pid}/cmdline").read_bytes()[:200] for pid in _group(proc.pid)]
+    return out
+
+
+@needs_game
+def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_evaluation(repo_root,
+                                                                                        tiny_dir):
+    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
+            "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
+    partial = tiny_dir / "stopped" / "position" / "seed1" / "metrics.partial.csv"
+    interrupt_after_rows(argv, repo_root, partial, 3)
+    assert not (partial.parent / "metrics.csv").exists()
+    first = partial.read_text().splitlines()
+    checkpoint = common.load_torch(partial.parent / "checkpoint.pt")
+    assert checkpoint["step"] >= 40 and checkpoint["values"]["counter"] >= checkpoint["step"]
+    out = interrupt_after_rows(argv, repo_root, partial, len(first))
+    assert f"resumed from step {checkpoint['step']}" in out
+    rows = common.read_metrics(partial)
+    assert list(rows["step"]) == list(range(0, int(rows["step"][-1]) + 1, 20))  # none lost, none twice
+    kept = [r for r in first if r[0].isdigit() and int(r.split(",")[0]) <= checkpoint["step"]]
+    assert partial.read_text().splitlines()[1:len(kept) + 1] == kept  # the rows up to the checkpoint stay
+    assert rows["snapshot_step"][len(kept)] >= checkpoint["values"]["counter"]  # the shared model went on
 
 
 def _group(pgid):

@@ -198,3 +198,9 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little
     assert common.auc(expert, random_play) > 0.7  # chance: 0.5
     # the paper's reward (10) pays doing nothing about half of what the expert earns (README)
     assert still.mean() < 0.2 * expert.mean()
+
+
+def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
+    args = replace(mover.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
+                   episode_len=120)
+    assert_resumes_identically(mover.train_run, args, "dense", tmp_path)
