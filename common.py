@@ -188,6 +188,15 @@ def save_npz(path, **arrays):
     atomic_write(path, write)
 
 
+def save_gif(path, frames, fps):
+    """Frames (height, width, 3) uint8 as an animated GIF playing at `fps`, written atomically."""
+    from PIL import Image  # pillow comes with matplotlib
+
+    images = [Image.fromarray(frame) for frame in frames]
+    atomic_write(path, lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                                                  duration=round(1000 / fps), loop=0))
+
+
 def save_torch(path, obj):
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
@@ -747,8 +756,8 @@ def sbatch_parameters(args, cpus):
     limit (USR2), submitit then requeues it."""
     return {"job_name": args.exp_name, "partition": args.slurm.partition, "time": args.slurm.time,
             "cpus_per_task": cpus, "gpus_per_node": args.slurm.gpus or None,
-            "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel, "signal_delay_s": 120,
-            "stderr_to_stdout": True}
+            "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel,
+            "signal_delay_s": 120, "stderr_to_stdout": True}
 
 
 def run_on_cluster(args, runs, script, cpus):
@@ -782,7 +791,7 @@ def run_on_cluster(args, runs, script, cpus):
     _locks.clear()
     with executor.batch():
         jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]
-    ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array has one; the local stand-in, one a job
+    ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array: one id; the local stand-in: many
     print(f"submitted {len(jobs)} runs as {args.slurm.cluster} job{' array' if len(ids) == 1 else 's'} "
           f"{', '.join(ids)}; their logs: {folder}")
     if not args.wait:

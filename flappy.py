@@ -59,6 +59,8 @@ class Args:
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: common.Slurm = field(default_factory=common.Slurm)
+    gif: bool = False
+    """save a GIF of each trained greedy policy (the game frames) next to its metrics.csv"""
     # environment
     episode_len: int = 1000
     """steps per episode at most (paper: 1000)"""
@@ -116,7 +118,7 @@ class Args:
 
 
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
-               "plot_only", "force"}
+               "plot_only", "force", "gif"}
 
 
 # ---------------------------------------------------------------------------
@@ -847,6 +849,8 @@ def train_run(args, run):
                 reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 2),
                 seconds=time.time() - start)
             checkpoint_due = False
+    if args.gif:
+        save_gif(q_network, args, device, out / "policy.gif")
     log.finish()
 
 
@@ -874,6 +878,23 @@ def evaluate(policy, args, device, episodes=None):
         if not active.any():
             break
     return float(steps.mean()), float(np.mean([env.pipes_passed for env in envs]))
+
+
+def save_gif(policy, args, device, path):
+    """The greedy policy on the first evaluation episode, until it crashes: every other frame, half size,
+    in real time (15 frames/s)."""
+    env = FlappyBirdEnv()
+    obs, _ = env.reset(seed=EVAL_SEED)
+    frames = [env.render()[::2, ::2]]
+    for t in range(args.episode_len):
+        with torch.no_grad():
+            action = int(policy(torch.as_tensor(obs, device=device)[None]).argmax(1)[0])
+        obs, _, crashed, _, _ = env.step(action)
+        if t % 2 == 1 or crashed:
+            frames.append(env.render()[::2, ::2])
+        if crashed:
+            break
+    common.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
 
 def reference_levels(args):

@@ -62,6 +62,8 @@ class Args:
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: common.Slurm = field(default_factory=common.Slurm)
+    gif: bool = False
+    """save a GIF of each trained greedy policy (NES frames, half size, its first 60 s) by its metrics.csv"""
     # environment
     episode_len: int = 2000
     """agent steps per episode at most (the game's own timer ends 1-1 after about 1600)"""
@@ -118,7 +120,7 @@ LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curios
           "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
 # what does not change a run's result (not in its config.json); workers do, for A3C
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "plot_only", "force",
-               "random_episodes"}
+               "random_episodes", "gif"}
 
 
 # ---------------------------------------------------------------------------
@@ -780,9 +782,10 @@ def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors
 STATS = ["steps", "reward", "policy_loss", "value_loss", "entropy"]
 
 
-def greedy_episode(env, ac, stuck_limit=200):
+def greedy_episode(env, ac, stuck_limit=200, frames=None):
     """Score: the furthest x Mario reaches with greedy actions. Game and policy are deterministic: one
-    episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x."""
+    episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x. `frames`: a list
+    that gets the NES screen at half size after every step."""
     obs, info = env.reset()
     hc = None
     since = 0
@@ -791,6 +794,8 @@ def greedy_episode(env, ac, stuck_limit=200):
         while True:
             logits, _, hc = ac(torch.as_tensor(obs[None]), hc)
             obs, _, terminated, truncated, info = env.step(int(logits.argmax()))
+            if frames is not None:
+                frames.append(env.unwrapped.screen[::2, ::2].copy())
             best, since = (info["x_pos"], 0) if info["x_pos"] > best else (best, since + 1)
             if terminated or truncated or since >= stuck_limit:
                 return best, bool(info["flag_get"])
@@ -889,6 +894,19 @@ def train_run(args, run, bar=None):
             if p.is_alive():
                 p.terminate()
                 p.join()
+    if args.gif:
+        save_gif(shared, args, Path(run.out) / "policy.gif")
+
+
+def save_gif(ac, args, path, seconds=60):
+    """The evaluation's greedy episode, its first `seconds`: one frame an agent step (`action_repeat` game
+    frames at 60 a second)."""
+    frames = []
+    env = make_env(args)
+    greedy_episode(env, ac, frames=frames)
+    env.close()
+    fps = 60 / args.action_repeat
+    common.save_gif(path, frames[:int(seconds * fps)], fps)
 
 
 # ---------------------------------------------------------------------------

@@ -65,6 +65,8 @@ class Args:
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: common.Slurm = field(default_factory=common.Slurm)
+    gif: bool = False
+    """save a GIF of each trained greedy policy (its path drawn) next to its metrics.csv"""
     # environment
     episode_len: int = 500
     """steps per episode at most (paper: 500)"""
@@ -116,7 +118,8 @@ class Args:
 
 
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
-               "plot_only", "force", "record_demos"}
+               "plot_only", "force", "record_demos",
+               "gif"}
 
 
 # ---------------------------------------------------------------------------
@@ -213,11 +216,16 @@ class MoverEnv(gym.Env):
         reward = dense_reward(obs)
         return obs, reward, info["success"] or info["collision"], False, info
 
-    def render(self, size=200):
-        """Agent blue, target red, obstacle yellow (as the paper's figure)."""
+    def render(self, size=200, path=()):
+        """Agent blue, target red, obstacle yellow (as the paper's figure); `path`, the agent's earlier
+        positions, light blue."""
         img = np.full((size, size, 3), 255, dtype=np.uint8)
         ys, xs = np.mgrid[0:size, 0:size]
         world = np.stack([(xs + 0.5), (size - ys - 0.5)], -1) * ARENA / size
+        for point in path:
+            col = int(point[0] * size / ARENA)
+            row = int(size - point[1] * size / ARENA)
+            img[max(row - 1, 0):row + 1, max(col - 1, 0):col + 1] = (150, 190, 240)
         for center, radius, color in (
             (self.obstacle, OBSTACLE_R, (230, 190, 30)),
             (self.target, TARGET_R, (220, 30, 30)),
@@ -831,6 +839,8 @@ def train_run(args, run):
                 reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 3),
                 seconds=time.time() - start)
             checkpoint_due = False
+    if args.gif:
+        save_gif(actor, args, device, out / "policy.gif")
     log.finish()
 
 
@@ -861,6 +871,22 @@ def evaluate(policy, args, device, episodes=None):
         if not active.any():
             break
     return float(result[:, 0].mean()), float(steps.mean()), float(result[:, 1].mean())
+
+
+def save_gif(actor, args, device, path):
+    """The greedy policy on the first evaluation episode, its path drawn, one frame a step (10 steps/s)."""
+    env = MoverEnv()
+    obs, _ = env.reset(seed=EVAL_SEED)
+    path_so_far = [np.array(env.body.position)]
+    frames = [env.render(path=path_so_far)]
+    for _ in range(args.episode_len):
+        with torch.no_grad():
+            obs, _, done, _, _ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
+        path_so_far.append(np.array(env.body.position))
+        frames.append(env.render(path=path_so_far))
+        if done:
+            break
+    common.save_gif(path, frames, env.metadata["render_fps"])
 
 
 def demonstrator_level(args):

@@ -831,18 +831,16 @@ def reference_levels(args):
 
 
 def save_gif(actor, args, device, path):
-    from PIL import Image  # pillow comes with matplotlib
-
+    """The greedy policy on the first evaluation episode, every other step, in real time (15 frames/s)."""
     env = ReacherEnv()
     obs, _ = env.reset(seed=EVAL_SEED)
     frames = []
     for t in range(args.episode_len):
         if t % 2 == 0:
-            frames.append(Image.fromarray(env.render()))
+            frames.append(env.render())
         with torch.no_grad():
             obs, *_ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
-    common.atomic_write(path, lambda tmp: frames[0].save(tmp, format="GIF", save_all=True,
-                                                        append_images=frames[1:], duration=66, loop=0))
+    common.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
 
 # ---------------------------------------------------------------------------

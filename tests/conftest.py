@@ -8,6 +8,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
 
 
+def gif_frames(path):
+    """The number of frames of a GIF file and their size (width, height): it must be readable."""
+    from PIL import Image
+
+    with Image.open(path) as gif:
+        assert gif.format == "GIF"
+        return gif.n_frames, gif.size
+
+
 @pytest.fixture(autouse=True)
 def one_torch_thread():
     """A test that calls a script's main() in this process leaves torch at one thread a core, which makes

@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+from conftest import gif_frames
 import flappy
 
 
@@ -274,12 +275,15 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2",
             "--model-epochs", "1", "--bc-epochs", "1", "--workers", "2", "--batch-size", "8"]
-    out = run_cli(*argv, cwd=repo_root)
+    out = run_cli(*argv, "--gif", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "flappy"
     for name in flappy.CURVES:
         metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
+        if name != "bc":  # every other frame of one episode, half size
+            frames, size = gif_frames(exp / name / "seed1" / "policy.gif")
+            assert 1 <= frames <= 76 and size == (flappy.WIDTH // 2, flappy.HEIGHT // 2)
     assert (exp / "figure.png").stat().st_size > 10_000
     assert "proposed, next bird position (13)" in (exp / "summary.md").read_text()
     again = run_cli(*argv, "--rewards", "game", cwd=repo_root)

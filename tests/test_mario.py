@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import common
+from conftest import gif_frames
 import mario
 
 HAVE_GAME = sys.version_info >= (3, 13) and importlib.util.find_spec("gym_super_mario_bros") is not None
@@ -235,7 +236,7 @@ def tiny_dir(tmp_path_factory):
 @needs_game
 def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo_root, tiny_dir):
     argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40",
-            "--eval-every", "20"]
+            "--eval-every", "20", "--gif"]
     out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     exp = tiny_dir / "mario"
@@ -248,6 +249,8 @@ def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo
             exp / name / "seed1" / "config.json"
         ).exists()
         assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
+        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step of the greedy episode
+        assert 1 <= frames <= 60 and size == (128, 120)
     again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(
         mario.CURVES
@@ -258,7 +261,8 @@ def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo
 def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tiny_dir):
     """submitit's local executor runs the code path of --launcher slurm (one job a run, --workers CPUs)."""
     argv = [sys.executable, "mario.py", *TINY[:-2], "--run-dir", str(tiny_dir), "--exp-name", "cluster",
-            "--rewards", "position", "--seeds", "1", "2", "--total-timesteps", "40", "--eval-every", "20"]
+            "--rewards", "position", "--seeds", "1", "2", "--total-timesteps", "40", "--eval-every", "20",
+            "--gif"]
     out = subprocess.run([*argv, "--launcher", "slurm", "--slurm.cluster", "local", "--wait"], cwd=repo_root,
                          capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -268,7 +272,8 @@ def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tin
         run = tiny_dir / "cluster" / "position" / f"seed{seed}"
         assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
         assert list(common.read_metrics(run / "metrics.csv")["step"]) == [0, 20, 40]
-    gathered = subprocess.run([*argv, "--plot-only"], cwd=repo_root, capture_output=True, text=True, timeout=400)
+    gathered = subprocess.run([*argv, "--plot-only"], cwd=repo_root, capture_output=True, text=True,
+                              timeout=400)
     assert gathered.returncode == 0 and "| 2 |" in gathered.stdout
 
 

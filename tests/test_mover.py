@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+from conftest import gif_frames
 import mover
 
 
@@ -167,9 +168,9 @@ def test_cli_bad_values_and_demo_file(repo_root, tmp_path):
 def test_end_to_end_tiny_run(repo_root, tmp_path):
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--n-demos", "20", "--model-epochs", "1",
-            "--workers", "2"]
-    out = subprocess.run([sys.executable, "mover.py", *argv], cwd=repo_root, capture_output=True, text=True,
-                         timeout=600)
+            "--workers", "2", "--episode-len", "200"]
+    out = subprocess.run([sys.executable, "mover.py", *argv, "--gif"], cwd=repo_root, capture_output=True,
+                         text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "mover"
     for name in mover.CURVES:
@@ -179,6 +180,8 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
             and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
         )
         assert np.isfinite(metrics["critic_loss"]).all() and np.isfinite(metrics["reward_mean"]).all()
+        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step, and the start
+        assert 2 <= frames <= 201 and size == (200, 200)
     assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (
         exp / "summary.md"
     ).read_text()

@@ -12,6 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+from conftest import gif_frames
 import reacher
 
 
@@ -190,7 +191,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
         metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert (exp / "figure.png").stat().st_size > 10_000
-    assert (exp / "proposed" / "seed1" / "policy.gif").read_bytes()[:3] == b"GIF"
+    assert gif_frames(exp / "proposed" / "seed1" / "policy.gif") == (50, (200, 200))  # every other step
     assert "proposed (8)" in (exp / "summary.md").read_text()
     header = (exp / "proposed" / "seed1" / "metrics.csv").read_text().splitlines()[0]
     assert header.split(",")[4:8] == ["reward_mean", "critic_loss", "actor_loss", "q_mean"]
@@ -274,8 +275,8 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
     assert "| contrast, as trained" in (tmp_path / "reward_analysis.md").read_text()
 
 
-CLUSTER = ["--rewards", "dense", "--seeds", "1", "2", "--n-demos", "5", "--eval-episodes", "1", "--eval-every",
-           "300", "--episode-len", "120", "--learning-starts", "200", "--total-timesteps", "1500"]
+CLUSTER = ["--rewards", "dense", "--seeds", "1", "2", "--n-demos", "5", "--eval-episodes", "1",
+           "--eval-every", "300", "--episode-len", "120", "--learning-starts", "200", "--total-timesteps", "1500"]
 
 
 @pytest.fixture(scope="module")
@@ -325,11 +326,11 @@ def test_jobs_through_submitit_killed_mid_run_and_resubmitted_end_as_local_runs_
 
 
 def test_the_sbatch_script_asks_for_the_cpus_time_and_array_of_the_command(repo_root, tmp_path):
-    out = run_cli("--rewards", "dense", "sparse", "--seeds", "1", "2", "--n-demos", "5", "--run-dir", str(tmp_path),
-                  "--launcher", "slurm", "--slurm.sbatch-only", "--slurm.cpus", "3", "--slurm.time", "90",
+    out = run_cli("--rewards", "dense", "sparse", "--seeds", "1", "2", "--n-demos", "5", "--run-dir",
+                  str(tmp_path), "--launcher", "slurm", "--slurm.sbatch-only", "--slurm.cpus", "3", "--slurm.time", "90",
                   "--slurm.partition", "long", "--slurm.mem-gb", "6", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     for line in ("#SBATCH --array=0-3%4", "#SBATCH --cpus-per-task=3", "#SBATCH --time=90",
                  "#SBATCH --partition=long", "#SBATCH --mem=6GB", "#SBATCH --signal=USR2@120"):
         assert line in out.stdout.splitlines()
-    assert "submitted" not in out.stdout and not list(tmp_path.glob("reacher/slurm/*.pkl"))  # nothing submitted
+    assert "submitted" not in out.stdout and not list(tmp_path.glob("reacher/slurm/*.pkl"))  # none submitted
