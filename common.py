@@ -814,6 +814,35 @@ _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
          2.045, 2.042]
 
 
+def plot_reward_maps(path, maps, grid, states, xlabel, ylabel, title):
+    """maps: {curve: (rewards (states, n, n) over grid x grid, the expert's actions (states, 2), the rewards
+    of those (states,))}: one row a curve, one column a state (`states`: their names), the expert's action
+    marked x; each panel says the fraction of the grid's actions that the expert's action earns at least
+    as much as (100 %: none earns more)."""
+    import matplotlib.pyplot as plt
+
+    rows = len(maps)
+    cols = len(next(iter(maps.values()))[0])
+    fig, axes = plt.subplots(rows, cols, figsize=(3.1 * cols, 2.8 * rows), squeeze=False)
+    for r, (label, (rewards, experts, expert_rewards)) in enumerate(maps.items()):
+        for c, (reward, expert, expert_reward) in enumerate(zip(rewards, experts, expert_rewards)):
+            ax = axes[r, c]
+            image = ax.imshow(reward, origin="lower", extent=(grid[0], grid[-1], grid[0], grid[-1]),
+                              cmap="viridis", aspect="equal")
+            ax.plot(*expert, "x", color="red", markersize=9, markeredgewidth=2)
+            ax.set_title(f"{states[c]}: expert >= {np.mean(reward <= expert_reward):.0%}", fontsize=8)
+            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
+            ax.tick_params(labelsize=7)
+            if c == 0:
+                ax.set_ylabel(f"{label}\n{ylabel}", fontsize=8)
+            if r == rows - 1:
+                ax.set_xlabel(xlabel, fontsize=8)
+    fig.suptitle(title + " (x: the expert's)", fontsize=10)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
+    plt.close(fig)
+
+
 def mean_ci(values, axis=0):
     """Mean and half-width of the 95 % t-interval across seeds (0 for a single seed)."""
     values = np.asarray(values, dtype=float)

@@ -7,11 +7,12 @@ trains DQN on the game reward and on the proposed reward, and behaviour cloning,
 writes runs/flappy/figure.png and runs/flappy/summary.md. README.md explains the curves.
 """
 
+import copy
 import functools
 import os
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -61,6 +62,8 @@ class Args:
     slurm: common.Slurm = field(default_factory=common.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy (the game frames) next to its metrics.csv"""
+    plot_reward: bool = False
+    """write the reward analysis and reward_series.png (each reward of flap and no flap), then exit: no RL"""
     # environment
     episode_len: int = 1000
     """steps per episode at most (paper: 1000)"""
@@ -118,7 +121,7 @@ class Args:
 
 
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
-               "plot_only", "force", "gif"}
+               "plot_only", "force", "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------
@@ -689,6 +692,61 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
     return rewards
 
 
+def reward_series(args, models, exp_dir, seed=50_000, steps=300):
+    """What each internal-model reward pays for flapping and for not flapping, step by step along a
+    fresh expert episode (seed never in the demos), the expert's choice marked: reward_series.png.
+    Returns {label: (reward of flap (steps,), of no flap (steps,), the expert's actions (steps,))}."""
+    import matplotlib.pyplot as plt
+
+    curves = {}
+    for name, (path, calibration) in models.items():
+        if name == "proposed":
+            curves[f"{LABELS[name]}, as trained"] = ShapedReward(FlappyBirdEnv(), name, args,
+                                                                 load_internal_model(path))
+            if args.squared_error:
+                printed = replace(args, squared_error=False)
+                curves[f"{LABELS[name]}, as printed (of e, not e^2)"] = ShapedReward(
+                    FlappyBirdEnv(), name, printed, load_internal_model(path))
+        elif name == "contrast":
+            theta, reference = (load_internal_model(p) for p in path)
+            curves["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(FlappyBirdEnv(), name, args, theta,
+                                                                        reference, **calibration)
+    env = FlappyBirdEnv()
+    expert = LookAheadExpert()
+    obs, _ = env.reset(seed=seed)
+    series = {label: np.zeros((2, steps)) for label in curves}
+    actions = np.zeros(steps, int)
+    for t in range(steps):
+        actions[t] = expert(env)
+        for a in (0, 1):  # the next frame of each action, from a copy of the game
+            other = copy.deepcopy(env)
+            other.step(a)
+            for label, shaped in curves.items():
+                series[label][a, t] = shaped.model_reward(obs, other.render())
+        obs, _, crashed, _, _ = env.step(actions[t])
+        if crashed:  # the expert looks ahead: it does not, in practice
+            steps = t + 1
+            break
+    actions = actions[:steps]
+    series = {label: rewards[:, :steps] for label, rewards in series.items()}
+    fig, axes = plt.subplots(len(curves), 1, figsize=(10, 2.4 * len(curves)), squeeze=False, sharex=True)
+    for ax, (label, (no_flap, flap)) in zip(axes[:, 0], series.items()):
+        ax.plot(flap, color="tab:orange", lw=1, label="flap")
+        ax.plot(no_flap, color="tab:blue", lw=1, label="no flap")
+        chosen = np.where(actions == 1, flap, no_flap)
+        better = (chosen >= np.where(actions == 1, no_flap, flap)).mean()
+        ax.plot(np.arange(steps), chosen, "k.", ms=2, label="the expert's choice")
+        ax.set_title(f"{label}: the expert's choice earns at least the other's in {better:.0%} of the steps",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[-1, 0].set_xlabel(f"step of a fresh expert episode (seed {seed})")
+    fig.tight_layout()
+    path = Path(exp_dir) / "reward_series.png"
+    common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
+    plt.close(fig)
+    return {label: (flap, no_flap, actions) for label, (no_flap, flap) in series.items()}
+
+
 # ---------------------------------------------------------------------------
 # RL: DQN (Mnih et al. 2015) with a target network and epsilon-greedy exploration
 # ---------------------------------------------------------------------------
@@ -935,6 +993,10 @@ def main(args):
         if "contrast" in args.rewards:
             models["contrast"] = train_reference(args, cache, demos, models["proposed"][0])
         analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
+        if args.plot_reward:
+            reward_series(args, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
+            print(f"wrote {exp_dir / 'reward_series.png'}")
+            return
 
         def model_for(name, seed):
             return models.get(name, (None, {}))

@@ -7,6 +7,7 @@ runs/mover/figure.png and runs/mover/summary.md; `python mover.py --record-demos
 records your own demonstrations with the mouse. README.md explains the curves.
 """
 
+import copy
 import os
 import time
 from collections import deque
@@ -67,6 +68,8 @@ class Args:
     slurm: common.Slurm = field(default_factory=common.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy (its path drawn) next to its metrics.csv"""
+    plot_reward: bool = False
+    """write the reward analysis and reward_maps.png (each reward over the commands), then exit: no RL"""
     # environment
     episode_len: int = 500
     """steps per episode at most (paper: 500)"""
@@ -119,7 +122,7 @@ class Args:
 
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
                "plot_only", "force", "record_demos",
-               "gif"}
+               "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------
@@ -591,6 +594,13 @@ class ShapedReward(gym.Wrapper):
         self.obs = next_obs
         return next_obs, reward, terminated, truncated, info
 
+    def branch(self):
+        """A copy that steps on from this state and leaves it as it is (the reward maps); models shared."""
+        other = copy.copy(self)
+        other.env = copy.deepcopy(self.env)  # pymunk spaces copy; collisions do not change the reward
+        other.history = self.history.copy()
+        return other
+
     def error(self, obs, next_obs):
         """e = ||s_{t+1} - theta(s_t)|| (of the target the model predicts); (e, e_0) for the contrast."""
         window = (
@@ -666,6 +676,43 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return rewards
+
+
+def reward_maps(args, models, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=30_000, n=21):
+    """What each reward pays for every position command of an n x n grid over the arena, in states of
+    fresh demonstrator episodes (the analysis's first ones) given as (episode, step); the demonstrator's
+    command marked: reward_maps.png. Returns {label: (maps (states, n, n), its commands (states, 2), their
+    rewards (states,))}."""
+    grid = np.linspace(-1, 1, n)
+    actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: y, column: x
+    curves = {"dense (9), the task's reward": ("dense", None, None, {})}
+    for name, (path, calibration) in models.items():
+        if name == "contrast":
+            pair = tuple(load_model(p) for p in path)
+            curves["contrast, as trained: k(e) - k(e_0)"] = (name, pair[0], pair[1], calibration)
+        elif name in ("proposed", "proposed_pos") and name in args.rewards:
+            curves[f"{LABELS[name]}, sigma = {calibration['sigma']:.3f}"] = (name, load_model(path), None,
+                                                                             calibration)
+    maps = {}
+    for label, (name, model, reference, calibration) in curves.items():
+        env = ShapedReward(MoverEnv(), name, args, model, reference=reference, **calibration)
+        rewards = np.zeros((len(points), n, n))
+        experts = np.zeros((len(points), 2))
+        expert_rewards = np.zeros(len(points))
+        for i, (episode, step) in enumerate(points):
+            env.reset(seed=seed + episode)
+            demonstrator = HumanLikeDemonstrator(env.unwrapped, np.random.default_rng(seed + episode))
+            for _ in range(step):
+                env.step(demonstrator())
+            experts[i] = demonstrator()
+            rewards[i] = np.reshape([env.branch().step(a)[1] for a in actions], (n, n))
+            expert_rewards[i] = env.branch().step(experts[i])[1]
+        maps[label] = (rewards, experts, expert_rewards)
+    titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
+    common.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
+                            "Mover: the reward of every position command in states of fresh demonstrator "
+                            "episodes")
+    return maps
 
 
 # ---------------------------------------------------------------------------
@@ -915,6 +962,10 @@ def main(args):
         torch.set_num_threads(os.cpu_count() or 1)
         models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.rewards))
         analyse_rewards(args, models, exp_dir)
+        if args.plot_reward:
+            reward_maps(args, models, exp_dir)
+            print(f"wrote {exp_dir / 'reward_maps.png'}")
+            return
 
         def model_for(name, seed):
             return models.get(name, (None, {}))

@@ -6,6 +6,7 @@ Reward Shaping", Section "Reacher" and its figure "Performance of RL for reacher
 runs/reacher/figure.png and runs/reacher/summary.md; README.md explains the curves.
 """
 
+import copy
 import os
 import time
 from collections import deque
@@ -67,6 +68,8 @@ class Args:
     slurm: common.Slurm = field(default_factory=common.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy next to its metrics.csv"""
+    plot_reward: bool = False
+    """write the reward analysis and reward_maps.png (each reward over the actions), then exit: no RL"""
     # environment
     episode_len: int = 400
     """steps per episode (paper: 400)"""
@@ -123,7 +126,7 @@ class Args:
 
 # Settings that do not change what a run computes (they are left out of its cache key).
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
-               "plot_only", "force", "gif"}
+               "plot_only", "force", "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------
@@ -527,6 +530,14 @@ class ShapedReward(gym.Wrapper):
         self.obs = next_obs
         return next_obs, reward, terminated, truncated, info
 
+    def branch(self):
+        """A copy that steps on from this state and leaves it as it is (the reward maps); models shared."""
+        other = copy.copy(self)
+        other.env = copy.deepcopy(self.env)
+        other.history = self.history.copy()
+        other.sa_history = None if self.sa_history is None else self.sa_history.copy()
+        return other
+
     def error(self, obs, action, next_obs):
         """e = ||s_{t+1} - model(...)|| for the model-based curves; (e, e_0) for the contrast curve."""
         window = np.stack(self.history)[None]
@@ -632,6 +643,52 @@ def analyse_rewards(args, models, exp_dir, episodes=20, seed=30_000):
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return rewards
+
+
+def reward_maps(args, models, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed=30_000, n=21):
+    """What each reward pays for every action a of an n x n grid over [-1, 1]^2, in the states of fresh
+    expert episodes (the analysis's first ones) given as (episode, step): moving to the target, and resting
+    on it; the expert's action marked: reward_maps.png. Model terms only, as in the analysis (the dense
+    reward for comparison). Returns {label: (maps (states, n, n), the expert's actions (states, 2), their
+    rewards (states,))}."""
+    grid = np.linspace(-1, 1, n)
+    actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: a_2, column: a_1
+    curves = {"dense (4), the task's reward": ("dense", None, {})}
+    for name, (path, calibration) in models.items():
+        if name == "contrast":
+            pair = tuple(load_model("proposed", p) for p in path)
+            curves["contrast, as trained: k(e) - k(e_0)"] = ("contrast", pair, calibration)
+        elif name == "proposed":
+            model = load_model(name, path)
+            label = f"proposed (8), as trained: c = {calibration.get('c', 1.0):.3f}"
+            curves[label] = (name, model, calibration)
+            if args.calibrate:
+                curves["proposed (8), paper's psi: c = 1"] = (name, model, {})
+    def model_term(env, action):  # the reward of `action` in env's state, r_env taken out
+        return env.branch().step(action)[1] + args.action_cost * float(np.linalg.norm(action))
+
+    maps = {}
+    for label, (name, model, calibration) in curves.items():
+        if name == "contrast":
+            env = ShapedReward(ReacherEnv(), name, args, model[0], reference=model[1], **calibration)
+        else:
+            env = ShapedReward(ReacherEnv(), name, args, model, **calibration)
+        rewards = np.zeros((len(points), n, n))
+        experts = np.zeros((len(points), 2))
+        expert_rewards = np.zeros(len(points))
+        for i, (episode, step) in enumerate(points):
+            env.reset(seed=seed + episode)
+            for _ in range(step):
+                env.step(expert_action(env.unwrapped, args.expert_gain).astype(np.float32))
+            experts[i] = expert_action(env.unwrapped, args.expert_gain)
+            rewards[i] = np.reshape([model_term(env, a) for a in actions], (n, n))
+            expert_rewards[i] = model_term(env, experts[i].astype(np.float32))
+        maps[label] = (rewards, experts, expert_rewards)
+    titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
+    common.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
+                            "a_2 (elbow)", "Reacher: the reward of every action in states of fresh expert "
+                            "episodes")
+    return maps
 
 
 # ---------------------------------------------------------------------------
@@ -853,6 +910,10 @@ def main(args):
         paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", set(args.rewards))
         models = calibrated(args, paths)
         analyse_rewards(args, models, exp_dir)
+        if args.plot_reward:
+            reward_maps(args, models, exp_dir)
+            print(f"wrote {exp_dir / 'reward_maps.png'}")
+            return
 
         def model_for(name, seed):
             return models.get(("bc", seed) if name == "bc" else name, (None, {}))

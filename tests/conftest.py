@@ -9,7 +9,8 @@ torch.set_num_threads(1)
 
 
 def gif_frames(path):
-    """The number of frames of a GIF file and their size (width, height): it must be readable."""
+    """The number of frames of a GIF file and their size (width, height): it must be readable. Pillow
+    writes a frame equal to the one before as one longer frame."""
     from PIL import Image
 
     with Image.open(path) as gif:

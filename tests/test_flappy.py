@@ -189,10 +189,10 @@ def small_model(tmp_path_factory):
     return args, demos, flappy.load_internal_model(path), cache, path
 
 
-def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
+def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model, tmp_path):
     """From the same states of fresh expert episodes: the reward of the expert's action
     against the reward of the other action (the counterfactual next frame)."""
-    args, _, model, _, _ = small_model
+    args, _, model, _, path = small_model
     reward = flappy.ShapedReward(flappy.FlappyBirdEnv(), "proposed", args, model).model_reward
     env, expert = flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
     good, bad = [], []
@@ -211,6 +211,12 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model):
           f"expert's higher in {(good > bad).mean():.1%}")
     assert good.mean() > bad.mean() + 0.1  # rewards lie in [0, 1]
     assert (good > bad).mean() > 0.7
+    # the same as a picture, along one fresh expert episode
+    series = flappy.reward_series(args, {"proposed": (path, {})}, tmp_path)
+    flap, no_flap, actions = series["proposed, next bird position (13), as trained"]
+    chosen = np.where(actions == 1, flap, no_flap)
+    assert len(actions) == 300 and (chosen >= np.where(actions == 1, no_flap, flap)).mean() > 0.7
+    assert (tmp_path / "reward_series.png").stat().st_size > 10_000
 
 
 def test_contrast_reward_ranks_expert_above_random_flapping(small_model, tmp_path):

@@ -201,6 +201,11 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little
     assert common.auc(expert, random_play) > 0.7  # chance: 0.5
     # the paper's reward (10) pays doing nothing about half of what the expert earns (README)
     assert still.mean() < 0.2 * expert.mean()
+    # the same reward as a picture: over a grid of commands, the demonstrator's scores in the upper half
+    maps = mover.reward_maps(args, models, tmp_path)
+    ranks = [np.mean(r <= e) for r, _, e in zip(*maps["contrast, as trained: k(e) - k(e_0)"])]
+    print("contrast: the demonstrator's command pays at least as much as", ranks, "of the grid")
+    assert np.median(ranks) >= 0.5 and (tmp_path / "reward_maps.png").stat().st_size > 10_000
 
 
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
