@@ -64,6 +64,8 @@ class Args:
     slurm: common.Slurm = field(default_factory=common.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy (NES frames, half size, its first 60 s) by its metrics.csv"""
+    plot_reward: bool = False
+    """write the reward analysis and reward_series.png (each reward step by step), then exit: no RL"""
     # environment
     episode_len: int = 2000
     """agent steps per episode at most (the game's own timer ends 1-1 after about 1600)"""
@@ -120,7 +122,7 @@ LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curios
           "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
 # what does not change a run's result (not in its config.json); workers do, for A3C
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "plot_only", "force",
-               "random_episodes", "gif"}
+               "random_episodes", "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------
@@ -503,11 +505,12 @@ def errors_of(model, transitions):
                            for i in range(0, len(obs), 256)])
 
 
-def analyse_reward(args, model, demos, reference=None):
+def analyse_reward(args, model, demos, reference=None, picture=None):
     """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
     so that standing still earns nothing; then the rewards on held-out expert transitions, random
     play and 300 steps of standing still. With theta_0 (`reference`), the contrast reward too, its
-    sigma^2 from theta's errors on the held-out video (common.contrast_sigma2)."""
+    sigma^2 from theta's errors on the held-out video (common.contrast_sigma2). `picture`: a PNG file for
+    each reward step by step along the three (plot_reward_series)."""
     env = make_env(args)
     held_out = demos[-1]
     sets = {
@@ -552,7 +555,31 @@ def analyse_reward(args, model, demos, reference=None):
     out["ranking_table"] = common.ranking_table(
         {RANKED[k]: v for k, v in per_step.items()}, nothing="standing still"
     )
+    if picture is not None:
+        plot_reward_series(picture, {RANKED[k]: per_step[k] for k in ("naive", "proposed", "contrast")
+                                     if k in per_step})
     return out
+
+
+def plot_reward_series(path, per_step):
+    """per_step: {reward: (per-step rewards of the held-out expert video, of random play, of standing
+    still)}, one panel a reward, the three on one time axis (random play's first steps as many as the
+    longer of the other two; its mean over all of them)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(per_step), 1, figsize=(10, 2.3 * len(per_step)), squeeze=False, sharex=True)
+    for ax, (label, (expert, random_play, still)) in zip(axes[:, 0], per_step.items()):
+        steps = max(len(expert), len(still))
+        for rewards, name, color in ((expert, "held-out expert video", "tab:green"),
+                                     (random_play, "random play", "tab:gray"),
+                                     (still, "standing still", "tab:red")):
+            ax.plot(rewards[:steps], color=color, lw=0.8, label=f"{name} (mean {np.mean(rewards):.3f})")
+        ax.set_title(label, fontsize=9)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("agent step (6 game frames)")
+    fig.tight_layout()
+    common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
+    plt.close(fig)
 
 
 RANKED = {
@@ -922,11 +949,12 @@ def prepare_reward(args, cache, exp_dir):
     names = [path.name, reference.name if reference else ""]
     analysis = exp_dir / "reward_analysis.json"
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
-    if results.get("models") != names:
+    if results.get("models") != names or args.plot_reward:
         device = common.pick_device(args.device)
         model = load_internal_model(path, args.model_filters).to(device)
         theta0 = load_internal_model(reference, args.model_filters).to(device) if reference else None
-        results = dict(analyse_reward(args, model, demos, theta0), models=names)
+        picture = exp_dir / "reward_series.png"
+        results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
     # curve -> (model file(s), the reward's constants)
     models = {"proposed": (path, {"zeta": results["zeta"]}),
@@ -941,6 +969,9 @@ def main(args):
         torch.set_num_threads(os.cpu_count() or 1)
         signal.signal(signal.SIGTERM, common.sigterm_as_interrupt)
         models, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
+        if args.plot_reward:
+            print(f"wrote {exp_dir / 'reward_series.png'}")
+            return
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
 
         def model_for(name, seed):

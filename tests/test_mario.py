@@ -338,7 +338,8 @@ def small_analysis(tmp_path_factory):
     demos, key, _ = mario.expert_data(args, cache)
     model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key), args.model_filters)
     reference = mario.load_internal_model(mario.train_reference(args, cache, demos), args.model_filters)
-    return mario.analyse_reward(args, model, demos, reference)
+    analysis = mario.analyse_reward(args, model, demos, reference, picture=cache / "reward_series.png")
+    return dict(analysis, picture=cache / "reward_series.png")
 
 
 def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small_analysis):
@@ -369,3 +370,4 @@ def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_sti
     # hinge's strict AUC is about 0 and the naive reward pays standing still about 1 a step
     assert contrast["auc_ties_half"] > 0.6 and contrast["expert_mean"] > contrast["random_mean"]
     assert abs(contrast["standing_still_300_steps"]) / 300 < 0.05  # the reward lies in [-1, 1]
+    assert small_analysis["picture"].stat().st_size > 10_000  # these rewards, step by step

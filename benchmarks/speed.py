@@ -1,0 +1,182 @@
+"""Where the time of a DDPG or DQN run goes, per script, on this machine, one process, one thread.
+
+    python benchmarks/speed.py [reacher mover flappy] [--steps N] [--device cpu]
+
+For each script, one after another, with its default Args:
+  1. the environment alone: steps/s with random actions (the env as make_env builds it, no reward model);
+  2. the learning updates alone: the script's networks, batch size and update rate on random data
+     (DDPG: critic, actor and both target updates each step; DQN: one update every train_frequency
+     steps), and the bound they put on the loop: 1 / (1 / env + updates per step / updates per second);
+  3. the RL loop end to end: train_run for one evaluation interval of the script (--steps: its
+     eval_every), learning from step 200, then its evaluation, as every interval of a real run, with
+     the hand-crafted reward and with the proposed reward (its internal model from runs/cache/<script>,
+     trained first if missing);
+and the ratios: end to end / bound, proposed / hand-crafted. Mario has its own benchmark,
+benchmarks/mario_speed.py. Timings are for the machine at the time: run it on an idle machine.
+"""
+
+import argparse
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import common  # noqa: E402
+
+HAND_CRAFTED = {"reacher": "dense", "mover": "dense", "flappy": "game"}
+
+
+def rate(fn, seconds):
+    """Calls of fn per second over `seconds` (after one warm-up call)."""
+    fn()
+    n = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - start)
+
+
+def env_rate(module, args, seconds):
+    env = module.make_env(args)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+
+    def step():
+        *_, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+
+    return rate(step, seconds)
+
+
+def ddpg_update_rate(module, args, seconds, device):
+    """One DDPG update of reacher.py's / mover.py's train_run on a replay of random transitions."""
+    env = module.make_env(args)
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    actor = module.Actor(obs_dim, act_dim).to(device)
+    critic = module.Critic(obs_dim, act_dim).to(device)
+    actor_target = module.Actor(obs_dim, act_dim).to(device)
+    critic_target = module.Critic(obs_dim, act_dim).to(device)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    rb = module.ReplayBuffer(10_000, obs_dim, act_dim)
+    rng = np.random.default_rng(0)
+    for _ in range(10_000):
+        rb.add(rng.standard_normal(obs_dim), rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim),
+               rng.standard_normal(), 0.0)
+
+    def update():
+        b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+        with torch.no_grad():
+            next_q = critic_target(b_next, actor_target(b_next)).view(-1)
+            target_q = b_rew + args.gamma * (1 - b_done) * next_q
+        q = critic(b_obs, b_act).view(-1)
+        critic_loss = F.mse_loss(q, target_q)
+        critic_opt.zero_grad()
+        critic_loss.backward()
+        critic_opt.step()
+        actor_loss = -critic(b_obs, actor(b_obs)).mean()
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        actor_opt.step()
+        with torch.no_grad():
+            for net, target in ((actor, actor_target), (critic, critic_target)):
+                for p, tp in zip(net.parameters(), target.parameters()):
+                    tp.lerp_(p, args.tau)
+        with torch.no_grad():  # the loop also picks one action a step
+            actor(b_obs[:1])
+
+    return rate(update, seconds), 1.0
+
+
+def dqn_update_rate(module, args, seconds, device):
+    """One DQN update of flappy.py's train_run on a replay of random frames."""
+    q_network = module.QNetwork().to(device)
+    target_network = module.QNetwork().to(device)
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    rb = module.FrameReplay(5_000)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (module.STACK, module.OBS_SIZE, module.OBS_SIZE), dtype=np.uint8)
+    rb.start(frames)
+    for _ in range(4_999):
+        rb.add(int(rng.integers(2)), 0.1, frames, False)
+
+    def update():
+        b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+        with torch.no_grad():
+            target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).max(1).values
+        q = q_network(b_obs).gather(1, b_act[:, None])[:, 0]
+        loss = F.mse_loss(q, target)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    return rate(update, seconds), 1.0 / args.train_frequency
+
+
+def proposed_run(name, module, args, cache):
+    """The proposed curve's Run: its internal model from the cache (trained if missing)."""
+    if name == "reacher":
+        models = module.calibrated(args, module.train_models(args, cache, {"proposed"}))
+        path, calibration = models["proposed"]
+    elif name == "mover":
+        path, calibration = module.train_models(args, cache, {"proposed"})["proposed"]
+    else:
+        demos, key = module.expert_data(args, cache)
+        path = module.train_internal_model(args, cache, demos, key)
+        calibration = {}
+    return path, calibration
+
+
+def end_to_end(module, args, run):
+    """steps/s of train_run, from its own timing.csv (the wall clock of the loop, evaluation included)."""
+    start = time.perf_counter()
+    module.train_run(args, run)
+    wall = time.perf_counter() - start
+    return common.read_metrics(Path(run.out) / "timing.csv")["sps"][-1], wall
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("scripts", nargs="*", default=["reacher", "mover", "flappy"],
+                        choices=["reacher", "mover", "flappy"])
+    parser.add_argument("--steps", type=int, default=None, help="steps of each end-to-end run (default: "
+                        "the script's eval_every)")
+    parser.add_argument("--seconds", type=float, default=5.0, help="seconds of each rate")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    opts = parser.parse_args()
+    if opts.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device here (skipped)")
+    print("| script | env alone, steps/s | updates/s | update bound, steps/s | end to end, hand-crafted | "
+          "end to end, proposed | hand-crafted / bound | proposed / hand-crafted |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in opts.scripts:
+        module = __import__(name)
+        torch.set_num_threads(1)  # as in a run: one core each
+        steps = opts.steps or module.Args().eval_every
+        args = replace(module.Args(), total_timesteps=steps, eval_every=steps, learning_starts=200,
+                       device=opts.device)
+        env = env_rate(module, args, opts.seconds)
+        measure = dqn_update_rate if name == "flappy" else ddpg_update_rate
+        updates, per_step = measure(module, args, opts.seconds, torch.device(opts.device))
+        bound = 1.0 / (1.0 / env + per_step / updates)
+        model, calibration = proposed_run(name, module, args, Path("runs") / "cache" / name)
+        torch.set_num_threads(1)
+        with tempfile.TemporaryDirectory() as tmp:
+            hand, _ = end_to_end(module, args, common.Run(HAND_CRAFTED[name], 1, f"{tmp}/hand"))
+            proposed, _ = end_to_end(module, args, common.Run("proposed", 1, f"{tmp}/proposed", model,
+                                                              calibration))
+        print(f"| {name} | {env:.0f} | {updates:.0f} | {bound:.0f} | {hand:.0f} | {proposed:.0f} | "
+              f"{hand / bound:.2f} | {proposed / hand:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
