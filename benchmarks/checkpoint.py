@@ -16,7 +16,6 @@ the time: run it on an idle machine.
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch

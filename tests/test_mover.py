@@ -5,7 +5,6 @@ from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
-import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common

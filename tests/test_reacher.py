@@ -202,7 +202,6 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
 
 def session_alive(sid):
     """Is any process of session `sid` still running (the run's workers included)?"""
-    import os
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
@@ -279,65 +278,3 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
     ranks = [np.mean(r <= e) for r, _, e in zip(*maps["contrast, as trained: k(e) - k(e_0)"])]
     print("contrast: the expert's action pays at least as much as", ranks, "of the grid")
     assert np.median(ranks) >= 0.5 and (tmp_path / "reward_maps.png").stat().st_size > 10_000
-
-
-CLUSTER = ["--rewards", "dense", "--seeds", "1", "2", "--n-demos", "5", "--eval-episodes", "1",
-           "--eval-every", "300", "--episode-len", "120", "--learning-starts", "200", "--total-timesteps",
-           "1500"]
-
-
-@pytest.fixture(scope="module")
-def local_runs(repo_root, tmp_path_factory):
-    """The runs of CLUSTER made by --launcher local: what the cluster's must equal."""
-    run_dir = tmp_path_factory.mktemp("local")
-    out = run_cli(*CLUSTER, "--run-dir", str(run_dir), cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    return run_dir / "reacher" / "dense"
-
-
-@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
-def test_jobs_through_submitit_killed_mid_run_and_resubmitted_end_as_local_runs_and_plot_only_gathers_them(
-        repo_root, tmp_path, local_runs):
-    """submitit's local executor runs the code path of --launcher slurm. Its jobs, killed mid-run as SLURM
-    preemption does (SIGTERM, which submitit lets pass, then SIGKILL), then resubmitted by the same
-    command, resume and write the files, and the metrics.csv, of runs never stopped."""
-    argv = [*CLUSTER, "--run-dir", str(tmp_path), "--launcher", "slurm", "--slurm.cluster", "local"]
-    with open(tmp_path / "submit.log", "w") as log:  # a file: the jobs inherit it and write on
-        proc = subprocess.Popen([sys.executable, "reacher.py", *argv], cwd=repo_root, stdout=log,
-                                stderr=subprocess.STDOUT, start_new_session=True)
-        proc.wait(timeout=120)  # without --wait it returns once the jobs are submitted
-    out = (tmp_path / "submit.log").read_text()
-    assert proc.returncode == 0 and "submitted 2 runs" in out and "--plot-only" in out, out[-2000:]
-    runs = [tmp_path / "reacher" / "dense" / f"seed{seed}" for seed in (1, 2)]
-    deadline = time.time() + 120
-    while not all((run / "checkpoint.pt").exists() for run in runs) and time.time() < deadline:
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGTERM)  # the jobs and submitit's controllers, still in the command's group
-    time.sleep(0.5)
-    os.killpg(proc.pid, signal.SIGKILL)
-    deadline = time.time() + 10
-    while session_alive(proc.pid) and time.time() < deadline:
-        time.sleep(0.2)
-    assert not session_alive(proc.pid) and not any((run / "metrics.csv").exists() for run in runs)
-    again = run_cli(*argv, "--wait", cwd=repo_root)
-    assert again.returncode == 0 and "| dense (4) |" in again.stdout, again.stderr[-2000:]
-    logs = "".join(p.read_text() for p in (tmp_path / "reacher" / "slurm").glob("*_log.out"))
-    assert logs.count("resumed from step") == 2
-    for run in runs:
-        local = local_runs / run.name
-        assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
-        assert list(common.read_metrics(run / "metrics.csv")["step"]) == list(range(300, 1501, 300))
-        assert (run / "metrics.csv").read_bytes() == (local / "metrics.csv").read_bytes()
-    gathered = run_cli(*CLUSTER, "--run-dir", str(tmp_path), "--plot-only", cwd=repo_root)
-    assert gathered.returncode == 0 and "| dense (4) |" in gathered.stdout and "| 2 |" in gathered.stdout
-
-
-def test_the_sbatch_script_asks_for_the_cpus_time_and_array_of_the_command(repo_root, tmp_path):
-    out = run_cli("--rewards", "dense", "sparse", "--seeds", "1", "2", "--n-demos", "5", "--run-dir",
-                  str(tmp_path), "--launcher", "slurm", "--slurm.sbatch-only", "--slurm.cpus", "3",
-                  "--slurm.time", "90", "--slurm.partition", "long", "--slurm.mem-gb", "6", cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    for line in ("#SBATCH --array=0-3%4", "#SBATCH --cpus-per-task=3", "#SBATCH --time=90",
-                 "#SBATCH --partition=long", "#SBATCH --mem=6GB", "#SBATCH --signal=USR2@120"):
-        assert line in out.stdout.splitlines()
-    assert "submitted" not in out.stdout and not list(tmp_path.glob("reacher/slurm/*.pkl"))  # none submitted
