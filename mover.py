@@ -920,19 +920,23 @@ def evaluate(policy, args, device, episodes=None):
     return float(result[:, 0].mean()), float(steps.mean()), float(result[:, 1].mean())
 
 
-def save_gif(actor, args, device, path):
-    """The greedy policy on the first evaluation episode, its path drawn, one frame a step (10 steps/s)."""
+def save_gif(actor, args, device, path, episodes=3):
+    """The greedy policy on the first `episodes` evaluation episodes, one after another, its path drawn,
+    one frame a step (10 steps/s)."""
     env = MoverEnv()
-    obs, _ = env.reset(seed=EVAL_SEED)
-    path_so_far = [np.array(env.body.position)]
-    frames = [env.render(path=path_so_far)]
-    for _ in range(args.episode_len):
-        with torch.no_grad():
-            obs, _, done, _, _ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
-        path_so_far.append(np.array(env.body.position))
+    frames = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED + i)
+        path_so_far = [np.array(env.body.position)]
         frames.append(env.render(path=path_so_far))
-        if done:
-            break
+        for _ in range(args.episode_len):
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
+            obs, _, done, _, _ = env.step(action)
+            path_so_far.append(np.array(env.body.position))
+            frames.append(env.render(path=path_so_far))
+            if done:
+                break
     common.save_gif(path, frames, env.metadata["render_fps"])
 
 

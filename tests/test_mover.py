@@ -179,8 +179,8 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
             and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
         )
         assert np.isfinite(metrics["critic_loss"]).all() and np.isfinite(metrics["reward_mean"]).all()
-        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step, and the start
-        assert 2 <= frames <= 201 and size == (200, 200)
+        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # 3 episodes: a frame a step, and
+        assert 3 <= frames <= 3 * 201 and size == (200, 200)  # each one's start
     assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (
         exp / "summary.md"
     ).read_text()
