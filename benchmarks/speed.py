@@ -146,19 +146,21 @@ def end_to_end(module, args, run):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scripts", nargs="*", default=["reacher", "mover", "flappy"],
-                        choices=["reacher", "mover", "flappy"])
+    parser.add_argument("scripts", nargs="*", help="reacher, mover, flappy (default: all three)")
     parser.add_argument("--steps", type=int, default=None, help="steps of each end-to-end run (default: "
                         "the script's eval_every)")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds of each rate")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     opts = parser.parse_args()
+    unknown = set(opts.scripts) - set(HAND_CRAFTED)
+    if unknown:
+        parser.error(f"unknown script(s) {sorted(unknown)}: choose from reacher, mover, flappy")
     if opts.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device here (skipped)")
     print("| script | env alone, steps/s | updates/s | update bound, steps/s | end to end, hand-crafted | "
           "end to end, proposed | hand-crafted / bound | proposed / hand-crafted |")
     print("|---|---|---|---|---|---|---|---|")
-    for name in opts.scripts:
+    for name in opts.scripts or ["reacher", "mover", "flappy"]:
         module = __import__(name)
         torch.set_num_threads(1)  # as in a run: one core each
         steps = opts.steps or module.Args().eval_every
