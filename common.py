@@ -741,23 +741,13 @@ class ClusterRun:
         if not _lock(Path(self.run.out)):
             print(f"{self.run.reward} seed {self.run.seed}: another command is running it now, skipped")
             return "skipped"
-        if self.script != "mario":
-            init_worker()  # one thread (mario's train_run starts its own processes)
+        init_worker()  # one thread, as a local run's worker (mario's train_run starts its own processes)
         module.train_run(args, self.run)
         return "finished"
 
     def checkpoint(self, *args, **kwargs):
         import submitit
         return submitit.helpers.DelayedSubmission(self, *args, **kwargs)
-
-
-def sbatch_parameters(args, cpus):
-    """What sbatch is asked for, in submitit's SlurmExecutor names; SLURM warns a job 120 s before its time
-    limit (USR2), submitit then requeues it."""
-    return {"job_name": args.exp_name, "partition": args.slurm.partition, "time": args.slurm.time,
-            "cpus_per_task": cpus, "gpus_per_node": args.slurm.gpus or None,
-            "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel,
-            "signal_delay_s": 120, "stderr_to_stdout": True}
 
 
 def run_on_cluster(args, runs, script, cpus):
@@ -770,7 +760,12 @@ def run_on_cluster(args, runs, script, cpus):
     except ImportError:
         raise SystemExit("error: --launcher slurm needs submitit: pip install submitit") from None
     folder = Path(args.run_dir).absolute() / args.exp_name / "slurm"
-    params = sbatch_parameters(args, cpus)
+    # sbatch's options in submitit's names; SLURM warns a job 120 s before its time limit (USR2), and
+    # submitit then requeues it
+    params = {"job_name": args.exp_name, "partition": args.slurm.partition, "time": args.slurm.time,
+              "cpus_per_task": cpus, "gpus_per_node": args.slurm.gpus or None,
+              "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel,
+              "signal_delay_s": 120, "stderr_to_stdout": True}
     if args.slurm.sbatch_only:
         command = f"{shlex.quote(sys.executable)} -u -m submitit.core._submit {shlex.quote(str(folder))}"
         print(submitit.slurm.slurm._make_sbatch_string(command, folder, map_count=len(runs), **params))
