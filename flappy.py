@@ -23,6 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import runner
 
 Curve = Literal["bc", "game", "proposed", "contrast"]
 CURVES = get_args(Curve)
@@ -59,7 +60,7 @@ class Args:
     """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: common.Slurm = field(default_factory=common.Slurm)
+    slurm: runner.Slurm = field(default_factory=runner.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy (the game frames) next to its metrics.csv"""
     plot_reward: bool = False
@@ -108,7 +109,7 @@ class Args:
     """fixed-seed episodes per evaluation"""
 
     def __post_init__(self):
-        common.check_args(self, CURVES)
+        runner.check_args(self, CURVES)
         for name in ("n_demos", "model_epochs", "bc_epochs", "train_frequency", "target_update"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
@@ -397,9 +398,9 @@ def process_videos(episodes, actions=None, source="demos"):
 def expert_data(args, cache):
     """The demos as gray frames, heights and (if known) actions, cached: {name: list of arrays}."""
     if args.demos:
-        key = "file-" + common.file_hash(args.demos)
+        key = "file-" + runner.file_hash(args.demos)
     else:
-        key = common.config_hash("demos", args.n_demos, args.episode_len)
+        key = runner.config_hash("demos", args.n_demos, args.episode_len)
     path = cache / f"demos80_{key}.npz"
     if not path.exists():
         if args.demos:
@@ -483,7 +484,7 @@ class InternalModel(nn.Module):
 
 def train_internal_model(args, cache, demos, demo_key):
     """Train theta' (or load it) on all demo videos but the last, which measures its error."""
-    key = common.config_hash("model", demo_key, args.model_epochs)
+    key = runner.config_hash("model", demo_key, args.model_epochs)
     path = cache / f"internal_model_{key}.pt"
     held_out = 1 if len(demos["frames"]) > 1 else 0
     train = slice(0, len(demos["frames"]) - held_out)
@@ -533,10 +534,10 @@ def train_reference(args, cache, demos, theta_path):
     (common.contrast_sigma2). Returns (theta, theta_0, sigma^2)."""
     theta = load_internal_model(theta_path)
     n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
-    key = common.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs)
+    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs)
     path = cache / f"contrast_theta0_{key}.pt"
     if not path.exists():
-        random_path = cache / f"random80_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
+        random_path = cache / f"random80_{runner.config_hash('random', n_transitions, args.episode_len)}.npz"
         if not random_path.exists():  # cached like the demos: gray frames and the heights found in them
             frames, heights, _ = process_videos(
                 play_videos(args, n_transitions, seed=54321, flap_probability=0.5), source="random flapping"
@@ -684,7 +685,7 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         "and as many transitions of fresh videos of uniformly random flapping and of never flapping; "
         "reward per "
         "transition, errors on the bird's height found in the frames.\n\n"
-        + common.ranking_table(rewards, nothing="never flap")
+        + runner.ranking_table(rewards, nothing="never flap")
         + "\n"
     )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
@@ -815,12 +816,12 @@ def epsilon(args, step):
 def train_run(args, run):
     """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
     out = Path(run.out)
-    device = common.pick_device(args.device)
+    device = runner.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     columns = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        log = common.MetricsLog(out, columns)
+        log = runner.MetricsLog(out, columns)
         with np.load(run.model, allow_pickle=False) as data:
             demos = {k: [data[k][i, :m - (k == "actions")] for i, m in enumerate(data["lengths"])]
                      for k in data.files if k != "lengths"}
@@ -849,7 +850,7 @@ def train_run(args, run):
     # interrupted runs"): the same metrics.csv as a run that was never stopped
     nets = {"q_network": q_network, "target_network": target_network, "optimizer": optimizer}
     rngs = {"rng": rng, "action_space": env.action_space.np_random}
-    resumed = common.load_checkpoint(out, nets, rngs, rb)
+    resumed = runner.load_checkpoint(out, nets, rngs, rb)
     if resumed:
         first_step, saved = resumed
         env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
@@ -858,7 +859,7 @@ def train_run(args, run):
         reward_sum = saved["reward_sum"]
         updates = list(saved["updates"])
         seconds = saved["seconds"]
-    log = common.MetricsLog(out, columns, resume_step=first_step if resumed else None)
+    log = runner.MetricsLog(out, columns, resume_step=first_step if resumed else None)
     checkpoint_due = False
     start = time.time() - seconds
     for global_step in range(first_step, args.total_timesteps):
@@ -874,7 +875,7 @@ def train_run(args, run):
         obs = next_obs
         if terminated or truncated:
             train_return = float(info["episode"]["r"])
-            reset_rng = common.rng_state(env.unwrapped.np_random)  # what this reset draws from
+            reset_rng = runner.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             rb.start(obs)
 
@@ -900,9 +901,9 @@ def train_run(args, run):
             reward_sum = 0.0
             updates = []
             checkpoint_due = True
-            common.report_progress(args.eval_every)
+            runner.report_progress(args.eval_every)
         if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
-            common.save_checkpoint(
+            runner.save_checkpoint(
                 out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
                 reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 2),
                 seconds=time.time() - start)
@@ -952,7 +953,7 @@ def save_gif(policy, args, device, path):
             frames.append(env.render()[::2, ::2])
         if crashed:
             break
-    common.save_gif(path, frames, env.metadata["render_fps"] / 2)
+    runner.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
 
 def reference_levels(args):
@@ -1001,18 +1002,18 @@ def main(args):
         def model_for(name, seed):
             return models.get(name, (None, {}))
 
-        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
         if args.launcher == "slurm":
-            if not common.run_on_cluster(args, runs, "flappy", args.slurm.cpus or 1):
+            if not runner.run_on_cluster(args, runs, "flappy", args.slurm.cpus or 1):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
-            common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
+            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
-    text = common.plot_and_summarise(
+    text = runner.plot_and_summarise(
         exp_dir,
         finished,
         LABELS,
@@ -1044,4 +1045,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    common.run_main(Args, main)
+    runner.run_main(Args, main)

@@ -26,6 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import runner
 
 
 Curve = Literal["position", "score", "curiosity", "proposed", "contrast"]
@@ -61,7 +62,7 @@ class Args:
     """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: common.Slurm = field(default_factory=common.Slurm)
+    slurm: runner.Slurm = field(default_factory=runner.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy (NES frames, half size, its first 60 s) by its metrics.csv"""
     plot_reward: bool = False
@@ -108,7 +109,7 @@ class Args:
     def __post_init__(self):
         if self.launcher == "slurm" and self.slurm.cpus:  # a job's CPUs are its run's A3C workers
             self.workers = self.slurm.cpus
-        common.check_args(self, CURVES)
+        runner.check_args(self, CURVES)
         at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
                                   "model_epochs", "random_episodes", "rollout_len"), 1)
         for name, low in dict(at_least, learning_rate=0, entropy_coef=0, icm_eta=0, icm_loss_scale=0).items():
@@ -311,10 +312,10 @@ def expert_data(args, cache):
     """Demonstration frames (gray 42x42) per video, every demo-skip-th frame; videos only."""
     if args.demos:
         videos = common.load_videos(args.demos)
-        key = "file-" + common.file_hash(args.demos)
+        key = "file-" + runner.file_hash(args.demos)
         report = []
     else:
-        key = common.config_hash(
+        key = runner.config_hash(
             "videos", args.n_videos, args.search_budget, args.action_repeat, args.episode_len
         )
         path = cache / f"expert_videos_{key}.npz"
@@ -389,7 +390,7 @@ def fit_internal_model(args, episodes, path, name):
 
 def train_internal_model(args, cache, demos, demo_key):
     """Train theta' (or load it) on every video but the last, which measures its error."""
-    key = common.config_hash("model", demo_key, args.demo_skip, args.model_filters, args.model_epochs)
+    key = runner.config_hash("model", demo_key, args.demo_skip, args.model_filters, args.model_epochs)
     path = cache / f"internal_model_{key}.pt"
     if not path.exists():
         fit_internal_model(args, demos[:-1] if len(demos) > 1 else demos, path, "internal model")
@@ -413,7 +414,7 @@ def train_reference(args, cache, demos):
     """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
     on random play from the start, as many transitions as theta had."""
     n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
-    key = common.config_hash("contrast_theta0", n_transitions, args.action_repeat, args.episode_len,
+    key = runner.config_hash("contrast_theta0", n_transitions, args.action_repeat, args.episode_len,
                              args.demo_skip, args.model_filters, args.model_epochs)
     path = cache / f"contrast_theta0_{key}.pt"
     if not path.exists():
@@ -552,7 +553,7 @@ def analyse_reward(args, model, demos, reference=None, picture=None):
         out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()),
                      "margin": float(re.mean() - rr.mean()), "auc": float((re[:, None] > rr[None, :]).mean()),
                      "auc_ties_half": common.auc(re, rr), "standing_still_300_steps": float(rs.sum())}
-    out["ranking_table"] = common.ranking_table(
+    out["ranking_table"] = runner.ranking_table(
         {RANKED[k]: v for k, v in per_step.items()}, nothing="standing still"
     )
     if picture is not None:
@@ -747,12 +748,12 @@ def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors
     sums of each interval's rewards and loss terms go to `stats` for the evaluator's metrics.csv."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us through `stop`
     try:
-        common.init_worker()
+        runner.init_worker()
         common.seed_everything(run.seed * 1000 + rank)
         env = make_env(args)
         local = ActorCritic(run.reward == "curiosity")
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
-        device = common.pick_device(args.device)
+        device = runner.pick_device(args.device)
         video_reward = None
         if run.reward == "proposed":  # calibration: zeta
             theta = load_internal_model(run.model, args.model_filters).to(device)
@@ -834,13 +835,13 @@ def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, r
     snapshot with Adam's state. `resumed`: (step, values) of the checkpoint the run resumes from, or None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        common.init_worker()
+        runner.init_worker()
         env = make_env(args)
         ac = ActorCritic(run.reward == "curiosity")
         columns = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
                    "entropy", "seconds", "sps"]
         first_step, saved = resumed or (-1, {"seconds": 0.0})
-        log = common.MetricsLog(run.out, columns, timing=("seconds", "sps"),
+        log = runner.MetricsLog(run.out, columns, timing=("seconds", "sps"),
                                 resume_step=first_step if resumed else None)
         start = time.time() - saved["seconds"]
         last_step = counter.value
@@ -865,7 +866,7 @@ def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, r
             log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot, **means,
                     seconds=round(now - start, 1), sps=(snapshot - last_step) / max(now - last_time, 1e-9))
             if step < args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
-                common.save_checkpoint(run.out, step, {"model": ac}, {}, adam=adam, counter=snapshot,
+                runner.save_checkpoint(run.out, step, {"model": ac}, {}, adam=adam, counter=snapshot,
                                        seconds=now - start)
             last_step = snapshot
             last_time = now
@@ -880,14 +881,14 @@ def train_run(args, run, bar=None):
     """One (reward, seed) A3C run: `workers` Hogwild processes and the evaluator. Ctrl-C or an
     error in any of them stops them all (no orphans); the evaluated rows stay on disk."""
     ctx = torch.multiprocessing.get_context("spawn")
-    common.one_blas_thread_per_child()
+    runner.one_blas_thread_per_child()
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()
     state = shared_adam_state(shared)
     counter = ctx.Value("l", 0)
     # a stopped run resumes from the shared model and Adam of its last evaluation (README, "Bad input and
     # interrupted runs"); the workers' emulators start the level again
-    resumed = common.load_checkpoint(run.out, {"model": shared}, {})
+    resumed = runner.load_checkpoint(run.out, {"model": shared}, {})
     if resumed:
         for s, saved in zip(state, resumed[1]["adam"]):
             for k, v in saved.items():
@@ -933,7 +934,7 @@ def save_gif(ac, args, path, seconds=60):
     greedy_episode(env, ac, frames=frames)
     env.close()
     fps = 60 / args.action_repeat
-    common.save_gif(path, frames[:int(seconds * fps)], fps)
+    runner.save_gif(path, frames[:int(seconds * fps)], fps)
 
 
 # ---------------------------------------------------------------------------
@@ -950,7 +951,7 @@ def prepare_reward(args, cache, exp_dir):
     analysis = exp_dir / "reward_analysis.json"
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
     if results.get("models") != names or args.plot_reward:
-        device = common.pick_device(args.device)
+        device = runner.pick_device(args.device)
         model = load_internal_model(path, args.model_filters).to(device)
         theta0 = load_internal_model(reference, args.model_filters).to(device) if reference else None
         picture = exp_dir / "reward_series.png"
@@ -967,7 +968,7 @@ def main(args):
     if not args.plot_only:
         require_mario()
         torch.set_num_threads(os.cpu_count() or 1)
-        signal.signal(signal.SIGTERM, common.sigterm_as_interrupt)
+        signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
         models, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
         if args.plot_reward:
             print(f"wrote {exp_dir / 'reward_series.png'}")
@@ -977,23 +978,23 @@ def main(args):
         def model_for(name, seed):
             return models.get(name, (None, {}))
 
-        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
         if args.launcher == "slurm":  # one job a run, as many CPUs as A3C workers
-            if not common.run_on_cluster(args, runs, "mario", args.workers):
+            if not runner.run_on_cluster(args, runs, "mario", args.workers):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         else:
-            bar = common.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs",
+            bar = runner.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs",
                               unit="step", mininterval=2 if sys.stderr.isatty() else 30)
             for run in runs:
                 bar.set_postfix_str(f"{run.reward} seed {run.seed}")
                 train_run(args, run, bar)
             bar.close()
-    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
     levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
-    text = common.plot_and_summarise(
+    text = runner.plot_and_summarise(
         exp_dir,
         finished,
         LABELS,
@@ -1018,4 +1019,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    common.run_main(Args, main)
+    runner.run_main(Args, main)

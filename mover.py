@@ -23,6 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import runner
 
 Curve = Literal["dense", "proposed", "proposed_pos", "contrast"]
 CURVES = get_args(Curve)
@@ -65,7 +66,7 @@ class Args:
     """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: common.Slurm = field(default_factory=common.Slurm)
+    slurm: runner.Slurm = field(default_factory=runner.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy (its path drawn) next to its metrics.csv"""
     plot_reward: bool = False
@@ -112,7 +113,7 @@ class Args:
     """fixed-seed episodes per evaluation"""
 
     def __post_init__(self):
-        common.check_args(self, CURVES)
+        runner.check_args(self, CURVES)
         for name in ("n_demos", "model_window", "model_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
@@ -449,8 +450,8 @@ def model_inputs(args, episodes):
 
 def expert_data(args, cache):
     if args.demos:
-        return common.load_demos(args.demos, "states", dim=12), "file-" + common.file_hash(args.demos)
-    key = common.config_hash("demos", args.n_demos, args.episode_len)
+        return common.load_demos(args.demos, "states", dim=12), "file-" + runner.file_hash(args.demos)
+    key = runner.config_hash("demos", args.n_demos, args.episode_len)
     path = cache / f"demos_{key}.npz"
     if not path.exists():
         (states, lengths), outcomes = generate_demos(args)
@@ -470,7 +471,7 @@ def train_models(args, cache, needed):
     out = {}
     names = needed - {"dense", "contrast"} | ({"proposed"} if "contrast" in needed else set())
     for name in sorted(names):
-        key = common.config_hash(name, demo_key, args.model_input, args.model_window, args.model_epochs)
+        key = runner.config_hash(name, demo_key, args.model_input, args.model_window, args.model_epochs)
         path = cache / f"{name}_{key}.pt"
         if not path.exists():
             common.seed_everything(0)
@@ -510,13 +511,13 @@ def train_reference(args, cache, theta_path, train, test):
     and training, on uniformly random position commands, as many transitions as theta had.
     sigma^2 from theta's errors on the held-out expert episodes (common.contrast_sigma2)."""
     n_transitions = sum(len(e) - 1 for e in train)
-    key = common.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_input,
+    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_input,
                              args.model_window, args.model_epochs)
     path = cache / f"contrast_theta0_{key}.pt"
     theta = load_model(theta_path)
     if not path.exists():
         random_path = (
-            cache / f"random_states_{common.config_hash('random', n_transitions, args.episode_len)}.npz"
+            cache / f"random_states_{runner.config_hash('random', n_transitions, args.episode_len)}.npz"
         )
         if not random_path.exists():  # cached like the demos
             episodes = []
@@ -670,7 +671,7 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
         "fresh episodes each of the demonstrator, uniformly random commands and doing nothing (the command "
         "is "
         "the agent's own position); reward per transition.\n\n"
-        + common.ranking_table(rewards, nothing="doing nothing")
+        + runner.ranking_table(rewards, nothing="doing nothing")
         + "\n"
     )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
@@ -709,7 +710,7 @@ def reward_maps(args, models, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=
             expert_rewards[i] = env.branch().step(experts[i])[1]
         maps[label] = (rewards, experts, expert_rewards)
     titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
-    common.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
+    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
                             "Mover: the reward of every position command in states of fresh demonstrator "
                             "episodes")
     return maps
@@ -788,7 +789,7 @@ class ReplayBuffer:
 def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
     out = Path(run.out)
-    device = common.pick_device(args.device)
+    device = runner.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     env = make_env(args, run)
@@ -819,7 +820,7 @@ def train_run(args, run):
     nets = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
             "actor_opt": actor_opt, "critic_opt": critic_opt}
     rngs = {"rng": rng, "action_space": env.action_space.np_random}
-    resumed = common.load_checkpoint(out, nets, rngs, rb)
+    resumed = runner.load_checkpoint(out, nets, rngs, rb)
     if resumed:
         first_step, saved = resumed
         env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
@@ -828,7 +829,7 @@ def train_run(args, run):
         reward_sum = saved["reward_sum"]
         updates = list(saved["updates"])
         seconds = saved["seconds"]
-    log = common.MetricsLog(out, columns, resume_step=first_step if resumed else None)
+    log = runner.MetricsLog(out, columns, resume_step=first_step if resumed else None)
     checkpoint_due = False
     start = time.time() - seconds
     for global_step in range(first_step, args.total_timesteps):
@@ -845,7 +846,7 @@ def train_run(args, run):
         obs = next_obs
         if terminated or truncated:
             train_return = float(info["episode"]["r"])
-            reset_rng = common.rng_state(env.unwrapped.np_random)  # what this reset draws from
+            reset_rng = runner.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             noise.reset()
 
@@ -879,9 +880,9 @@ def train_run(args, run):
             reward_sum = 0.0
             updates = []
             checkpoint_due = True
-            common.report_progress(args.eval_every)
+            runner.report_progress(args.eval_every)
         if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
-            common.save_checkpoint(
+            runner.save_checkpoint(
                 out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
                 reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 3),
                 seconds=time.time() - start)
@@ -937,7 +938,7 @@ def save_gif(actor, args, device, path, episodes=3):
             frames.append(env.render(path=path_so_far))
             if done:
                 break
-    common.save_gif(path, frames, env.metadata["render_fps"])
+    runner.save_gif(path, frames, env.metadata["render_fps"])
 
 
 def demonstrator_level(args):
@@ -974,17 +975,17 @@ def main(args):
         def model_for(name, seed):
             return models.get(name, (None, {}))
 
-        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
         if args.launcher == "slurm":
-            if not common.run_on_cluster(args, runs, "mover", args.slurm.cpus or 1):
+            if not runner.run_on_cluster(args, runs, "mover", args.slurm.cpus or 1):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             total = len(runs) * (args.total_timesteps // args.eval_every * args.eval_every)
-            common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
+            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
-    text = common.plot_and_summarise(
+    text = runner.plot_and_summarise(
         exp_dir,
         finished,
         LABELS,
@@ -1003,4 +1004,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    common.run_main(Args, main)
+    runner.run_main(Args, main)

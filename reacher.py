@@ -21,6 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import runner
 
 Curve = Literal["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc"]
 CURVES = get_args(Curve)
@@ -65,7 +66,7 @@ class Args:
     """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: common.Slurm = field(default_factory=common.Slurm)
+    slurm: runner.Slurm = field(default_factory=runner.Slurm)
     gif: bool = False
     """save a GIF of each trained greedy policy next to its metrics.csv"""
     plot_reward: bool = False
@@ -118,7 +119,7 @@ class Args:
     """fixed-seed episodes per evaluation"""
 
     def __post_init__(self):
-        common.check_args(self, CURVES)
+        runner.check_args(self, CURVES)
         for name in ("n_demos", "model_window", "model_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
@@ -343,8 +344,8 @@ def expert_data(args, cache):
         with np.load(args.demos, allow_pickle=False) as data:
             has_actions = "actions" in data.files
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
-        return states, actions, "file-" + common.file_hash(args.demos)
-    key = common.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
+        return states, actions, "file-" + runner.file_hash(args.demos)
+    key = runner.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
     states_path = cache / f"expert_states_{key}.npz"
     actions_path = cache / f"expert_actions_{key}.npz"
     if not states_path.exists() or not actions_path.exists():
@@ -378,7 +379,7 @@ def train_models(args, cache, needed):
     for name, seed in jobs:
         parts = [name, demo_key, args.model_window, args.model_epochs,
                  args.model_input if name in ("proposed", "bc") else ""] + ([seed] if name == "bc" else [])
-        key = common.config_hash(*parts)
+        key = runner.config_hash(*parts)
         path = paths[name if name != "bc" else ("bc", seed)] = cache / f"{name}_{key}.pt"
         if path.exists():
             continue
@@ -431,14 +432,14 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
     held_out = max(1, len(states) // 10)
     train = states[:-held_out] or states
     test = states[-held_out:]
-    random_key = common.config_hash("random", len(train), args.episode_len)
+    random_key = runner.config_hash("random", len(train), args.episode_len)
     random_path = cache / f"random_states_{random_key}.npz"
     if not random_path.exists():
         common.save_npz(random_path, states=generate_random_play(args, len(train), seed=54321))
     random_play = common.load_demos(random_path, "states", dim=7)
     paths = []
     for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
-        key = common.config_hash(
+        key = runner.config_hash(
             "contrast", name, data_key, args.model_input, args.model_window, args.model_epochs
         )
         path = cache / f"contrast_{name}_{key}.pt"
@@ -637,7 +638,7 @@ def analyse_rewards(args, models, exp_dir, episodes=20, seed=30_000):
         f"{episodes} fresh episodes of {args.episode_len} steps each of the analytic expert, uniformly "
         "random "
         "actions and doing nothing (a = 0); reward per transition, model term only (r_env left out).\n\n"
-        + common.ranking_table(rewards, nothing="doing nothing")
+        + runner.ranking_table(rewards, nothing="doing nothing")
         + "\n"
     )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
@@ -685,7 +686,7 @@ def reward_maps(args, models, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed
             expert_rewards[i] = model_term(env, experts[i].astype(np.float32))
         maps[label] = (rewards, experts, expert_rewards)
     titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
-    common.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
+    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
                             "a_2 (elbow)", "Reacher: the reward of every action in states of fresh expert "
                             "episodes")
     return maps
@@ -742,13 +743,13 @@ class ReplayBuffer:
 def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
     out = Path(run.out)
-    device = common.pick_device(args.device)
+    device = runner.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     columns = ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
                "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        log = common.MetricsLog(out, columns)
+        log = runner.MetricsLog(out, columns)
         score, dense_return = evaluate(load_model("bc", run.model), args, device)
         log.log(step=0, score=score, dense_return=dense_return)
         log.finish()
@@ -780,7 +781,7 @@ def train_run(args, run):
     nets = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
             "actor_opt": actor_opt, "critic_opt": critic_opt}
     rngs = {"rng": rng, "action_space": env.action_space.np_random}
-    resumed = common.load_checkpoint(out, nets, rngs, rb)
+    resumed = runner.load_checkpoint(out, nets, rngs, rb)
     if resumed:
         first_step, saved = resumed
         env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
@@ -789,7 +790,7 @@ def train_run(args, run):
         reward_sum = saved["reward_sum"]
         updates = list(saved["updates"])
         seconds = saved["seconds"]
-    log = common.MetricsLog(out, columns, resume_step=first_step if resumed else None)
+    log = runner.MetricsLog(out, columns, resume_step=first_step if resumed else None)
     checkpoint_due = False
     start = time.time() - seconds
     for global_step in range(first_step, args.total_timesteps):
@@ -806,7 +807,7 @@ def train_run(args, run):
         obs = next_obs
         if terminated or truncated:
             train_return = float(info["episode"]["r"])
-            reset_rng = common.rng_state(env.unwrapped.np_random)  # what this reset draws from
+            reset_rng = runner.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             noise.reset()
 
@@ -839,9 +840,9 @@ def train_run(args, run):
             reward_sum = 0.0
             updates = []
             checkpoint_due = True
-            common.report_progress(args.eval_every)
+            runner.report_progress(args.eval_every)
         if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
-            common.save_checkpoint(
+            runner.save_checkpoint(
                 out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
                 reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 3),
                 seconds=time.time() - start)
@@ -897,7 +898,7 @@ def save_gif(actor, args, device, path):
             frames.append(env.render())
         with torch.no_grad():
             obs, *_ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
-    common.save_gif(path, frames, env.metadata["render_fps"] / 2)
+    runner.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
 
 # ---------------------------------------------------------------------------
@@ -918,18 +919,18 @@ def main(args):
         def model_for(name, seed):
             return models.get(("bc", seed) if name == "bc" else name, (None, {}))
 
-        runs = common.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
+        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
         if args.launcher == "slurm":
-            if not common.run_on_cluster(args, runs, "reacher", args.slurm.cpus or 1):
+            if not runner.run_on_cluster(args, runs, "reacher", args.slurm.cpus or 1):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
-            common.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = common.gather_runs(exp_dir, args.rewards, common.settings(args, RUN_CONTROL))
+            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
-    text = common.plot_and_summarise(
+    text = runner.plot_and_summarise(
         exp_dir, finished, LABELS, reference_levels(args), "final distance to target",
         "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
         note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
@@ -939,4 +940,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    common.run_main(Args, main)
+    runner.run_main(Args, main)

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import common  # noqa: E402
+import runner  # noqa: E402
 
 HAND_CRAFTED = {"reacher": "dense", "mover": "dense", "flappy": "game"}
 
@@ -141,7 +141,7 @@ def end_to_end(module, args, run):
     start = time.perf_counter()
     module.train_run(args, run)
     wall = time.perf_counter() - start
-    return common.read_metrics(Path(run.out) / "timing.csv")["sps"][-1], wall
+    return runner.read_metrics(Path(run.out) / "timing.csv")["sps"][-1], wall
 
 
 def main():
@@ -173,8 +173,8 @@ def main():
         model, calibration = proposed_run(name, module, args, Path("runs") / "cache" / name)
         torch.set_num_threads(1)
         with tempfile.TemporaryDirectory() as tmp:
-            hand, _ = end_to_end(module, args, common.Run(HAND_CRAFTED[name], 1, f"{tmp}/hand"))
-            proposed, _ = end_to_end(module, args, common.Run("proposed", 1, f"{tmp}/proposed", model,
+            hand, _ = end_to_end(module, args, runner.Run(HAND_CRAFTED[name], 1, f"{tmp}/hand"))
+            proposed, _ = end_to_end(module, args, runner.Run("proposed", 1, f"{tmp}/proposed", model,
                                                               calibration))
         print(f"| {name} | {env:.0f} | {updates:.0f} | {bound:.0f} | {hand:.0f} | {proposed:.0f} | "
               f"{hand / bound:.2f} | {proposed / hand:.2f} |", flush=True)

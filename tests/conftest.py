@@ -37,10 +37,11 @@ def assert_resumes_identically(monkeypatch, capsys):
     second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first
     checkpoint and ends with the metrics.csv of a run that was never stopped."""
     import common
+    import runner
 
     def check(train_run, args, reward, tmp_path, seed=3):
-        whole = common.Run(reward, seed, str(tmp_path / "whole"))
-        stopped = common.Run(reward, seed, str(tmp_path / "stopped"))
+        whole = runner.Run(reward, seed, str(tmp_path / "whole"))
+        stopped = runner.Run(reward, seed, str(tmp_path / "stopped"))
         train_run(args, whole)
         save_torch = common.save_torch
         checkpoints = []

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import common
+import runner
 
 
 def test_psi_gaussian():
@@ -53,7 +54,7 @@ def test_auc_counts_ties_half():
     assert common.auc([2, 3], [0, 1]) == 1.0 and common.auc([0, 1], [2, 3]) == 0.0
     assert common.auc([0, 0], [0, 0]) == 0.5
     assert common.auc([1, 2], [1, 0]) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
-    table = common.ranking_table({"r": (np.ones(5), np.zeros(5), np.full(5, -1.0))}, nothing="still")
+    table = runner.ranking_table({"r": (np.ones(5), np.zeros(5), np.full(5, -1.0))}, nothing="still")
     assert "| r | 1.000 |" in table and table.rstrip().endswith("| yes |")
 
 
@@ -104,17 +105,17 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
 
 
 def test_mean_ci():
-    mean, ci = common.mean_ci([[1.0], [2.0], [3.0]])
+    mean, ci = runner.mean_ci([[1.0], [2.0], [3.0]])
     assert mean[0] == 2.0 and np.isclose(ci[0], 4.303 * 1.0 / np.sqrt(3))
-    assert common.mean_ci([[5.0, 6.0]])[1].tolist() == [0.0, 0.0]
+    assert runner.mean_ci([[5.0, 6.0]])[1].tolist() == [0.0, 0.0]
 
 
 def test_unfinished_runs_are_not_gathered(tmp_path):
-    log = common.MetricsLog(tmp_path / "dense" / "seed1", ["step", "score"])
+    log = runner.MetricsLog(tmp_path / "dense" / "seed1", ["step", "score"])
     log.log(step=10, score=0.5)
-    assert common.gather_runs(tmp_path, ["dense"]) == {}  # interrupted: only metrics.partial.csv
+    assert runner.gather_runs(tmp_path, ["dense"]) == {}  # interrupted: only metrics.partial.csv
     log.finish()
-    steps, scores = common.gather_runs(tmp_path, ["dense"])["dense"]
+    steps, scores = runner.gather_runs(tmp_path, ["dense"])["dense"]
     assert steps.tolist() == [10] and scores.tolist() == [[0.5]]
 
 
@@ -127,7 +128,7 @@ class _PlanArgs:
 
 
 def finish(run):
-    log = common.MetricsLog(run.out, ["step", "score"])
+    log = runner.MetricsLog(run.out, ["step", "score"])
     log.log(step=0, score=1.0)
     log.finish()
 
@@ -137,11 +138,11 @@ def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_
     model = Path("cache") / "model_0123abcd.pt"
 
     def plan(model, sigma, args=_PlanArgs()):
-        return common.plan_runs(tmp_path / "exp", args, control, lambda name, seed: (model, {"sigma": sigma}))
+        return runner.plan_runs(tmp_path / "exp", args, control, lambda name, seed: (model, {"sigma": sigma}))
 
     first = plan(model, 0.5)
     out = str(tmp_path / "exp" / "proposed" / "seed1")
-    assert first == [common.Run("proposed", 1, out, model, {"sigma": 0.5})]
+    assert first == [runner.Run("proposed", 1, out, model, {"sigma": 0.5})]
     finish(first[0])
     # the same run, its model named by an absolute path (another --run-dir spelling): reused
     assert plan(tmp_path / model, 0.5) == []
@@ -154,9 +155,9 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     """An interrupted rerun (a changed setting, --force) leaves the previous finished result whole, and a
     second command planning a run that the first one holds skips it with one line."""
     model = Path("cache") / "model_0123abcd.pt"
-    (run,) = common.plan_runs(tmp_path / "exp", _PlanArgs(), {"rewards", "seeds", "force"},
+    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), {"rewards", "seeds", "force"},
                               lambda name, seed: (model, {}))
-    log = common.MetricsLog(run.out, ["step", "score", "sps"])
+    log = runner.MetricsLog(run.out, ["step", "score", "sps"])
     log.log(step=1, score=0.5, sps=100.0)
     log.finish()
     out = Path(run.out)
@@ -166,25 +167,25 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     other = subprocess.run([sys.executable, "-c", PLAN_AGAIN, str(tmp_path / "exp")], capture_output=True,
                            text=True, cwd=Path(__file__).parent.parent, timeout=60)
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
-    common._locks.pop(out.resolve()).close()  # the first command ends
-    (rerun,) = common.plan_runs(tmp_path / "exp", _PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"},
+    runner._locks.pop(out.resolve()).close()  # the first command ends
+    (rerun,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"},
                                 lambda name, seed: (model, {}))
-    common.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
+    runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
     assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n"  # the old result, whole
     assert (out / "config.json").read_text() == first_config
     capsys.readouterr()
-    wanted = common.settings(_PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"})
-    assert common.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
+    wanted = runner.settings(_PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"})
+    assert runner.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
     assert "made with other settings (learning_rate)" in capsys.readouterr().out
-    common._locks.pop(out.resolve()).close()
+    runner._locks.pop(out.resolve()).close()
 
 
 PLAN_AGAIN = """
 import sys
 from pathlib import Path
-import common
+import runner
 from tests.test_common import _PlanArgs
-runs = common.plan_runs(sys.argv[1], _PlanArgs(), {"rewards", "seeds", "force"},
+runs = runner.plan_runs(sys.argv[1], _PlanArgs(), {"rewards", "seeds", "force"},
                         lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
 assert runs == []
 """

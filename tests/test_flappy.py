@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+import runner
 from conftest import gif_frames
 import flappy
 
@@ -285,7 +286,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "flappy"
     for name in flappy.CURVES:
-        metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
         if name != "bc":  # every other frame of one episode, half size
             frames, size = gif_frames(exp / name / "seed1" / "policy.gif")

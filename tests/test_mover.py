@@ -8,6 +8,7 @@ import numpy as np
 from gymnasium.utils.env_checker import check_env
 
 import common
+import runner
 from conftest import gif_frames
 import mover
 
@@ -173,7 +174,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "mover"
     for name in mover.CURVES:
-        metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert (
             metrics["step"].tolist() == [300, 600]
             and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()

@@ -12,6 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+import runner
 from conftest import gif_frames
 import reacher
 
@@ -124,7 +125,7 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
                    episode_len=100)
     for out in ("a", "b"):
-        reacher.train_run(args, common.Run("dense", 3, str(tmp_path / out)))
+        reacher.train_run(args, runner.Run("dense", 3, str(tmp_path / out)))
     a, b = ((tmp_path / out / "metrics.csv").read_bytes() for out in ("a", "b"))
     assert a == b and len(a.splitlines()) == 3  # byte-identical: the wall-clock sps is in timing.csv
 
@@ -188,7 +189,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "reacher"
     for name in reacher.CURVES:
-        metrics = common.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert (exp / "figure.png").stat().st_size > 10_000
     frames, size = gif_frames(exp / "proposed" / "seed1" / "policy.gif")  # every other step of 100 (pillow

@@ -1,0 +1,647 @@
+"""How the (reward, seed) runs of a figure are run; the four scripts share it, and none of it is the method.
+
+In the order a script uses it: the command line (tyro) and a Run; the hashes that name cached files;
+planning the runs (a folder and a lock each), metrics and checkpoints to resume from, running them in
+parallel processes here or as a SLURM job array; the GIF, the reward maps, the figure and its summary.
+"""
+
+import csv
+import ctypes
+import dataclasses
+import fcntl
+import hashlib
+import importlib
+import json
+import math
+import multiprocessing as mp
+import os
+import shlex
+import signal
+import sys
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from queue import Empty
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from tqdm import tqdm
+
+import common
+
+
+# ---------------------------------------------------------------------------
+# Command line: each script's `Args` dataclass, parsed by tyro (CleanRL's convention), and a Run
+# ---------------------------------------------------------------------------
+def run_main(cls, main):
+    """`python script.py ...`: parse Args, run main; a bad demo file or Ctrl-C ends in one line."""
+    description = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
+    args = tyro.cli(cls, description=description)  # a bad value: tyro prints why and exits with 2
+    sys.stdout.reconfigure(line_buffering=True)  # `python script.py > log`: each status line when printed
+    # a job started in the background of a shell inherits SIGINT ignored: `kill -INT` must still stop it
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        main(args)
+    except (common.DemoError, OSError) as err:  # a bad file, or a folder that cannot be written
+        raise SystemExit(f"error: {err}") from None
+    except KeyboardInterrupt:
+        raise SystemExit(
+            "interrupted: finished runs are kept; the same command resumes the others from their checkpoints"
+        ) from None
+
+
+def check_args(args, curves):
+    """The checks of the options every script has, for Args.__post_init__: 'all' becomes every curve,
+    repeated curves and seeds count once, and bad values raise ValueError."""
+    args.rewards = tuple(curves) if "all" in args.rewards else tuple(dict.fromkeys(args.rewards))
+    args.seeds = tuple(dict.fromkeys(args.seeds))
+    if not args.rewards or not args.seeds:
+        raise ValueError("--rewards and --seeds need at least one value each")
+    if not 0 <= min(args.seeds) <= max(args.seeds) < 2 ** 32:
+        raise ValueError("--seeds must be integers from 0 to 2^32 - 1 (numpy's seed range)")
+    for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
+                 "eval_episodes"):
+        if getattr(args, name, 1) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+    for name in ("learning_rate", "actor_lr", "critic_lr", "tau"):
+        if not getattr(args, name, 1) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive")
+    if args.eval_every > args.total_timesteps:
+        raise ValueError(f"--eval-every ({args.eval_every}) must be at most --total-timesteps "
+                         f"({args.total_timesteps}): a run is scored at each evaluation")
+    if not 0 <= getattr(args, "gamma", 0) < 1:
+        raise ValueError("--gamma must be in [0, 1)")
+    if args.demos and not Path(args.demos).is_file():
+        raise ValueError(f"--demos {args.demos}: no such file")
+    if args.device == "cuda" and not torch.cuda.is_available() and args.launcher == "local":
+        raise ValueError("--device cuda: no CUDA device is available here (use --device cpu)")
+    if args.wait and args.launcher != "slurm":
+        raise ValueError("--wait waits for SLURM jobs: give it with --launcher slurm")
+    for name in ("time", "cpus", "parallel"):
+        if (getattr(args.slurm, name) or 1) < 1:
+            raise ValueError(f"--slurm.{name} must be at least 1")
+    if args.slurm.gpus < 0 or args.slurm.mem_gb <= 0:
+        raise ValueError("--slurm.gpus must be at least 0 and --slurm.mem-gb positive")
+    run_dir = Path(args.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--run-dir {run_dir}: a file, not a folder")
+    existing = next(p for p in [run_dir, *run_dir.absolute().parents] if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--run-dir {run_dir}: {existing} is not a folder that can be written to")
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One (reward, seed) training run: where it writes, the model file(s) its reward reads and the
+    reward's constants from calibration (c, sigma, sigma2, zeta: whichever the curve has)."""
+
+    reward: str
+    seed: int
+    out: str
+    model: object = None
+    calibration: dict = dataclasses.field(default_factory=dict)
+
+
+def pick_device(name):
+    """auto, cpu or cuda (Args refuses cuda where there is none)."""
+    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def config_hash(*parts):
+    """Short stable hash of settings, used to name cache files: a changed setting retrains."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def file_hash(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+# ---------------------------------------------------------------------------
+# Runs: one metrics CSV per (reward, seed) run, planned once, run in parallel processes with one progress bar
+# ---------------------------------------------------------------------------
+class MetricsLog:
+    """One run's evaluations. Rows go to metrics.partial.csv as they come, and the wall-clock
+    columns (`timing`) to timing.partial.csv, so that one seed gives a byte-identical metrics.csv;
+    finish() renames both, and the run's config.partial.json, into place: until then the
+    previous result of the run, if any, stays whole."""
+
+    def __init__(self, run_dir, columns, timing=("sps",), resume_step=None):
+        self.dir = Path(run_dir)
+        self.columns = [c for c in columns if c not in timing]
+        self.timing = ["step", *timing]
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for name, cols in (("metrics", self.columns), ("timing", self.timing)):
+            path = self.dir / f"{name}.partial.csv"
+            rows = [cols]
+            if resume_step is not None and path.exists():  # a resumed run keeps the rows of its checkpoint
+                with open(path, newline="") as fh:
+                    old = list(csv.reader(fh))
+                rows += [r for r in old[1:] if old[0] == cols and len(r) == len(cols) and
+                         float(r[0]) <= resume_step]
+            common.atomic_write(path, lambda tmp: _write_rows(tmp, rows))
+
+    def log(self, **row):
+        """One evaluation's row; a column the row leaves out is NaN (a BC run has no losses)."""
+        for name, cols in (("metrics", self.columns), ("timing", self.timing)):
+            with open(self.dir / f"{name}.partial.csv", "a", newline="") as fh:
+                csv.writer(fh).writerow([_fmt(row.get(c, float("nan"))) for c in cols])
+
+    def finish(self):
+        os.replace(self.dir / "timing.partial.csv", self.dir / "timing.csv")
+        os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
+        if (self.dir / "config.partial.json").exists():
+            os.replace(self.dir / "config.partial.json", self.dir / "config.json")
+        remove_checkpoint(self.dir)  # a finished run does not resume
+
+
+def _write_rows(path, rows):
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
+
+
+def _fmt(v):
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+# A run's checkpoint, written at its evaluations (DDPG and DQN: at the first episode start after one):
+# networks, optimizers, RNG states and the values of its loop in checkpoint.pt (torch, no pickle of
+# objects), the replay memory in replay/<slots written>.npz, each file only the slots written since
+# the one before. The same command resumes from it; for DDPG and DQN the result is the same metrics.csv.
+def rng_state(generator):
+    """A numpy Generator's state, a dict of ints that torch.load(weights_only=True) reads back."""
+    return generator.bit_generator.state
+
+
+def save_checkpoint(out, step, modules, rngs, replay=None, **values):
+    """Atomically: `modules` (nets and optimizers, by name), the `rngs` (numpy Generators, by name),
+    torch's RNG, the new slots of `replay` (a buffer whose numpy arrays have one row per slot and
+    that counts its slot writes in `writes`), and `values` (numbers, tensors, dicts of them)."""
+    out = Path(out)
+    state = {"config": _config_text(out), "step": step, "values": values, "torch_rng": torch.get_rng_state(),
+             "modules": {k: m.state_dict() for k, m in modules.items()},
+             "rngs": {k: rng_state(g) for k, g in rngs.items()}}
+    if replay is not None:
+        saved = max([n for n in _replay_files(out) if n <= replay.writes], default=0)
+        if replay.writes > saved:
+            n = min(replay.writes - saved, replay.size)
+            slots = np.arange(replay.writes - n, replay.writes) % replay.size
+            common.save_npz(out / "replay" / f"{replay.writes}.npz", slots=slots,
+                     **{k: v[slots] for k, v in vars(replay).items() if isinstance(v, np.ndarray)})
+        state["replay"] = {k: v for k, v in vars(replay).items() if not isinstance(v, np.ndarray)}
+    common.save_torch(out / "checkpoint.pt", state)
+
+
+def load_checkpoint(out, modules, rngs, replay=None):
+    """Restore in place what save_checkpoint wrote, if the run's settings are those of its checkpoint;
+    returns (step, values), or None (no usable checkpoint: its files are removed, the run starts anew)."""
+    out = Path(out)
+    try:
+        state = common.load_torch(out / "checkpoint.pt")
+    except FileNotFoundError:
+        state = None
+    except Exception as err:  # written atomically, so only a foreign or damaged file gets here
+        print(f"{out}: checkpoint.pt cannot be read ({type(err).__name__}), the run starts anew")
+        state = None
+    if state is None or state["config"] != _config_text(out):
+        remove_checkpoint(out)
+        return None
+    for k, m in modules.items():
+        m.load_state_dict(state["modules"][k])
+    for k, g in rngs.items():
+        g.bit_generator.state = state["rngs"][k]
+    torch.set_rng_state(state["torch_rng"])
+    if replay is not None:
+        writes = state["replay"]["writes"]
+        for n in sorted(_replay_files(out)):  # oldest first: a later file overwrites the slots it reuses
+            if n > writes:  # written after the checkpoint, by the run that was stopped
+                (out / "replay" / f"{n}.npz").unlink()
+                continue
+            with np.load(out / "replay" / f"{n}.npz", allow_pickle=False) as data:
+                for k in data.files:
+                    if k != "slots":
+                        getattr(replay, k)[data["slots"]] = data[k]
+        vars(replay).update(state["replay"])
+    print(f"{out}: resumed from step {state['step']} (its checkpoint)")
+    return state["step"], state["values"]
+
+
+def remove_checkpoint(out):
+    out = Path(out)
+    for n in _replay_files(out):
+        (out / "replay" / f"{n}.npz").unlink()
+    for path in (out / "checkpoint.pt", out / "replay"):
+        if path.is_dir():
+            path.rmdir()
+        elif path.exists():
+            path.unlink()
+
+
+def _replay_files(out):
+    return [int(p.stem) for p in (Path(out) / "replay").glob("*.npz") if p.stem.isdigit()]
+
+
+def _config_text(out):
+    path = Path(out) / "config.partial.json"
+    return path.read_text() if path.exists() else ""
+
+
+def read_metrics(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+def settings(args, run_control):
+    """The options that change what a run computes: every Args field but `run_control`."""
+    return {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control}
+
+
+_locks = {}  # run folder -> its lock file, held (fcntl) by the process that planned it, until that one ends
+
+
+def plan_runs(exp_dir, args, run_control, model_for):
+    """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
+    same settings (config.json) unless --force, and runs that another command is running now (their
+    lock). model_for(reward, seed) -> (model, calibration). The previous result of a rerun stays
+    until the new one has finished (MetricsLog.finish); --force also drops a run's checkpoint."""
+    runs = []
+    for name in args.rewards:
+        for seed in args.seeds:
+            out = Path(exp_dir) / name / f"seed{seed}"
+            out.mkdir(parents=True, exist_ok=True)
+            if not _lock(out):
+                print(f"{name} seed {seed}: another command is running it now, skipped (give this command "
+                      "again when that one has ended to plot it)")
+                continue
+            model, calibration = model_for(name, seed)
+            config = dict(settings(args, run_control), reward=name, seed=seed, model=_model_id(model),
+                          calibration=calibration)
+            cfg = json.dumps(config, indent=1)
+            cfg_path = out / "config.json"
+            finished = (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg
+            if finished and not args.force:
+                print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
+                continue
+            if args.force:
+                remove_checkpoint(out)
+            common.atomic_write(out / "config.partial.json", lambda tmp: Path(tmp).write_text(cfg))
+            runs.append(Run(name, seed, str(out), model, calibration))
+    return runs
+
+
+def _lock(out):
+    """Hold the run folder's lock for the rest of this process; False if another process holds it."""
+    if out.resolve() in _locks:
+        return True
+    fh = open(out / ".lock", "w")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        return False
+    _locks[out.resolve()] = fh
+    return True
+
+
+def _model_id(model):
+    """A run's model in its config: file names (they carry their settings' hash), not the folder, which
+    may move; a tuple of files item by item."""
+    if isinstance(model, (tuple, list)):
+        return [_model_id(m) for m in model]
+    return Path(model).name if model is not None else ""
+
+_progress_queue = None
+
+
+def init_worker(queue=None):
+    """A worker process: one thread, progress to `queue`, and it dies with its parent."""
+    global _progress_queue
+    _progress_queue = queue
+    torch.set_num_threads(1)  # one core per run: runs, not threads, use the cores
+    try:  # Linux: a worker dies with its parent, even when the parent is killed hard
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def sigterm_as_interrupt(*_):
+    """`kill` cleans up like Ctrl-C."""
+    raise KeyboardInterrupt
+
+
+def one_blas_thread_per_child():
+    """numpy's BLAS threads (read when a new process imports numpy) of several workers would fight
+    over the cores, busy-waiting: each child process gets one."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
+
+
+def report_progress(steps):
+    """Called by a running run every few steps; drives the parent's progress bar."""
+    if _progress_queue is not None:
+        _progress_queue.put(steps)
+
+
+def run_parallel(fn, args, runs, workers, total_steps):
+    """Run fn(args, run) for every Run in `workers` processes; returns the results in order.
+
+    Ctrl-C stops every worker; finished runs keep their files, unfinished ones their checkpoint
+    (load_checkpoint), from which the same command resumes them."""
+    signal.signal(signal.SIGTERM, sigterm_as_interrupt)
+    one_blas_thread_per_child()
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()  # not a Manager: no server process to outlive a killed parent
+    results = [None] * len(runs)
+    bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
+               mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
+    futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}
+    try:
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            _drain(queue, bar)
+            for f in done:
+                results[futures[f]] = f.result()  # re-raises a worker's error here
+    except BrokenProcessPool:
+        _stop(pool)
+        raise SystemExit("error: a worker process died (killed, or out of memory?); finished runs are kept, "
+                         "the same command resumes the others from their last checkpoint") from None
+    except BaseException:
+        _stop(pool)  # Ctrl-C or an error: stop the workers at once
+        raise
+    else:
+        pool.shutdown(wait=True)
+        _drain(queue, bar)
+    finally:
+        bar.close()
+    return results
+
+
+def _drain(queue, bar):
+    """The steps the workers reported since the last look, onto the progress bar."""
+    while True:
+        try:
+            bar.update(queue.get_nowait())
+        except Empty:
+            return
+
+
+def _stop(pool):
+    """Stop every worker now; the queue is not read again and nothing waits on the pool."""
+    for p in list(pool._processes.values()):
+        p.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------
+# On a cluster: the runs of a command as one SLURM job array, through submitit (README, "On a cluster")
+# ---------------------------------------------------------------------------
+@dataclasses.dataclass
+class Slurm:
+    """--launcher slurm: each (reward, seed) run one task of a SLURM job array (submitit)."""
+
+    partition: str | None = None
+    """SLURM partition; None: the cluster's default"""
+    time: int = 240
+    """minutes per job; a run that needs longer is requeued at its time limit and resumes"""
+    cpus: int | None = None
+    """CPUs per run; None: 1 (mario.py: --workers, its A3C workers)"""
+    gpus: int = 0
+    """GPUs per run (with --device cuda)"""
+    mem_gb: float = 8.0
+    """memory per run, GB"""
+    parallel: int = 256
+    """array tasks running at once"""
+    cluster: Literal["slurm", "local"] = "slurm"
+    """local: submitit's stand-in that runs the jobs as processes here (tests, a dry run)"""
+    sbatch_only: bool = False
+    """print the sbatch script of the array and submit nothing"""
+
+
+class ClusterRun:
+    """One run as a submitit job: run(train_run) of `script` in a fresh process, under the run's lock.
+    Preempted or at its time limit, submitit calls checkpoint(): the job is requeued and the run resumes
+    from its own checkpoint. `fields`: the script's Args as a dict (a class of __main__ is not importable
+    in the job)."""
+
+    def __init__(self, script, fields, run):
+        self.script = script
+        self.fields = fields
+        self.run = run
+
+    def __call__(self):
+        sys.stdout.reconfigure(line_buffering=True)
+        module = importlib.import_module(self.script)
+        args = module.Args(**self.fields)
+        if not _lock(Path(self.run.out)):
+            print(f"{self.run.reward} seed {self.run.seed}: another command is running it now, skipped")
+            return "skipped"
+        init_worker()  # one thread, as a local run's worker (mario's train_run starts its own processes)
+        module.train_run(args, self.run)
+        return "finished"
+
+    def checkpoint(self, *args, **kwargs):
+        import submitit
+        return submitit.helpers.DelayedSubmission(self, *args, **kwargs)
+
+
+def run_on_cluster(args, runs, script, cpus):
+    """--launcher slurm: submit `runs` as one job array, each job one ClusterRun with `cpus` CPUs. Returns
+    True once they have finished (--wait), False when the figure is to be drawn later (--plot-only)."""
+    if not runs:
+        return True
+    try:
+        import submitit
+    except ImportError:
+        raise SystemExit("error: --launcher slurm needs submitit: pip install submitit") from None
+    folder = Path(args.run_dir).absolute() / args.exp_name / "slurm"
+    # sbatch's options in submitit's names; SLURM warns a job 120 s before its time limit (USR2), and
+    # submitit then requeues it
+    params = {"job_name": args.exp_name, "partition": args.slurm.partition, "time": args.slurm.time,
+              "cpus_per_task": cpus, "gpus_per_node": args.slurm.gpus or None,
+              "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel,
+              "signal_delay_s": 120, "stderr_to_stdout": True}
+    if args.slurm.sbatch_only:
+        command = f"{shlex.quote(sys.executable)} -u -m submitit.core._submit {shlex.quote(str(folder))}"
+        print(submitit.slurm.slurm._make_sbatch_string(command, folder, map_count=len(runs), **params))
+        return False
+    if args.slurm.cluster == "slurm":
+        executor = submitit.SlurmExecutor(folder)
+        executor.update_parameters(**params)
+    else:
+        executor = submitit.LocalExecutor(folder)
+        executor.update_parameters(timeout_min=args.slurm.time, stderr_to_stdout=True)
+    # the jobs import the script, runner and common from this folder, wherever they start
+    here = str(Path(__file__).resolve().parent)
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name != "slurm"}
+    fields.update(launcher="local", wait=False)
+    for lock in _locks.values():  # each job takes its run's lock
+        lock.close()
+    _locks.clear()
+    with executor.batch():
+        jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]
+    ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array: one id; the local stand-in: many
+    print(f"submitted {len(jobs)} runs as {args.slurm.cluster} job{' array' if len(ids) == 1 else 's'} "
+          f"{', '.join(ids)}; their logs: {folder}")
+    if not args.wait:
+        print(f"when they have finished, draw the figure: python {shlex.join(sys.argv)} --plot-only")
+        return False
+    for job in jobs:
+        try:
+            job.result()
+        except Exception as err:  # submitit's FailedJobError or UncompletedJobError
+            why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise SystemExit(f"error: job {job.job_id} failed ({why}); its log: {job.paths.stdout}") from None
+    return True
+
+
+# ---------------------------------------------------------------------------
+# What a person looks at: the policy's GIF, the reward maps, the ranking table, the figure and summary
+# ---------------------------------------------------------------------------
+def save_gif(path, frames, fps):
+    """Frames (height, width, 3) uint8 as an animated GIF playing at `fps`, written atomically."""
+    from PIL import Image  # pillow comes with matplotlib
+
+    images = [Image.fromarray(frame) for frame in frames]
+
+    def write(tmp):
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
+                       loop=0)
+    common.atomic_write(path, write)
+
+
+def plot_reward_maps(path, maps, grid, states, xlabel, ylabel, title):
+    """maps: {curve: (rewards (states, n, n) over grid x grid, the expert's actions (states, 2), the rewards
+    of those (states,))}: one row a curve, one column a state (`states`: their names), the expert's action
+    marked x; each panel says the fraction of the grid's actions that the expert's action earns at least
+    as much as (100 %: none earns more)."""
+    import matplotlib.pyplot as plt
+
+    rows = len(maps)
+    cols = len(next(iter(maps.values()))[0])
+    fig, axes = plt.subplots(rows, cols, figsize=(3.1 * cols, 2.8 * rows), squeeze=False)
+    for r, (label, (rewards, experts, expert_rewards)) in enumerate(maps.items()):
+        for c, (reward, expert, expert_reward) in enumerate(zip(rewards, experts, expert_rewards)):
+            ax = axes[r, c]
+            image = ax.imshow(reward, origin="lower", extent=(grid[0], grid[-1], grid[0], grid[-1]),
+                              cmap="viridis", aspect="equal")
+            ax.plot(*expert, "x", color="red", markersize=9, markeredgewidth=2)
+            ax.set_title(f"{states[c]}: expert >= {np.mean(reward <= expert_reward):.0%}", fontsize=8)
+            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
+            ax.tick_params(labelsize=7)
+            if c == 0:
+                ax.set_ylabel(f"{label}\n{ylabel}", fontsize=8)
+            if r == rows - 1:
+                ax.set_xlabel(xlabel, fontsize=8)
+    fig.suptitle(title + " (x: the expert's)", fontsize=10)
+    fig.tight_layout()
+    common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
+    plt.close(fig)
+
+
+def ranking_table(rewards, nothing="doing nothing"):
+    """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
+    against random transitions, and where doing nothing lies between the two, as the fraction
+    (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
+    like the expert. "yes" where doing nothing earns no more than the median random transition (to 1 %
+    of the expert-random gap, so that two zeros compare equal)."""
+    rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
+            f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
+    for label, (expert, random_play, still) in rewards.items():
+        gap = np.mean(expert) - np.median(random_play)
+        where = f"{(np.mean(still) - np.median(random_play)) / gap:.3f}" if gap > 0 else "expert below random"
+        rows.append(f"| {label} | {common.auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
+                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where} | "
+                    f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
+    return "\n".join(rows)
+
+
+_T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042]
+
+def mean_ci(values, axis=0):
+    """Mean and half-width of the 95 % t-interval across seeds (0 for a single seed)."""
+    values = np.asarray(values, dtype=float)
+    n = values.shape[axis]
+    mean = values.mean(axis=axis)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    t = _T975[min(n - 1, len(_T975)) - 1] if n - 1 <= len(_T975) else 1.96
+    return mean, t * values.std(axis=axis, ddof=1) / math.sqrt(n)
+
+
+def gather_runs(exp_dir, names, wanted=None, column="score"):
+    """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/; with
+    `wanted` (settings()), only the runs made with those settings: the others are named and left out."""
+    out = {}
+    for name in names:
+        curves = []
+        for path in sorted(Path(exp_dir, name).glob("seed*/metrics.csv")):
+            config = json.loads(path.with_name("config.json").read_text()) if wanted is not None else {}
+            differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
+            if differ:
+                print(f"{path.parent}: made with other settings ({', '.join(sorted(differ))}), not plotted")
+            elif read_metrics(path):
+                curves.append(read_metrics(path))
+        if curves:
+            n = min(len(c["step"]) for c in curves)
+            out[name] = (curves[0]["step"][:n], np.stack([c[column][:n] for c in curves]))
+    return out
+
+
+def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
+                       bounds=(-np.inf, np.inf)):
+    """figure.png: mean learning curve and 95 % band per reward (with fewer than 3 seeds, where a
+    t-interval means nothing, each seed's curve thinly instead), dashed levels; summary.md: final
+    score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    exp_dir = Path(exp_dir)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rows = ["| curve | final score (mean ± 95 % CI) | seeds | per seed |", "|---|---|---|---|"]
+    for k, (name, (steps, scores)) in enumerate(runs.items()):
+        mean, ci = mean_ci(scores)
+        if len(steps) == 1:  # a level (no learning curve): behaviour cloning
+            line = ax.axhline(mean[0], ls="--", lw=1.5, color=f"C{k}", label=labels.get(name, name))
+            if ci[0] > 0:
+                ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=line.get_color(), alpha=0.1)
+        else:
+            (line,) = ax.plot(steps, mean, lw=1.8, color=f"C{k}", label=labels.get(name, name))
+            if len(scores) >= 3:
+                ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
+                                color=line.get_color(), alpha=0.2)
+            elif len(scores) == 2:
+                for seed_scores in scores:
+                    ax.plot(steps, seed_scores, lw=0.7, alpha=0.6, color=line.get_color())
+        per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
+        rows.append(
+            f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} | {per_seed} |"
+        )
+    for label, value in levels.items():
+        ax.axhline(value, color="gray", ls=":", lw=1)
+        ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
+                    ha="left", va="bottom")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best", framealpha=0.8)
+    fig.tight_layout()
+    common.atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+    levels_md = "".join(f"\n- {k}: {v:.4f}" for k, v in levels.items())
+    text = (
+        f"# {title}\n\n{note}\n\n"
+        + "\n".join(rows)
+        + ("\n\nReference levels:" + levels_md if levels else "")
+        + "\n"
+    )
+    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
+    return text
