@@ -50,6 +50,8 @@ class Args:
     """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run"""
+    fast: bool = False
+    """fused Adam: faster, other rounding than the figures' runs"""
     demos: str = ""
     """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (README, "Set-up")"""
     plot_only: bool = False
@@ -836,7 +838,8 @@ def train_run(args, run):
     q_network = QNetwork().to(device)
     target_network = QNetwork().to(device)
     target_network.load_state_dict(q_network.state_dict())
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
 
     obs, _ = env.reset(seed=run.seed)

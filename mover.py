@@ -54,6 +54,8 @@ class Args:
     """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run (they are small: cpu is usually fastest)"""
+    fast: bool = False
+    """fused Adam, ATen's LSTM for the per-step reward: faster, other rounding than the figures' runs"""
     demos: str = ""
     """npz file of states ('states', (episodes, steps, 12), and 'lengths') instead of the generated ones"""
     record_demos: str = ""
@@ -608,11 +610,11 @@ class ShapedReward(gym.Wrapper):
             np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
         )
         self.history.append(next_obs)
-        if self.name == "contrast":  # theta and theta_0 both predict the next state
-            return [
-                float(prediction_error(m, window, next_obs[None])[0]) for m in (self.model, self.reference)
-            ]
-        return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
+        with common.native_lstm(self.args.fast):
+            if self.name == "contrast":  # theta and theta_0 both predict the next state
+                models = (self.model, self.reference)
+                return [float(prediction_error(m, window, next_obs[None])[0]) for m in models]
+            return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
 
 
 def make_env(args, run=None):
@@ -804,8 +806,9 @@ def train_run(args, run):
     critic_target = Critic(obs_dim, act_dim).to(device)
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
 

@@ -56,6 +56,8 @@ class Args:
     """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run (they are small: cpu is usually fastest)"""
+    fast: bool = False
+    """fused Adam, ATen's LSTM for the per-step reward: faster, other rounding than the figures' runs"""
     demos: str = ""
     """npz file of expert states ('states', (episodes, steps, 7)) to use instead of the generated ones"""
     plot_only: bool = False
@@ -553,10 +555,12 @@ class ShapedReward(gym.Wrapper):
             window = next_obs[None, None]
         elif self.args.model_input == "position":
             window = obs[POSITION][None, None]
-        e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
-        if self.reference is None:
-            return e
-        return e, float(prediction_error(self.reference, window, next_obs[None], self.args.standardize)[0])
+        with common.native_lstm(self.args.fast):
+            e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
+            if self.reference is None:
+                return e
+            e0 = float(prediction_error(self.reference, window, next_obs[None], self.args.standardize)[0])
+            return e, e0
 
 
 def make_env(args, run=None):
@@ -765,8 +769,9 @@ def train_run(args, run):
     critic_target = Critic(obs_dim, act_dim).to(device)
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
 

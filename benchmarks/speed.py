@@ -65,8 +65,9 @@ def ddpg_update_rate(module, args, seconds, device):
     critic = module.Critic(obs_dim, act_dim).to(device)
     actor_target = module.Actor(obs_dim, act_dim).to(device)
     critic_target = module.Critic(obs_dim, act_dim).to(device)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    fused = True if args.fast else None
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
     rb = module.ReplayBuffer(10_000, obs_dim, act_dim)
     rng = np.random.default_rng(0)
     for _ in range(10_000):
@@ -101,7 +102,8 @@ def dqn_update_rate(module, args, seconds, device):
     """One DQN update of flappy.py's train_run on a replay of random frames."""
     q_network = module.QNetwork().to(device)
     target_network = module.QNetwork().to(device)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    fused = True if args.fast else None
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
     rb = module.FrameReplay(5_000)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (module.STACK, module.OBS_SIZE, module.OBS_SIZE), dtype=np.uint8)
@@ -151,6 +153,7 @@ def main():
                         "the script's eval_every)")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds of each rate")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--fast", action="store_true", help="the scripts' --fast: fused Adam, ATen's LSTM")
     opts = parser.parse_args()
     unknown = set(opts.scripts) - set(HAND_CRAFTED)
     if unknown:
@@ -165,7 +168,7 @@ def main():
         torch.set_num_threads(1)  # as in a run: one core each
         steps = opts.steps or module.Args().eval_every
         args = replace(module.Args(), total_timesteps=steps, eval_every=steps, learning_starts=200,
-                       device=opts.device)
+                       device=opts.device, fast=opts.fast)
         env = env_rate(module, args, opts.seconds)
         measure = dqn_update_rate if name == "flappy" else ddpg_update_rate
         updates, per_step = measure(module, args, opts.seconds, torch.device(opts.device))

@@ -66,6 +66,39 @@ def test_make_windows_pads_with_first_state():
     assert np.array_equal(x[2], ep[0:3]) and np.array_equal(y[2], ep[3])
 
 
+def test_native_lstm_computes_what_onednn_does_and_switches_it_back_after_an_error():
+    torch = common.torch
+    lstm = torch.nn.LSTM(7, 32, num_layers=2, batch_first=True)
+    x = torch.randn(1, 4, 7)
+    with torch.no_grad():
+        default = lstm(x)[0]
+        with common.native_lstm():
+            assert not torch.backends.mkldnn.enabled
+            native = lstm(x)[0]
+        with common.native_lstm(on=False):
+            assert torch.backends.mkldnn.enabled
+    assert torch.allclose(default, native, atol=1e-6)
+    with pytest.raises(KeyError), common.native_lstm():
+        raise KeyError
+    assert torch.backends.mkldnn.enabled
+
+
+def test_fused_adam_of_fast_takes_the_same_step_to_float_rounding():
+    torch = common.torch
+    steps = []
+    for fused in (None, True):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(9, 400), torch.nn.ReLU(), torch.nn.Linear(400, 1))
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3, fused=fused)
+        for _ in range(3):
+            loss = net(torch.ones(64, 9)).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        steps.append(torch.cat([p.detach().flatten() for p in net.parameters()]))
+    assert torch.allclose(steps[0], steps[1], atol=1e-6)
+
+
 def test_load_demos_ragged_with_lengths(tmp_path):
     states = np.zeros((2, 5, 7), np.float32)
     common.save_npz(tmp_path / "d.npz", states=states, lengths=np.array([5, 3]))

@@ -103,6 +103,22 @@ def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75  # AUC of the ranking (chance: 0.5)
 
 
+def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
+    """--fast runs the per-step reward's LSTM on ATen's kernel, not oneDNN's: the same errors, rounded
+    otherwise (the figures' runs are without it)."""
+    args, paths = small_models["history"]
+    model = reacher.load_model("proposed", paths["proposed"])
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (200, 2))
+    errors = []
+    for fast in (False, True):
+        steps = iter(actions)
+        fast_args = replace(args, fast=fast)
+        errors.append(model_errors(fast_args, "proposed", model, lambda env: next(steps), [7], steps=200))
+    assert np.allclose(errors[0], errors[1], rtol=1e-5, atol=1e-6) and errors[0].std() > 0
+    assert reacher.torch.backends.mkldnn.enabled  # switched back after each step
+
+
 def test_models_are_cached_and_a_changed_setting_retrains(tmp_path):
     args = replace(reacher.Args(), n_demos=5, model_epochs=1)
     first = reacher.train_models(args, tmp_path, {"gm"})["gm"]
@@ -121,9 +137,10 @@ def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
         reacher.train_models(args, tmp_path, {"bc"})
 
 
-def test_same_seed_gives_identical_metrics(tmp_path):
+@pytest.mark.parametrize("fast", [False, True])
+def test_same_seed_gives_identical_metrics(tmp_path, fast):
     args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
-                   episode_len=100)
+                   episode_len=100, fast=fast)
     for out in ("a", "b"):
         reacher.train_run(args, runner.Run("dense", 3, str(tmp_path / out)))
     a, b = ((tmp_path / out / "metrics.csv").read_bytes() for out in ("a", "b"))
