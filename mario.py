@@ -456,9 +456,11 @@ class VideoReward:
 
     def __init__(self, name, theta, zeta=None, reference=None, sigma2=None):
         self.name = name
-        self.theta = theta
+        # channels-last weights: oneDNN's Conv3d is about 1.7x faster on them here, the errors the same
+        # (README, "Where a run's time goes")
+        self.theta = theta.to(memory_format=torch.channels_last_3d)
         self.zeta = zeta
-        self.reference = reference
+        self.reference = None if reference is None else reference.to(memory_format=torch.channels_last_3d)
         self.sigma2 = sigma2
 
     def __call__(self, obs, next_frames):

@@ -58,9 +58,13 @@ def main():
 
     theta = mario.InternalModel(args.model_filters).eval()
     batch = np.repeat(obs.numpy(), 20, axis=0)
+    video_reward = mario.VideoReward("proposed", mario.InternalModel(args.model_filters).eval(), zeta=0.1)
 
-    def reward_batch():
+    def reward_batch():  # the model's own memory format, as the reward analyses use it
         return mario.prediction_error(theta, batch, batch[:, -1])
+
+    def video_reward_batch():  # channels-last weights, as the A3C workers' VideoReward
+        return video_reward(batch, batch[:, -1])
 
     print("| what | per second |\n|---|---|")
     print(f"| emulator frames (unwrapped, right+B) | {rate(step_raw, seconds):.0f} |")
@@ -68,6 +72,8 @@ def main():
     print(f"| A3C network, forward + backward, steps | {20 * rate(a3c_step, seconds):.0f} |")
     print(f"| 3D-CNN reward ({args.model_filters} filters), transitions in batches of 20 | "
           f"{20 * rate(reward_batch, seconds):.0f} |")
+    print(f"| the same, channels-last weights (VideoReward in the A3C workers) | "
+          f"{20 * rate(video_reward_batch, seconds):.0f} |")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,28 @@ def env():
     env.close()
 
 
+def test_the_workers_channels_last_reward_equals_the_models_own_to_float_rounding():
+    """VideoReward runs the 3D-CNNs on channels-last weights (faster): the same rewards as the models as
+    trained, for the proposed curve and the contrast."""
+    torch = mario.torch
+    torch.manual_seed(0)
+    models = [mario.InternalModel(8).eval() for _ in range(2)]
+    copies = [mario.InternalModel(8).eval() for _ in range(2)]
+    for model, copy in zip(models, copies):
+        copy.load_state_dict(model.state_dict())
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, (6, 4, 42, 42), dtype=np.uint8)
+    next_frames = rng.integers(0, 256, (6, 42, 42), dtype=np.uint8)
+    e, e0 = (mario.prediction_error(m, obs, next_frames) for m in models)
+    proposed = mario.VideoReward("proposed", copies[0], zeta=float(np.median(e)))
+    contrast = mario.VideoReward("contrast", copies[0], reference=copies[1], sigma2=float(np.median(e) ** 2))
+    assert copies[0].net[0].weight.is_contiguous(memory_format=torch.channels_last_3d)
+    assert np.allclose(proposed(obs, next_frames), mario.proposed_reward(e, np.median(e)), atol=1e-6)
+    expected = common.contrast_reward(e, e0, np.median(e) ** 2)
+    assert np.allclose(contrast(obs, next_frames), expected, atol=1e-6)
+    assert proposed(obs, next_frames).max() > 0  # the hinge is open for half of them
+
+
 @needs_game
 def test_wrappers_shapes_dtypes_and_actions(env):
     obs, info = env.reset()
