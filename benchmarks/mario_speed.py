@@ -74,6 +74,8 @@ def main():
           f"{20 * rate(reward_batch, seconds):.0f} |")
     print(f"| the same, channels-last weights (VideoReward in the A3C workers) | "
           f"{20 * rate(video_reward_batch, seconds):.0f} |")
+    video_reward.bfloat16 = True
+    print(f"| the same in bfloat16 (--fast) | {20 * rate(video_reward_batch, seconds):.0f} |")
 
 
 if __name__ == "__main__":

@@ -49,6 +49,8 @@ def test_the_workers_channels_last_reward_equals_the_models_own_to_float_roundin
     expected = common.contrast_reward(e, e0, np.median(e) ** 2)
     assert np.allclose(contrast(obs, next_frames), expected, atol=1e-6)
     assert proposed(obs, next_frames).max() > 0  # the hinge is open for half of them
+    proposed.bfloat16 = True  # --fast: within 0.1 % of e (e is about 0.3 here)
+    assert np.allclose(proposed(obs, next_frames), mario.proposed_reward(e, np.median(e)), atol=3e-4)
 
 
 @needs_game
