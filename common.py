@@ -6,7 +6,6 @@ the internal models' windows and fit loop; what a reward pays (AUC, the contrast
 runs of a figure are planned, run, resumed and plotted is runner.py's.
 """
 
-import contextlib
 import functools
 import os
 import random
@@ -267,19 +266,6 @@ def fit(model, x, y, epochs, batch_size=256, lr=1e-3, seed=0, desc="fit", loss_f
         losses.append(total / len(x))
     model.eval()
     return losses
-
-
-@contextlib.contextmanager
-def native_lstm(on=True):
-    """With `on` (--fast), ATen's own LSTM in place of oneDNN's: for the one window a step of a reward it
-    is 1.5-2.5x faster (oneDNN reorders the weights at every call), for training batches slower; it
-    rounds differently (README, "Where a run's time goes")."""
-    enabled = torch.backends.mkldnn.enabled
-    torch.backends.mkldnn.enabled = enabled and not on
-    try:
-        yield
-    finally:
-        torch.backends.mkldnn.enabled = enabled
 
 
 # ---------------------------------------------------------------------------

@@ -51,7 +51,7 @@ class Args:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run"""
     fast: bool = False
-    """fused Adam: faster, other rounding than the figures' runs"""
+    """fused Adam and a channels-last Q-network: faster, other rounding than the figures' runs"""
     demos: str = ""
     """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (README, "Set-up")"""
     plot_only: bool = False
@@ -123,7 +123,7 @@ class Args:
             raise ValueError("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
 
 
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
                "plot_only", "force", "gif", "plot_reward"}
 
 
@@ -838,6 +838,9 @@ def train_run(args, run):
     q_network = QNetwork().to(device)
     target_network = QNetwork().to(device)
     target_network.load_state_dict(q_network.state_dict())
+    if args.fast:  # channels-last weights: oneDNN's convolutions are faster on them
+        q_network.to(memory_format=torch.channels_last)
+        target_network.to(memory_format=torch.channels_last)
     fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))

@@ -124,8 +124,8 @@ class Args:
 LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
           "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
 # what does not change a run's result (not in its config.json); workers do, for A3C
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "plot_only", "force",
-               "random_episodes", "gif", "plot_reward"}
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "fast", "plot_only",
+               "force", "random_episodes", "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------

@@ -123,7 +123,7 @@ class Args:
             raise ValueError("--sigma-quantile must be in (0, 1)")
 
 
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
                "plot_only", "force", "record_demos",
                "gif", "plot_reward"}
 
@@ -610,7 +610,7 @@ class ShapedReward(gym.Wrapper):
             np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
         )
         self.history.append(next_obs)
-        with common.native_lstm(self.args.fast):
+        with runner.native_lstm(self.args.fast):
             if self.name == "contrast":  # theta and theta_0 both predict the next state
                 models = (self.model, self.reference)
                 return [float(prediction_error(m, window, next_obs[None])[0]) for m in models]

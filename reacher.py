@@ -127,8 +127,9 @@ class Args:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
 
 
-# Settings that do not change what a run computes (they are left out of its cache key).
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device",
+# Settings that do not change what a run computes (they are left out of its cache key); device and fast
+# change only how, and so the rounding: a run made with either is reused for the other.
+RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
                "plot_only", "force", "gif", "plot_reward"}
 
 
@@ -555,7 +556,7 @@ class ShapedReward(gym.Wrapper):
             window = next_obs[None, None]
         elif self.args.model_input == "position":
             window = obs[POSITION][None, None]
-        with common.native_lstm(self.args.fast):
+        with runner.native_lstm(self.args.fast):
             e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
             if self.reference is None:
                 return e

@@ -1,10 +1,12 @@
 """How the (reward, seed) runs of a figure are run; the four scripts share it, and none of it is the method.
 
-In the order a script uses it: the command line (tyro) and a Run; the hashes that name cached files;
-planning the runs (a folder and a lock each), metrics and checkpoints to resume from, running them in
-parallel processes here or as a SLURM job array; the GIF, the reward maps, the figure and its summary.
+In the order a script uses it: the command line (tyro) and a Run; the device and the LSTM kernel; the
+hashes that name cached files; planning the runs (a folder and a lock each), metrics and checkpoints to
+resume from, running them in parallel processes here or as a SLURM job array; the GIF, the reward maps,
+the figure and its summary.
 """
 
+import contextlib
 import csv
 import ctypes
 import dataclasses
@@ -107,6 +109,19 @@ class Run:
 def pick_device(name):
     """auto, cpu or cuda (Args refuses cuda where there is none)."""
     return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+@contextlib.contextmanager
+def native_lstm(on=True):
+    """With `on` (--fast), ATen's own LSTM in place of oneDNN's: faster for the one window a step of a
+    reward (oneDNN reorders the weights at every call), slower for training batches; it rounds
+    differently (README, "Where a run's time goes")."""
+    enabled = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = enabled and not on
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = enabled
 
 
 def config_hash(*parts):

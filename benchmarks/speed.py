@@ -102,6 +102,9 @@ def dqn_update_rate(module, args, seconds, device):
     """One DQN update of flappy.py's train_run on a replay of random frames."""
     q_network = module.QNetwork().to(device)
     target_network = module.QNetwork().to(device)
+    if args.fast:
+        q_network.to(memory_format=torch.channels_last)
+        target_network.to(memory_format=torch.channels_last)
     fused = True if args.fast else None
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
     rb = module.FrameReplay(5_000)
@@ -153,7 +156,8 @@ def main():
                         "the script's eval_every)")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds of each rate")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    parser.add_argument("--fast", action="store_true", help="the scripts' --fast: fused Adam, ATen's LSTM")
+    parser.add_argument("--fast", action="store_true", help="the scripts' --fast (fused Adam; ATen's LSTM, "
+                        "channels-last Q-network)")
     opts = parser.parse_args()
     unknown = set(opts.scripts) - set(HAND_CRAFTED)
     if unknown:

@@ -72,13 +72,13 @@ def test_native_lstm_computes_what_onednn_does_and_switches_it_back_after_an_err
     x = torch.randn(1, 4, 7)
     with torch.no_grad():
         default = lstm(x)[0]
-        with common.native_lstm():
+        with runner.native_lstm():
             assert not torch.backends.mkldnn.enabled
             native = lstm(x)[0]
-        with common.native_lstm(on=False):
+        with runner.native_lstm(on=False):
             assert torch.backends.mkldnn.enabled
     assert torch.allclose(default, native, atol=1e-6)
-    with pytest.raises(KeyError), common.native_lstm():
+    with pytest.raises(KeyError), runner.native_lstm():
         raise KeyError
     assert torch.backends.mkldnn.enabled
 

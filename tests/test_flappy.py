@@ -316,8 +316,10 @@ def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
     assert np.isfinite(heights[0]).all()
 
 
-def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
-    """DQN, with a replay memory small enough to wrap around between checkpoints."""
+@pytest.mark.parametrize("fast", [False, True])
+def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically, fast):
+    """DQN, with a replay memory small enough to wrap around between checkpoints; --fast too (fused
+    Adam, channels-last Q-network)."""
     args = replace(flappy.Args(), total_timesteps=600, learning_starts=100, eval_every=200, eval_episodes=1,
-                   episode_len=100, buffer_size=200, batch_size=8)
+                   episode_len=100, buffer_size=200, batch_size=8, fast=fast)
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
