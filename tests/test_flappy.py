@@ -184,7 +184,7 @@ def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
 @pytest.fixture(scope="module")
 def small_model(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
-    args = replace(flappy.Args(), n_demos=5, episode_len=500, model_epochs=10)
+    args = replace(flappy.Args(), n_demos=5, episode_len=400, model_epochs=10)
     demos, key = flappy.expert_data(args, cache)
     path = flappy.train_internal_model(args, cache, demos, key)
     return args, demos, flappy.load_internal_model(path), cache, path

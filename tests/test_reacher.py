@@ -68,8 +68,9 @@ def test_expert_reaches_the_target():
 @pytest.fixture(scope="module")
 def small_models(tmp_path_factory):
     cache, out = tmp_path_factory.mktemp("cache"), {}
-    for model_input in ("position", "history"):
-        args = replace(reacher.Args(), n_demos=100, model_epochs=10, model_input=model_input)
+    # the position-only model needs 100 demos for a clear margin; the history model has one from 40 on
+    for model_input, n_demos in (("position", 100), ("history", 40)):
+        args = replace(reacher.Args(), n_demos=n_demos, model_epochs=10, model_input=model_input)
         out[model_input] = args, reacher.train_models(args, cache, {"proposed"})
     return out
 
