@@ -1,3 +1,4 @@
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -6,6 +7,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
+
+# mario.py's game: gym-super-mario-bros >= 9, which needs Python 3.13 (test_mario.py, test_mario_runs.py)
+HAVE_GAME = sys.version_info >= (3, 13) and importlib.util.find_spec("gym_super_mario_bros") is not None
+needs_game = pytest.mark.skipif(
+    not HAVE_GAME, reason="gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed"
+)
 
 
 def gif_frames(path):

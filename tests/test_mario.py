@@ -1,23 +1,13 @@
-import importlib.util
-import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import common
-import runner
-from conftest import gif_frames
+from conftest import HAVE_GAME, needs_game
 import mario
-
-HAVE_GAME = sys.version_info >= (3, 13) and importlib.util.find_spec("gym_super_mario_bros") is not None
-needs_game = pytest.mark.skipif(
-    not HAVE_GAME, reason="gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed"
-)
 
 
 @pytest.fixture(scope="module")
@@ -234,122 +224,6 @@ def test_each_reward_on_a_scripted_transition(env):
             args, "proposed", agent, rollout, mario.VideoReward("proposed", theta, zeta)
         )
         assert proposed.sum() == pytest.approx(want, abs=1e-6)
-
-
-@needs_game
-def test_a_failing_worker_stops_the_run_with_its_error(tmp_path):
-    bad = tmp_path / "internal_model.pt"
-    bad.write_bytes(b"not a model")
-    args = replace(mario.Args(), workers=2, total_timesteps=10 ** 6, rollout_len=5)
-    run = runner.Run("proposed", 1, str(tmp_path / "run"), bad, {"zeta": 0.02})
-    with pytest.raises(
-        RuntimeError, match="(?s)proposed seed 1: worker .*internal_model.pt: not a readable model"
-    ):
-        mario.train_run(args, run)
-    assert not mario.torch.multiprocessing.active_children()  # no orphans
-
-
-TINY = ["--workers", "2", "--rollout-len", "10", "--episode-len", "60", "--n-videos", "2", "--search-budget",
-        "100", "--model-filters", "4", "--model-epochs", "1", "--random-episodes", "1", "--seeds", "1"]
-
-
-@pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("tiny")  # shared: the second test reuses the first one's videos and model
-
-
-@needs_game
-def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo_root, tiny_dir):
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40",
-            "--eval-every", "20", "--gif"]
-    out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
-    assert out.returncode == 0, out.stderr[-3000:]
-    exp = tiny_dir / "mario"
-    assert (exp / "figure.png").stat().st_size > 0 and "proposed" in (exp / "summary.md").read_text()
-    assert "zeta" in (exp / "reward_analysis.md").read_text()
-    for name in mario.CURVES:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
-        assert (metrics["snapshot_step"] >= metrics["step"]).all() and (
-            exp / name / "seed1" / "config.json"
-        ).exists()
-        assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
-        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step of the greedy episode
-        assert 1 <= frames <= 60 and size == (128, 120)
-    again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
-    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(
-        mario.CURVES
-    )
-
-
-@needs_game
-def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tiny_dir):
-    """submitit's local executor runs the code path of --launcher slurm (one job a run, --workers CPUs)."""
-    argv = [sys.executable, "mario.py", *TINY[:-2], "--run-dir", str(tiny_dir), "--exp-name", "cluster",
-            "--rewards", "position", "--seeds", "1", "2", "--total-timesteps", "40", "--eval-every", "20",
-            "--gif"]
-    out = subprocess.run([*argv, "--launcher", "slurm", "--slurm.cluster", "local", "--wait"], cwd=repo_root,
-                         capture_output=True, text=True, timeout=400)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert "submitted 2 runs" in out.stdout and "| Δposition (dense) |" in out.stdout
-    local = tiny_dir / "mario" / "position" / "seed1"  # the local run of the tiny test above
-    for seed in (1, 2):
-        run = tiny_dir / "cluster" / "position" / f"seed{seed}"
-        assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
-        assert list(runner.read_metrics(run / "metrics.csv")["step"]) == [0, 20, 40]
-    gathered = subprocess.run([*argv, "--plot-only"], cwd=repo_root, capture_output=True, text=True,
-                              timeout=400)
-    assert gathered.returncode == 0 and "| 2 |" in gathered.stdout
-
-
-def interrupt_after_rows(argv, cwd, partial, rows):
-    """Start the command, Ctrl-C it once metrics.partial.csv holds `rows` evaluations; its stdout."""
-    proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) <= rows):
-        time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err, err[-3000:]
-    # no worker or evaluator outlives the run (multiprocessing's helper leaves at once)
-    deadline = time.time() + 15
-    while _group(proc.pid) and time.time() < deadline:
-        time.sleep(0.2)
-    assert not _group(proc.pid), [Path(f"/proc/{pid}/cmdline").read_bytes()[:200] for pid in _group(proc.pid)]
-    return out
-
-
-@needs_game
-def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_evaluation(repo_root,
-                                                                                        tiny_dir):
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
-            "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
-    partial = tiny_dir / "stopped" / "position" / "seed1" / "metrics.partial.csv"
-    interrupt_after_rows(argv, repo_root, partial, 3)
-    assert not (partial.parent / "metrics.csv").exists()
-    first = partial.read_text().splitlines()
-    checkpoint = common.load_torch(partial.parent / "checkpoint.pt")
-    assert checkpoint["step"] >= 40 and checkpoint["values"]["counter"] >= checkpoint["step"]
-    out = interrupt_after_rows(argv, repo_root, partial, len(first))
-    assert f"resumed from step {checkpoint['step']}" in out
-    rows = runner.read_metrics(partial)
-    assert list(rows["step"]) == list(range(0, int(rows["step"][-1]) + 1, 20))  # none lost, none twice
-    kept = [r for r in first if r[0].isdigit() and int(r.split(",")[0]) <= checkpoint["step"]]
-    assert partial.read_text().splitlines()[1:len(kept) + 1] == kept  # the rows up to the checkpoint stay
-    assert rows["snapshot_step"][len(kept)] >= checkpoint["values"]["counter"]  # the shared model went on
-
-
-def _group(pgid):
-    """The processes of a process group (Linux /proc)."""
-    members = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            if int(stat.read_text().rsplit(")", 1)[1].split()[2]) == pgid:
-                members.append(int(stat.parent.name))
-        except (OSError, ValueError, IndexError):
-            pass
-    return members
 
 
 @pytest.fixture(scope="module")
