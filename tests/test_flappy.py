@@ -316,6 +316,22 @@ def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
     assert np.isfinite(heights[0]).all()
 
 
+def test_the_channels_last_q_network_of_fast_gives_the_same_q_values_and_gradients_to_float_rounding():
+    """--fast lays the Q-network's weights out channels-last (faster convolutions): the same function."""
+    torch = flappy.torch
+    torch.manual_seed(0)
+    default = flappy.QNetwork()
+    fast = copy.deepcopy(default).to(memory_format=torch.channels_last)
+    assert fast.net[0].weight.is_contiguous(memory_format=torch.channels_last)
+    obs = torch.randint(0, 256, (8, flappy.STACK, 80, 80), dtype=torch.uint8)
+    q, q_fast = default(obs), fast(obs)
+    assert torch.allclose(q, q_fast, rtol=1e-5, atol=1e-6) and q.std() > 0
+    q.square().sum().backward()
+    q_fast.square().sum().backward()
+    for p, p_fast in zip(default.parameters(), fast.parameters()):
+        assert torch.allclose(p.grad, p_fast.grad, rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize("fast", [False, True])
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically, fast):
     """DQN, with a replay memory small enough to wrap around between checkpoints; --fast too (fused
