@@ -815,6 +815,20 @@ def epsilon(args, step):
     return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
 
 
+def q_networks(args, device):
+    """The Q-network, its target network (a copy) and the Q-network's Adam; with --fast, channels-last
+    weights (oneDNN's convolutions are faster on them) and fused Adam (one pass over each tensor a step)."""
+    q_network = QNetwork().to(device)
+    target_network = QNetwork().to(device)
+    target_network.load_state_dict(q_network.state_dict())
+    if args.fast:
+        q_network.to(memory_format=torch.channels_last)
+        target_network.to(memory_format=torch.channels_last)
+    fused = True if args.fast else None  # None: torch's default
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    return q_network, target_network, optimizer
+
+
 def train_run(args, run):
     """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
     out = Path(run.out)
@@ -835,14 +849,7 @@ def train_run(args, run):
 
     env = make_env(args, run)
     env.action_space.seed(run.seed)
-    q_network = QNetwork().to(device)
-    target_network = QNetwork().to(device)
-    target_network.load_state_dict(q_network.state_dict())
-    if args.fast:  # channels-last weights: oneDNN's convolutions are faster on them
-        q_network.to(memory_format=torch.channels_last)
-        target_network.to(memory_format=torch.channels_last)
-    fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    q_network, target_network, optimizer = q_networks(args, device)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
 
     obs, _ = env.reset(seed=run.seed)

@@ -459,6 +459,7 @@ class VideoReward:
     def __init__(self, name, theta, zeta=None, reference=None, sigma2=None, bfloat16=False):
         self.name = name
         self.bfloat16 = bfloat16  # --fast
+        self.device_type = next(theta.parameters()).device.type  # autocast's
         # channels-last weights: oneDNN's Conv3d is about 1.7x faster on them here, the errors the same
         # (README, "Where a run's time goes")
         self.theta = theta.to(memory_format=torch.channels_last_3d)
@@ -467,8 +468,7 @@ class VideoReward:
         self.sigma2 = sigma2
 
     def __call__(self, obs, next_frames):
-        device_type = next(self.theta.parameters()).device.type
-        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.bfloat16):
+        with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.bfloat16):
             e = prediction_error(self.theta, obs, next_frames)
             if self.name == "proposed":
                 return proposed_reward(e, self.zeta)

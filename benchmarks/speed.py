@@ -100,13 +100,7 @@ def ddpg_update_rate(module, args, seconds, device):
 
 def dqn_update_rate(module, args, seconds, device):
     """One DQN update of flappy.py's train_run on a replay of random frames."""
-    q_network = module.QNetwork().to(device)
-    target_network = module.QNetwork().to(device)
-    if args.fast:
-        q_network.to(memory_format=torch.channels_last)
-        target_network.to(memory_format=torch.channels_last)
-    fused = True if args.fast else None
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    q_network, target_network, optimizer = module.q_networks(args, device)
     rb = module.FrameReplay(5_000)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (module.STACK, module.OBS_SIZE, module.OBS_SIZE), dtype=np.uint8)

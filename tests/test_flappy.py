@@ -320,9 +320,11 @@ def test_the_channels_last_q_network_of_fast_gives_the_same_q_values_and_gradien
     """--fast lays the Q-network's weights out channels-last (faster convolutions): the same function."""
     torch = flappy.torch
     torch.manual_seed(0)
-    default = flappy.QNetwork()
-    fast = copy.deepcopy(default).to(memory_format=torch.channels_last)
+    default, *_ = flappy.q_networks(flappy.Args(), "cpu")
+    torch.manual_seed(0)
+    fast, *_ = flappy.q_networks(flappy.Args(fast=True), "cpu")
     assert fast.net[0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert not default.net[0].weight.is_contiguous(memory_format=torch.channels_last)
     obs = torch.randint(0, 256, (8, flappy.STACK, 80, 80), dtype=torch.uint8)
     q, q_fast = default(obs), fast(obs)
     assert torch.allclose(q, q_fast, rtol=1e-5, atol=1e-6) and q.std() > 0
