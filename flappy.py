@@ -431,13 +431,19 @@ def expert_data(args, cache):
         extra = {"actions": pad(acts, lengths.max() - 1, np.int64)} if acts is not None else {}
         common.save_npz(path, frames=pad(gray, lengths.max(), np.uint8),
                         heights=pad(heights, lengths.max(), np.float32), lengths=lengths, **extra)
-    with np.load(path, allow_pickle=False) as data:
-        n = data["lengths"]
-        out = {"frames": [data["frames"][k, :m] for k, m in enumerate(n)],
-               "heights": [data["heights"][k, :m] for k, m in enumerate(n)]}
-        if "actions" in data.files:
-            out["actions"] = [data["actions"][k, :m - 1] for k, m in enumerate(n)]
-    return out, key
+    return read_demo_cache(path), key
+
+
+def read_demo_cache(path):
+    """expert_data's file -> {"frames", "heights" and, if known, "actions": a list of arrays per video}."""
+    with np.load(path, allow_pickle=False) as data:  # data[name] decompresses the whole array: read each once
+        padded = {name: data[name] for name in data.files}
+    n = padded["lengths"]
+    out = {"frames": [padded["frames"][k, :m].copy() for k, m in enumerate(n)],
+           "heights": [padded["heights"][k, :m].copy() for k, m in enumerate(n)]}
+    if "actions" in padded:
+        out["actions"] = [padded["actions"][k, :m - 1].copy() for k, m in enumerate(n)]
+    return out
 
 
 def stack(frames):
@@ -548,9 +554,10 @@ def train_reference(args, cache, demos, theta_path):
             common.save_npz(random_path, lengths=np.array([len(f) for f in frames]),
                             frames=np.stack([np.pad(f, [(0, n - len(f)), (0, 0), (0, 0)]) for f in frames]),
                             heights=np.stack([np.pad(h, (0, n - len(h))) for h in heights]))
-        with np.load(random_path, allow_pickle=False) as data:
-            frames = [data["frames"][k, :m] for k, m in enumerate(data["lengths"])]
-            heights = [data["heights"][k, :m] for k, m in enumerate(data["lengths"])]
+        with np.load(random_path, allow_pickle=False) as data:  # each array decompressed once, as above
+            lengths, frames, heights = data["lengths"], data["frames"], data["heights"]
+        frames = [frames[k, :m].copy() for k, m in enumerate(lengths)]
+        heights = [heights[k, :m].copy() for k, m in enumerate(lengths)]
         common.seed_everything(0)
         x = np.concatenate([stack(f)[:-1] for f in frames])
         y = np.concatenate([h[1:] for h in heights])
@@ -838,10 +845,7 @@ def train_run(args, run):
     columns = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
         log = runner.MetricsLog(out, columns)
-        with np.load(run.model, allow_pickle=False) as data:
-            demos = {k: [data[k][i, :m - (k == "actions")] for i, m in enumerate(data["lengths"])]
-                     for k in data.files if k != "lengths"}
-        policy = train_bc(demos, args, run.seed).to(device)
+        policy = train_bc(read_demo_cache(run.model), args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
         log.log(step=0, score=score, pipes=pipes, epsilon=0.0)
         log.finish()

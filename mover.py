@@ -359,7 +359,10 @@ class DemoRecorder:
         self.path = Path(path)
         self.args = args
         self.env = MoverEnv()
-        self.fig = figure or plt.figure(figsize=(5, 5))
+        try:
+            self.fig = figure or plt.figure(figsize=(5, 5))
+        except ImportError as e:  # an interactive backend asked for (MPLBACKEND) but no display to open
+            raise SystemExit(f"error: --record-demos needs a window and cannot open one here: {e}") from None
         self.ax = self.fig.add_axes([0, 0, 1, 1], xlim=(0, ARENA), ylim=(0, ARENA), aspect="equal")
         self.ax.set_axis_off()
         # an existing file is continued, never overwritten

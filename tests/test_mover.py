@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -163,6 +164,16 @@ def test_cli_bad_values_and_demo_file(repo_root, tmp_path):
         timeout=120,
     )
     assert out.returncode == 1 and "needs 12" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_the_recorder_without_a_window_says_so_in_one_line_and_writes_nothing(repo_root, tmp_path):
+    path = tmp_path / "recorded.npz"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    for backend in ("TkAgg", "Agg"):  # a window asked for with no display to open it; a file-only backend
+        out = subprocess.run([sys.executable, "mover.py", "--record-demos", str(path)], cwd=repo_root,
+                             env=dict(env, MPLBACKEND=backend), capture_output=True, text=True, timeout=120)
+        assert out.returncode == 1 and "--record-demos needs a window" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr and not path.exists()
 
 
 def test_end_to_end_tiny_run(repo_root, tmp_path):

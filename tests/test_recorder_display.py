@@ -21,16 +21,20 @@ CANVAS = 500  # the recorder's figure: 5 x 5 inches at 100 dpi, the arena on the
 
 @pytest.fixture(scope="module")
 def display():
-    for number in range(90, 100):
-        if not os.path.exists(f"/tmp/.X11-unix/X{number}") and not os.path.exists(f"/tmp/.X{number}-lock"):
-            break
-    server = subprocess.Popen(["Xvfb", f":{number}", "-screen", "0", "800x800x24", "-nolisten", "tcp"],
+    # -displayfd: Xvfb picks a free display number itself and writes it when it accepts clients (no race
+    # with another X server); -noreset: by default an X server resets when its last client leaves, and a
+    # client connecting during the reset is refused (measured: 17 of 300 quick connections), which is
+    # what a window opening just after xdotool's check would meet
+    read, write = os.pipe()
+    server = subprocess.Popen(["Xvfb", "-displayfd", str(write), "-noreset", "-screen", "0", "800x800x24",
+                               "-nolisten", "tcp"], pass_fds=[write],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(write)
+    with os.fdopen(read) as pipe:
+        number = pipe.readline().strip()
+    assert number.isdigit(), f"Xvfb did not start (exit {server.poll()})"
     env = dict(os.environ, DISPLAY=f":{number}", MPLBACKEND="TkAgg")
-    deadline = time.time() + 20
-    while subprocess.run(["xdotool", "getdisplaygeometry"], env=env, capture_output=True).returncode != 0:
-        assert time.time() < deadline and server.poll() is None, "Xvfb did not start"
-        time.sleep(0.2)
+    assert subprocess.run(["xdotool", "getdisplaygeometry"], env=env, capture_output=True).returncode == 0
     yield env
     server.terminate()
     server.wait(timeout=10)
