@@ -47,7 +47,7 @@ class Args:
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = os.cpu_count() or 1
-    """how many runs in parallel (one process and one core each)"""
+    """cores for the runs: a process and a thread each, up to twice as many runs at once (runner.pool_size)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run"""
     fast: bool = False
@@ -823,16 +823,18 @@ def epsilon(args, step):
 
 
 def q_networks(args, device):
-    """The Q-network, its target network (a copy) and the Q-network's Adam; with --fast, channels-last
-    weights (oneDNN's convolutions are faster on them) and fused Adam (one pass over each tensor a step)."""
+    """The Q-network, its target network (a copy) and the Q-network's Adam: its foreach form, the arithmetic
+    of torch's CPU default (one tensor at a time) bit for bit (tested), with less overhead per step; with
+    --fast, channels-last weights (oneDNN's convolutions are faster on them) and fused Adam (one pass over
+    each tensor a step, other rounding)."""
     q_network = QNetwork().to(device)
     target_network = QNetwork().to(device)
     target_network.load_state_dict(q_network.state_dict())
     if args.fast:
         q_network.to(memory_format=torch.channels_last)
         target_network.to(memory_format=torch.channels_last)
-    fused = True if args.fast else None  # None: torch's default
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    kind = {"fused": True} if args.fast else {"foreach": True}
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, **kind)
     return q_network, target_network, optimizer
 
 
@@ -1026,7 +1028,7 @@ def main(args):
         elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
-            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
+            runner.run_parallel(train_run, args, runs, args.workers, total)
     finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")

@@ -334,6 +334,25 @@ def test_the_channels_last_q_network_of_fast_gives_the_same_q_values_and_gradien
         assert torch.allclose(p.grad, p_fast.grad, rtol=1e-4, atol=1e-6)
 
 
+def test_the_q_networks_foreach_adam_steps_bit_for_bit_as_torchs_one_tensor_at_a_time_adam():
+    """q_networks' Adam (foreach: faster) makes the figures' runs' updates exactly, bits included."""
+    torch = flappy.torch
+    torch.manual_seed(0)
+    q, _, optimizer = flappy.q_networks(flappy.Args(), "cpu")
+    reference = flappy.QNetwork()
+    reference.load_state_dict(q.state_dict())
+    one_at_a_time = torch.optim.Adam(reference.parameters(), lr=flappy.Args().learning_rate, foreach=False)
+    obs = torch.randint(0, 256, (8, flappy.STACK, 80, 80), dtype=torch.uint8)
+    before = q.net[0].weight.detach().clone()
+    for _ in range(3):
+        for net, opt in ((q, optimizer), (reference, one_at_a_time)):
+            opt.zero_grad()
+            net(obs).square().mean().backward()
+            opt.step()
+    assert all(torch.equal(a, b) for a, b in zip(q.parameters(), reference.parameters()))
+    assert not torch.equal(q.net[0].weight, before)  # the steps moved the weights
+
+
 @pytest.mark.parametrize("fast", [False, True])
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically, fast):
     """DQN, with a replay memory small enough to wrap around between checkpoints; --fast too (fused
