@@ -47,7 +47,7 @@ class Args:
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = os.cpu_count() or 1
-    """cores for the runs: a process and a thread each, up to twice as many runs at once (runner.pool_size)"""
+    """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run"""
     fast: bool = False
@@ -1028,7 +1028,7 @@ def main(args):
         elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
-            runner.run_parallel(train_run, args, runs, args.workers, total)
+            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
     finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")

@@ -51,7 +51,7 @@ class Args:
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = os.cpu_count() or 1
-    """cores for the runs: a process and a thread each, up to twice as many runs at once (runner.pool_size)"""
+    """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run (they are small: cpu is usually fastest)"""
     fast: bool = False
@@ -987,7 +987,7 @@ def main(args):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             total = len(runs) * (args.total_timesteps // args.eval_every * args.eval_every)
-            runner.run_parallel(train_run, args, runs, args.workers, total)
+            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
     finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")

@@ -330,14 +330,11 @@ def _model_id(model):
 _progress_queue = None
 
 
-def init_worker(queue=None, cpus=None):
-    """A worker process: one thread (on the CPUs `cpus`, if given), progress to `queue`, and it dies
-    with its parent."""
+def init_worker(queue=None):
+    """A worker process: one thread, progress to `queue`, and it dies with its parent."""
     global _progress_queue
     _progress_queue = queue
     torch.set_num_threads(1)  # one core per run: runs, not threads, use the cores
-    if cpus and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, cpus)
     try:  # Linux: a worker dies with its parent, even when the parent is killed hard
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
@@ -362,16 +359,8 @@ def report_progress(steps):
         _progress_queue.put(steps)
 
 
-def pool_size(n_runs, cores):
-    """How many runs go at once on `cores` cores: all of them where they fit in two rounds, one thread
-    each, the cores shared (three equal runs on two cores then end after 1.5 run times, where two, then
-    one alone on a core while the other idles, take 2); beyond that one a core, the others queue."""
-    return n_runs if n_runs <= 2 * cores else cores
-
-
-def run_parallel(fn, args, runs, cores, total_steps):
-    """Run fn(args, run) for every Run, pool_size(len(runs), cores) processes at once on `cores` CPUs;
-    returns the results in order.
+def run_parallel(fn, args, runs, workers, total_steps):
+    """Run fn(args, run) for every Run in `workers` processes; returns the results in order.
 
     Ctrl-C stops every worker; finished runs keep their files, unfinished ones their checkpoint
     (load_checkpoint), from which the same command resumes them."""
@@ -380,12 +369,9 @@ def run_parallel(fn, args, runs, cores, total_steps):
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()  # not a Manager: no server process to outlive a killed parent
     results = [None] * len(runs)
-    workers = pool_size(len(runs), cores)
-    cpus = sorted(os.sched_getaffinity(0))[:cores] if hasattr(os, "sched_getaffinity") else None
-    desc = f"{len(runs)} runs, {workers} at once on {min(cores, len(runs))} cores"
-    bar = tqdm(total=total_steps, desc=desc, unit="step", smoothing=0.05,
+    bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue, cpus))
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
     futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}
     try:
         pending = set(futures)

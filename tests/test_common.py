@@ -222,23 +222,3 @@ runs = runner.plan_runs(sys.argv[1], _PlanArgs(), {"rewards", "seeds", "force"},
                         lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
 assert runs == []
 """
-
-
-def where_and_when(args, run):
-    """A worker's run: its CPUs and when it ran (for the pool test below)."""
-    import os
-    import time
-
-    start = time.time()
-    time.sleep(args)
-    return sorted(os.sched_getaffinity(0)), start, time.time()
-
-
-@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="needs Linux's CPU affinity")
-def test_runs_that_fit_two_rounds_start_together_on_the_cores_they_are_given():
-    assert [runner.pool_size(n, 2) for n in (1, 2, 3, 4, 5, 9)] == [1, 2, 3, 4, 2, 2]
-    runs = [runner.Run("dense", seed, "") for seed in (1, 2)]
-    results = runner.run_parallel(where_and_when, 1.0, runs, 1, total_steps=0)  # two runs on one core
-    (cpus_a, start_a, end_a), (cpus_b, start_b, end_b) = results
-    assert cpus_a == cpus_b and len(cpus_a) == 1  # both on the one CPU
-    assert max(start_a, start_b) < min(end_a, end_b)  # at the same time, not one round after the other
