@@ -421,21 +421,28 @@ def expert_data(args, cache):
                   f"pipes {[p for _, p, _ in steps]}; saved {videos_path}")
             videos = [frames[k, :m] for k, m in enumerate(lengths)]
             source = str(videos_path)
-        gray, heights, acts = process_videos(videos, actions, source)
-        lengths = np.array([len(g) for g in gray])
-
-        def pad(arrays, n, dtype):  # episodes of unequal length, zero-padded to n steps
-            padded = [np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1)).astype(dtype) for a in arrays]
-            return np.stack(padded)
-
-        extra = {"actions": pad(acts, lengths.max() - 1, np.int64)} if acts is not None else {}
-        common.save_npz(path, frames=pad(gray, lengths.max(), np.uint8),
-                        heights=pad(heights, lengths.max(), np.float32), lengths=lengths, **extra)
-    return read_demo_cache(path), key
+        save_cached_videos(path, *process_videos(videos, actions, source))
+    return read_cached_videos(path), key
 
 
-def read_demo_cache(path):
-    """expert_data's file -> {"frames", "heights" and, if known, "actions": a list of arrays per video}."""
+def pad_videos(arrays, n):
+    """Arrays of unequal length, one a video, zero-padded to n steps and stacked."""
+    return np.stack([np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1)) for a in arrays])
+
+
+def save_cached_videos(path, frames, heights, actions=None):
+    """process_videos' output as one npz: gray frames, heights and (if known) actions, one fewer than
+    frames, zero-padded to the longest video, with the lengths."""
+    lengths = np.array([len(f) for f in frames])
+    n = lengths.max()
+    extra = {"actions": pad_videos(actions, n - 1)} if actions is not None else {}
+    common.save_npz(path, frames=pad_videos(frames, n), heights=pad_videos(heights, n), lengths=lengths,
+                    **extra)
+
+
+def read_cached_videos(path):
+    """A cache file of padded videos (expert_data's, train_reference's random flapping) -> {"frames",
+    "heights" and, if known, "actions": a list of arrays, one a video}."""
     with np.load(path, allow_pickle=False) as data:  # data[name] decompresses the whole array: read each once
         padded = {name: data[name] for name in data.files}
     n = padded["lengths"]
@@ -547,17 +554,11 @@ def train_reference(args, cache, demos, theta_path):
     if not path.exists():
         random_path = cache / f"random80_{runner.config_hash('random', n_transitions, args.episode_len)}.npz"
         if not random_path.exists():  # cached like the demos: gray frames and the heights found in them
-            frames, heights, _ = process_videos(
-                play_videos(args, n_transitions, seed=54321, flap_probability=0.5), source="random flapping"
-            )
-            n = max(len(f) for f in frames)
-            common.save_npz(random_path, lengths=np.array([len(f) for f in frames]),
-                            frames=np.stack([np.pad(f, [(0, n - len(f)), (0, 0), (0, 0)]) for f in frames]),
-                            heights=np.stack([np.pad(h, (0, n - len(h))) for h in heights]))
-        with np.load(random_path, allow_pickle=False) as data:  # each array decompressed once, as above
-            lengths, frames, heights = data["lengths"], data["frames"], data["heights"]
-        frames = [frames[k, :m].copy() for k, m in enumerate(lengths)]
-        heights = [heights[k, :m].copy() for k, m in enumerate(lengths)]
+            videos = play_videos(args, n_transitions, seed=54321, flap_probability=0.5)
+            save_cached_videos(random_path, *process_videos(videos, source="random flapping"))
+        random_play = read_cached_videos(random_path)
+        frames = random_play["frames"]
+        heights = random_play["heights"]
         common.seed_everything(0)
         x = np.concatenate([stack(f)[:-1] for f in frames])
         y = np.concatenate([h[1:] for h in heights])
@@ -847,7 +848,7 @@ def train_run(args, run):
     columns = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
         log = runner.MetricsLog(out, columns)
-        policy = train_bc(read_demo_cache(run.model), args, run.seed).to(device)
+        policy = train_bc(read_cached_videos(run.model), args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
         log.log(step=0, score=score, pipes=pipes, epsilon=0.0)
         log.finish()

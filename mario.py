@@ -427,7 +427,8 @@ def train_reference(args, cache, demos):
             common.save_npz(frames_path, lengths=np.array([len(e) for e in episodes]),
                             frames=np.stack([np.pad(e, [(0, n - len(e)), (0, 0), (0, 0)]) for e in episodes]))
         with np.load(frames_path, allow_pickle=False) as data:  # data["frames"] decompresses it: once
-            lengths, frames = data["lengths"], data["frames"]
+            frames = data["frames"]
+            lengths = data["lengths"]
         episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
         fit_internal_model(args, episodes, path, "contrast theta_0")
     return path
