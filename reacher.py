@@ -139,6 +139,7 @@ RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "work
 L1 = 0.1
 L2 = 0.11
 SPEED = 0.05  # theta_dot = 0.05 a (paper)
+JOINTS = 2  # an action: the two joints' commanded speeds
 POSITION = [0, 1, 2, 5, 6]  # s without the joint velocities: p2, theta2, target
 TARGET_RANGE = 0.27  # target x, y ~ U[-0.27, 0.27] (paper)
 
@@ -165,7 +166,7 @@ class ReacherEnv(gym.Env):
     def __init__(self, render_mode=None):
         high = np.array([L1, L1, np.pi, SPEED, SPEED, TARGET_RANGE, TARGET_RANGE], dtype=np.float32)
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (JOINTS,), dtype=np.float32)
         self.render_mode = render_mode
 
     def _obs(self):
@@ -324,7 +325,7 @@ class BCPolicy(nn.Module):
     def __init__(self, features):
         super().__init__()
         self.register_buffer("features", torch.as_tensor(features, dtype=torch.long))
-        self.actor = Actor(len(features), 2)
+        self.actor = Actor(len(features), JOINTS)
 
     def forward(self, x):
         return self.actor(x[..., self.features])

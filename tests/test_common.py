@@ -184,6 +184,25 @@ def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_
     assert len(plan(model, 0.7, _PlanArgs(learning_rate=0.2))) == 1
 
 
+def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(tmp_path):
+    import mover
+    import reacher
+
+    exp = tmp_path / "check"
+    (run,) = runner.plan_runs(exp, reacher.Args(rewards=("dense",), seeds=(1,)), reacher.RUN_CONTROL,
+                              lambda name, seed: (None, {}))
+    finish(run)
+    before = {p: p.read_bytes() for p in exp.rglob("*") if p.is_file()}
+    with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of reacher.py: give mover.py another "
+                                         "--exp-name"):
+        runner.plan_runs(exp, mover.Args(rewards=("dense",), seeds=(1,)), mover.RUN_CONTROL,
+                         lambda name, seed: (None, {}))
+    assert {p: p.read_bytes() for p in exp.rglob("*") if p.is_file()} == before
+    assert runner.plan_runs(exp, reacher.Args(rewards=("dense",), seeds=(1,)), reacher.RUN_CONTROL,
+                            lambda name, seed: (None, {})) == []  # its own script: reused as before
+    runner._locks.pop((exp / "dense" / "seed1").resolve()).close()
+
+
 def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):
     """An interrupted rerun (a changed setting, --force) leaves the previous finished result whole, and a
     second command planning a run that the first one holds skips it with one line."""
