@@ -996,7 +996,7 @@ def reference_levels(args):
 # main
 # ---------------------------------------------------------------------------
 def main(args):
-    exp_dir = Path(args.run_dir) / args.exp_name
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
         cache = Path(args.run_dir) / "cache" / "flappy"

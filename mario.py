@@ -975,7 +975,7 @@ def prepare_reward(args, cache, exp_dir):
 
 
 def main(args):
-    exp_dir = Path(args.run_dir) / args.exp_name
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
         require_mario()
         torch.set_num_threads(os.cpu_count() or 1)

@@ -968,7 +968,7 @@ def demonstrator_level(args):
 def main(args):
     if args.record_demos:
         return DemoRecorder(args.record_demos, args).run()
-    exp_dir = Path(args.run_dir) / args.exp_name
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
         models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.rewards))

@@ -912,7 +912,7 @@ def save_gif(actor, args, device, path):
 # main
 # ---------------------------------------------------------------------------
 def main(args):
-    exp_dir = Path(args.run_dir) / args.exp_name
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
         torch.set_num_threads(os.cpu_count() or 1)
         paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", set(args.rewards))

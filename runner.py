@@ -280,9 +280,7 @@ def plan_runs(exp_dir, args, run_control, model_for):
     """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
     same settings (config.json) unless --force, and runs that another command is running now (their
     lock). model_for(reward, seed) -> (model, calibration). The previous result of a rerun stays
-    until the new one has finished (MetricsLog.finish); --force also drops a run's checkpoint.
-    exp_dir/script.txt names the script whose runs it holds: another script's are refused, not rerun."""
-    _claim(Path(exp_dir), _script(args))
+    until the new one has finished (MetricsLog.finish); --force also drops a run's checkpoint."""
     runs = []
     for name in args.rewards:
         for seed in args.seeds:
@@ -308,22 +306,21 @@ def plan_runs(exp_dir, args, run_control, model_for):
     return runs
 
 
-def _script(args):
-    """The file name of the script whose Args these are (reacher.py, ...), run as __main__ or imported."""
-    module = sys.modules[type(args).__module__]
-    return Path(getattr(module, "__file__", None) or module.__name__).name
-
-
-def _claim(exp_dir, script):
-    """Mark exp_dir as `script`'s; one line and exit 1 if another script's runs are there (the same
-    --exp-name given to two scripts would have rerun one's runs with the other's settings)."""
+def experiment_dir(args):
+    """run_dir/exp_name, marked there (script.txt) as the folder of this script (reacher.py, ...), before
+    anything is written in it. The same --exp-name given to two scripts would have rerun one's curves of
+    the same name with the other's settings and overwritten its reward analysis: one line, exit 1."""
+    module = sys.modules[type(args).__module__]  # the script's Args, run as __main__ or imported
+    script = Path(getattr(module, "__file__", None) or module.__name__).name
+    exp_dir = Path(args.run_dir) / args.exp_name
     owner = exp_dir / "script.txt"
     if owner.exists() and owner.read_text() != script:
         raise SystemExit(f"error: {exp_dir} holds the runs of {owner.read_text()}: give {script} another "
                          "--exp-name (or --run-dir)")
-    if not owner.exists():
+    if not owner.exists() and not args.plot_only:
         exp_dir.mkdir(parents=True, exist_ok=True)
         common.atomic_write(owner, lambda tmp: Path(tmp).write_text(script))
+    return exp_dir
 
 
 def _lock(out):

@@ -188,19 +188,18 @@ def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(t
     import mover
     import reacher
 
-    exp = tmp_path / "check"
-    (run,) = runner.plan_runs(exp, reacher.Args(rewards=("dense",), seeds=(1,)), reacher.RUN_CONTROL,
-                              lambda name, seed: (None, {}))
-    finish(run)
-    before = {p: p.read_bytes() for p in exp.rglob("*") if p.is_file()}
-    with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of reacher.py: give mover.py another "
-                                         "--exp-name"):
-        runner.plan_runs(exp, mover.Args(rewards=("dense",), seeds=(1,)), mover.RUN_CONTROL,
-                         lambda name, seed: (None, {}))
-    assert {p: p.read_bytes() for p in exp.rglob("*") if p.is_file()} == before
-    assert runner.plan_runs(exp, reacher.Args(rewards=("dense",), seeds=(1,)), reacher.RUN_CONTROL,
-                            lambda name, seed: (None, {})) == []  # its own script: reused as before
-    runner._locks.pop((exp / "dense" / "seed1").resolve()).close()
+    first = reacher.Args(run_dir=str(tmp_path), exp_name="check")
+    exp = runner.experiment_dir(first)
+    assert exp == tmp_path / "check" and (exp / "script.txt").read_text() == "reacher.py"
+    (exp / "reward_analysis.md").write_text("reacher's")
+    for second in (mover.Args(run_dir=str(tmp_path), exp_name="check"),
+                   mover.Args(run_dir=str(tmp_path), exp_name="check", plot_only=True)):
+        with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of reacher.py: give mover.py "
+                                             "another --exp-name"):
+            runner.experiment_dir(second)
+    assert sorted(p.name for p in exp.iterdir()) == ["reward_analysis.md", "script.txt"]
+    assert runner.experiment_dir(first) == exp  # its own script's again
+    assert runner.experiment_dir(mover.Args(run_dir=str(tmp_path), exp_name="other")) == tmp_path / "other"
 
 
 def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):
