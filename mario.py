@@ -975,9 +975,10 @@ def prepare_reward(args, cache, exp_dir):
 
 
 def main(args):
+    if not args.plot_only:
+        require_mario()  # on an older Python: one line, before anything is written
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
-        require_mario()
         torch.set_num_threads(os.cpu_count() or 1)
         signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
         models, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)

@@ -146,6 +146,7 @@ def test_on_an_older_python_mario_says_in_one_line_what_it_needs(repo_root, tmp_
     )
     assert out.returncode == 1 and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and "needs Python 3.13" in out.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
 
 
 # ---------------------------------------------------------------------------
