@@ -184,6 +184,13 @@ def load_videos(path):
     return split_episodes(path, frames, lengths, "video")
 
 
+def pad_episodes(episodes, n=None):
+    """Arrays of unequal length, one an episode, zero-padded to n steps (the longest) and stacked: with
+    their `lengths`, what save_npz writes for a demo or cache file and split_episodes splits again."""
+    n = max(len(e) for e in episodes) if n is None else n
+    return np.stack([np.pad(e, [(0, n - len(e))] + [(0, 0)] * (e.ndim - 1)) for e in episodes])
+
+
 def split_episodes(path, arr, lengths, what):
     """A padded (E, T, ...) array and its optional `lengths` (E,) -> the list of E episodes (T_i, ...),
     with at least one transition among them; a DemoError says what is wrong."""

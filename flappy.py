@@ -425,19 +425,14 @@ def expert_data(args, cache):
     return read_cached_videos(path), key
 
 
-def pad_videos(arrays, n):
-    """Arrays of unequal length, one a video, zero-padded to n steps and stacked."""
-    return np.stack([np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1)) for a in arrays])
-
-
 def save_cached_videos(path, frames, heights, actions=None):
     """process_videos' output as one npz: gray frames, heights and (if known) actions, one fewer than
     frames, zero-padded to the longest video, with the lengths."""
     lengths = np.array([len(f) for f in frames])
     n = lengths.max()
-    extra = {"actions": pad_videos(actions, n - 1)} if actions is not None else {}
-    common.save_npz(path, frames=pad_videos(frames, n), heights=pad_videos(heights, n), lengths=lengths,
-                    **extra)
+    extra = {"actions": common.pad_episodes(actions, n - 1)} if actions is not None else {}
+    common.save_npz(path, frames=common.pad_episodes(frames), heights=common.pad_episodes(heights),
+                    lengths=lengths, **extra)
 
 
 def read_cached_videos(path):

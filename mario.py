@@ -324,8 +324,7 @@ def expert_data(args, cache):
         if not path.exists():
             videos, report = generate_videos(args)
             lengths = np.array([len(v) for v in videos])  # padded to the longest: frames (videos, T, H, W, 3)
-            frames = np.stack([np.pad(v, [(0, lengths.max() - len(v))] + [(0, 0)] * 3) for v in videos])
-            common.save_npz(path, frames=frames, lengths=lengths)
+            common.save_npz(path, frames=common.pad_episodes(videos), lengths=lengths)
             common.atomic_write(
                 path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(report))
             )
@@ -423,12 +422,9 @@ def train_reference(args, cache, demos):
         frames_path = cache / f"random_frames_{key}.npz"
         if not frames_path.exists():  # cached like the videos: gray 42x42 frames
             episodes = random_play_frames(args, n_transitions, seed=54321)
-            n = max(len(e) for e in episodes)
-            common.save_npz(frames_path, lengths=np.array([len(e) for e in episodes]),
-                            frames=np.stack([np.pad(e, [(0, n - len(e)), (0, 0), (0, 0)]) for e in episodes]))
-        with np.load(frames_path, allow_pickle=False) as data:  # data["frames"] decompresses it: once
-            frames = data["frames"]
-            lengths = data["lengths"]
+            common.save_npz(frames_path, frames=common.pad_episodes(episodes),
+                            lengths=np.array([len(e) for e in episodes]))
+        frames, lengths = common.read_npz(frames_path, "frames")  # each array decompressed once
         episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
         fit_internal_model(args, episodes, path, "contrast theta_0")
     return path

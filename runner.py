@@ -317,8 +317,7 @@ def experiment_dir(args):
     if owner.exists() and owner.read_text() != script:
         raise SystemExit(f"error: {exp_dir} holds the runs of {owner.read_text()}: give {script} another "
                          "--exp-name (or --run-dir)")
-    if not owner.exists() and not args.plot_only:
-        exp_dir.mkdir(parents=True, exist_ok=True)
+    if not owner.exists() and not args.plot_only:  # atomic_write makes the folder
         common.atomic_write(owner, lambda tmp: Path(tmp).write_text(script))
     return exp_dir
 

@@ -56,51 +56,102 @@ def env_rate(module, args, seconds):
     return rate(step, seconds)
 
 
+def ddpg_update(module, args, obs_dim, act_dim, device, form="default"):
+    """One DDPG update of reacher.py's / mover.py's train_run, as update(batch), and its networks. form:
+    the scripts' own code, "default" (torch's default Adam, a loop of lerp_) or "fused" (their --fast);
+    for benchmarks/update_variants.py also "foreach" (Adam's foreach form, one _foreach_lerp_ a network)
+    and "compiled" (torch.compile of the two losses and of the two fused Adam steps)."""
+    torch.manual_seed(0)
+    actor = module.Actor(obs_dim, act_dim).to(device)
+    critic = module.Critic(obs_dim, act_dim).to(device)
+    actor_target = module.Actor(obs_dim, act_dim).to(device)
+    critic_target = module.Critic(obs_dim, act_dim).to(device)
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    kind = {"default": {}, "foreach": {"foreach": True}}.get(form, {"fused": True})
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **kind)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, **kind)
+
+    def critic_loss_of(b_obs, b_act, b_rew, b_next, b_done):
+        with torch.no_grad():
+            next_q = critic_target(b_next, actor_target(b_next)).view(-1)
+            target_q = b_rew + args.gamma * (1 - b_done) * next_q
+        return F.mse_loss(critic(b_obs, b_act).view(-1), target_q)
+
+    def actor_loss_of(b_obs):
+        return -critic(b_obs, actor(b_obs)).mean()
+
+    critic_step = critic_opt.step
+    actor_step = actor_opt.step
+    if form == "compiled":
+        critic_loss_of = torch.compile(critic_loss_of)
+        actor_loss_of = torch.compile(actor_loss_of)
+        critic_step = torch.compile(critic_opt.step)
+        actor_step = torch.compile(actor_opt.step)
+
+    def update(batch):
+        critic_loss = critic_loss_of(*batch)
+        critic_opt.zero_grad()
+        critic_loss.backward()
+        critic_step()
+        actor_loss = actor_loss_of(batch[0])
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        actor_step()
+        with torch.no_grad():
+            for net, target in ((actor, actor_target), (critic, critic_target)):
+                if form == "foreach":
+                    torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), args.tau)
+                else:
+                    for p, tp in zip(net.parameters(), target.parameters()):
+                        tp.lerp_(p, args.tau)
+            actor(batch[0][:1])  # the loop also picks one action a step
+
+    return update, [actor, critic, actor_target, critic_target]
+
+
 def ddpg_update_rate(module, args, seconds, device):
     """One DDPG update of reacher.py's / mover.py's train_run on a replay of random transitions."""
     env = module.make_env(args)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
-    actor = module.Actor(obs_dim, act_dim).to(device)
-    critic = module.Critic(obs_dim, act_dim).to(device)
-    actor_target = module.Actor(obs_dim, act_dim).to(device)
-    critic_target = module.Critic(obs_dim, act_dim).to(device)
-    fused = True if args.fast else None
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
+    update, _ = ddpg_update(module, args, obs_dim, act_dim, device, "fused" if args.fast else "default")
     rb = module.ReplayBuffer(10_000, obs_dim, act_dim)
     rng = np.random.default_rng(0)
     for _ in range(10_000):
         rb.add(rng.standard_normal(obs_dim), rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim),
                rng.standard_normal(), 0.0)
 
-    def update():
-        b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
-        with torch.no_grad():
-            next_q = critic_target(b_next, actor_target(b_next)).view(-1)
-            target_q = b_rew + args.gamma * (1 - b_done) * next_q
-        q = critic(b_obs, b_act).view(-1)
-        critic_loss = F.mse_loss(q, target_q)
-        critic_opt.zero_grad()
-        critic_loss.backward()
-        critic_opt.step()
-        actor_loss = -critic(b_obs, actor(b_obs)).mean()
-        actor_opt.zero_grad()
-        actor_loss.backward()
-        actor_opt.step()
-        with torch.no_grad():
-            for net, target in ((actor, actor_target), (critic, critic_target)):
-                for p, tp in zip(net.parameters(), target.parameters()):
-                    tp.lerp_(p, args.tau)
-        with torch.no_grad():  # the loop also picks one action a step
-            actor(b_obs[:1])
+    def step():
+        update(rb.sample(args.batch_size, rng, device))
 
-    return rate(update, seconds), 1.0
+    return rate(step, seconds), 1.0
+
+
+def dqn_update(module, args, device, bfloat16=False):
+    """One DQN update of flappy.py's train_run, as update(batch), and its Q-network: q_networks' (foreach
+    Adam, or with --fast channels-last weights and fused Adam); bfloat16: under torch.autocast, for
+    benchmarks/update_variants.py."""
+    torch.manual_seed(0)
+    q_network, target_network, optimizer = module.q_networks(args, device)
+
+    def update(batch):
+        b_obs, b_act, b_rew, b_next, b_done = batch
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bfloat16):
+            with torch.no_grad():
+                target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).float().max(1).values
+            q = q_network(b_obs).float().gather(1, b_act[:, None])[:, 0]
+        loss = F.mse_loss(q, target)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    return update, [q_network]
 
 
 def dqn_update_rate(module, args, seconds, device):
     """One DQN update of flappy.py's train_run on a replay of random frames."""
-    q_network, target_network, optimizer = module.q_networks(args, device)
+    update, _ = dqn_update(module, args, device)
     rb = module.FrameReplay(5_000)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (module.STACK, module.OBS_SIZE, module.OBS_SIZE), dtype=np.uint8)
@@ -108,17 +159,10 @@ def dqn_update_rate(module, args, seconds, device):
     for _ in range(4_999):
         rb.add(int(rng.integers(2)), 0.1, frames, False)
 
-    def update():
-        b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
-        with torch.no_grad():
-            target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).max(1).values
-        q = q_network(b_obs).gather(1, b_act[:, None])[:, 0]
-        loss = F.mse_loss(q, target)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    def step():
+        update(rb.sample(args.batch_size, rng, device))
 
-    return rate(update, seconds), 1.0 / args.train_frequency
+    return rate(step, seconds), 1.0 / args.train_frequency
 
 
 def proposed_run(name, module, args, cache):
