@@ -422,8 +422,8 @@ def train_reference(args, cache, demos):
         frames_path = cache / f"random_frames_{key}.npz"
         if not frames_path.exists():  # cached like the videos: gray 42x42 frames
             episodes = random_play_frames(args, n_transitions, seed=54321)
-            common.save_npz(frames_path, frames=common.pad_episodes(episodes),
-                            lengths=np.array([len(e) for e in episodes]))
+            common.save_npz(frames_path, lengths=np.array([len(e) for e in episodes]),
+                            frames=common.pad_episodes(episodes))
         frames, lengths = common.read_npz(frames_path, "frames")  # each array decompressed once
         episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
         fit_internal_model(args, episodes, path, "contrast theta_0")
