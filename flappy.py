@@ -36,6 +36,9 @@ LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position 
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
+    preset: runner.Preset = "default"
+    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
+    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "flappy"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -122,6 +125,17 @@ class Args:
         if not (0 <= self.end_e <= 1 and 0 <= self.start_e <= 1 and 0 < self.exploration_fraction <= 1):
             raise ValueError("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
 
+
+# --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
+PRESETS = {
+    "smoke": dict(total_timesteps=200, learning_starts=100, eval_every=100, eval_episodes=1, episode_len=80,
+                  n_demos=2, model_epochs=1, bc_epochs=1, batch_size=8),
+    "lab": dict(rewards=("game", "proposed"), n_demos=4, model_epochs=10, total_timesteps=6000,
+                learning_starts=1000, eval_every=3000, eval_episodes=3),
+    "default": {},
+    # the printed psi, exp(-e / 2 sigma^2); its batch 256 a step would take 7 hours a run here (docs/flappy.md)
+    "paper": dict(squared_error=False),
+}
 
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
                "plot_only", "force", "gif", "plot_reward"}
@@ -1060,4 +1074,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main)
+    runner.run_main(Args, main, PRESETS)

@@ -38,6 +38,9 @@ CURVES = get_args(Curve)
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
+    preset: runner.Preset = "default"
+    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
+    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "mario"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -123,6 +126,16 @@ class Args:
 
 LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
           "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
+# --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
+PRESETS = {
+    "smoke": dict(rollout_len=10, episode_len=60, n_videos=2, search_budget=100, model_filters=4,
+                  model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=10),
+    "lab": dict(rewards=("position", "proposed"), seeds=(1,), n_videos=5, model_epochs=3,
+                total_timesteps=2000, eval_every=1000),
+    "default": {},
+    # the paper's budget: for a bigger machine, with --workers 16 (docs/mario.md, "Speed, budget")
+    "paper": dict(total_timesteps=3_000_000, eval_every=100_000),
+}
 # what does not change a run's result (not in its config.json); workers do, for A3C
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "fast", "plot_only",
                "force", "random_episodes", "gif", "plot_reward"}
@@ -1027,4 +1040,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main)
+    runner.run_main(Args, main, PRESETS)

@@ -40,6 +40,9 @@ LABELS = {
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
+    preset: runner.Preset = "default"
+    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
+    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "mover"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -122,6 +125,15 @@ class Args:
         if not 0 < self.sigma_quantile < 1:
             raise ValueError("--sigma-quantile must be in (0, 1)")
 
+
+# --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
+PRESETS = {
+    "smoke": dict(total_timesteps=200, learning_starts=100, eval_every=100, eval_episodes=1, n_demos=20,
+                  model_epochs=1, episode_len=100),
+    "lab": dict(rewards=("dense", "proposed"), seeds=(1, 2), total_timesteps=20_000, n_demos=400),
+    "default": {},
+    "paper": dict(model_input="history"),  # the paper's input; its sigmas belong to its units (docs/mover.md)
+}
 
 RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
                "plot_only", "force", "record_demos",
@@ -1010,4 +1022,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main)
+    runner.run_main(Args, main, PRESETS)

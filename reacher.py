@@ -42,6 +42,9 @@ NEEDS_ACTIONS = {"pm", "bc"}  # the only curves that read the expert's actions
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
+    preset: runner.Preset = "default"
+    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
+    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "reacher"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -126,6 +129,17 @@ class Args:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
 
+
+# --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
+PRESETS = {
+    "smoke": dict(total_timesteps=200, learning_starts=100, eval_every=100, eval_episodes=1, episode_len=60,
+                  n_demos=20, model_epochs=1),
+    "lab": dict(rewards=("dense", "sparse", "proposed"), total_timesteps=10_000, n_demos=200),
+    "default": {},
+    # the paper's gamma, model input and tanh(e); errors stay in expert-std units and w = 0.01, without which
+    # dense stands still (docs/reacher.md, "The paper's settings")
+    "paper": dict(gamma=0.99, model_input="history", calibrate=False),
+}
 
 # Settings that do not change what a run computes (they are left out of its cache key); device and fast
 # change only how, and so the rounding: a run made with either is reused for the other.
@@ -947,4 +961,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main)
+    runner.run_main(Args, main, PRESETS)

@@ -24,7 +24,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from queue import Empty
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -37,10 +37,47 @@ import common
 # ---------------------------------------------------------------------------
 # Command line: each script's `Args` dataclass, parsed by tyro (CleanRL's convention), and a Run
 # ---------------------------------------------------------------------------
-def run_main(cls, main):
-    """`python script.py ...`: parse Args, run main; a bad demo file or Ctrl-C ends in one line."""
+Preset = Literal["smoke", "lab", "default", "paper"]
+PRESETS = get_args(Preset)
+
+
+def preset_args(cls, presets, name):
+    """The Args a preset starts from: the script's defaults with that preset's settings in place (README,
+    "Presets"); every preset but `default` writes to its own experiment folder, <exp-name>_<preset>."""
+    if name not in PRESETS:
+        raise ValueError(f"--preset {name}: choose one of {', '.join(PRESETS)}")
+    changes = presets.get(name, {})
+    if name != "default":
+        changes = {"exp_name": f"{cls().exp_name}_{name}", **changes}
+    return cls(preset=name, **changes)
+
+
+def preset_in(argv):
+    """The value of --preset in a command line (the last one given), or 'default'."""
+    name = "default"
+    for i, word in enumerate(argv):
+        if word == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif word.startswith("--preset="):
+            name = word.split("=", 1)[1]
+    return name
+
+
+def parse_args(cls, presets, argv):
+    """Args from a command line, starting from the settings of its --preset: any other flag overrides them."""
     description = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
-    args = tyro.cli(cls, description=description)  # a bad value: tyro prints why and exits with 2
+    name = preset_in(argv)
+    if name not in PRESETS:  # the default is built from it before tyro reads the line
+        print(f"error: --preset {name}: choose one of {', '.join(PRESETS)}", file=sys.stderr)
+        raise SystemExit(2)
+    default = preset_args(cls, presets, name)
+    return tyro.cli(cls, args=argv, default=default, description=description)  # a bad value: exit 2
+
+
+def run_main(cls, main, presets):
+    """`python script.py ...`: parse Args (with --preset), run main; a bad demo file or Ctrl-C ends in
+    one line."""
+    args = parse_args(cls, presets, sys.argv[1:])
     sys.stdout.reconfigure(line_buffering=True)  # `python script.py > log`: each status line when printed
     # a job started in the background of a shell inherits SIGINT ignored: `kill -INT` must still stop it
     signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -269,8 +306,9 @@ def read_metrics(path):
 
 
 def settings(args, run_control):
-    """The options that change what a run computes: every Args field but `run_control`."""
-    return {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control}
+    """The options that change what a run computes: every Args field but `run_control` and the preset
+    (a name for some of the others' values)."""
+    return {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control and k != "preset"}
 
 
 _locks = {}  # run folder -> its lock file, held (fcntl) by the process that planned it, until that one ends
@@ -652,9 +690,8 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
                 for seed_scores in scores:
                     ax.plot(steps, seed_scores, lw=0.7, alpha=0.6, color=line.get_color())
         per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
-        rows.append(
-            f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {ci[-1]:.4f} | {scores.shape[0]} | {per_seed} |"
-        )
+        interval = f"{ci[-1]:.4f}" if len(scores) > 1 else "—"  # one seed has no interval
+        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
     for label, value in levels.items():
         ax.axhline(value, color="gray", ls=":", lw=1)
         ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",

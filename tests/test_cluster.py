@@ -9,6 +9,8 @@ import time
 import pytest
 
 import runner
+
+pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
 from test_reacher import run_cli, session_alive
 
 

@@ -240,3 +240,42 @@ runs = runner.plan_runs(sys.argv[1], _PlanArgs(), {"rewards", "seeds", "force"},
                         lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
 assert runs == []
 """
+
+
+SCRIPTS = ("reacher", "mover", "flappy", "mario")
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp_path):
+    module = __import__(script)
+    assert set(module.PRESETS) == set(runner.PRESETS)
+    figure = runner.parse_args(module.Args, module.PRESETS, [])
+    assert figure == module.Args() and figure.exp_name == script  # `python reacher.py`: the figure's settings
+    assert runner.settings(figure, set()) == runner.settings(module.Args(), set())  # no new key in config.json
+    for name in ("smoke", "lab", "paper"):
+        args = runner.parse_args(module.Args, module.PRESETS, ["--preset", name])
+        assert args.exp_name == f"{script}_{name}" and args.preset == name
+        for key, value in module.PRESETS[name].items():
+            assert getattr(args, key) == value, (name, key)
+    lab = module.PRESETS["lab"]
+    args = runner.parse_args(module.Args, module.PRESETS, ["--preset", "lab", "--total-timesteps",
+                                                           str(lab["total_timesteps"] * 2), "--exp-name", "mine"])
+    assert args.total_timesteps == lab["total_timesteps"] * 2 and args.exp_name == "mine"
+    assert args.rewards == lab["rewards"]  # the preset's other settings stay
+    assert runner.settings(args, set()) == runner.settings(dataclasses.replace(args, preset="default"), set())
+
+
+def test_an_unknown_preset_is_refused_in_one_line(repo_root, tmp_path):
+    out = subprocess.run([sys.executable, "reacher.py", "--preset", "huge", "--run-dir", str(tmp_path)],
+                         cwd=repo_root, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip() == "error: --preset huge: choose one of smoke, lab, default, paper"
+    assert not any(tmp_path.iterdir())
+
+
+def test_one_seed_has_no_interval_in_the_summary(tmp_path):
+    runs = {"dense": (np.array([1, 2]), np.array([[0.2, 0.05]])),
+            "sparse": (np.array([1, 2]), np.array([[0.2, 0.1], [0.3, 0.2], [0.1, 0.15]]))}
+    text = runner.plot_and_summarise(tmp_path, runs, {}, {}, "distance", "title", lower_is_better=True)
+    assert "| dense | 0.0500 ± — | 1 | 0.05 |" in text
+    assert "| sparse | 0.1500 ± 0.1242 | 3 |" in text

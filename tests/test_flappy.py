@@ -112,6 +112,7 @@ def test_no_bird_is_nan():
     assert np.isnan(flappy.bird_position(np.zeros((512, 288, 3), np.uint8)))
 
 
+@pytest.mark.slow
 def test_expert_survives_1000_steps():
     for seed in (100, 101):
         env, expert = flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
@@ -148,6 +149,7 @@ def test_replay_rebuilds_the_env_observations_across_episodes_and_wraparound():
     assert sampled <= {(bytes(o), bytes(n)) for o, n in stacks.values()}
 
 
+@pytest.mark.slow
 def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
     env, expert = flappy.FlappyBirdEnv(), flappy.LookAheadExpert()
     env.reset(seed=5)
@@ -190,6 +192,7 @@ def small_model(tmp_path_factory):
     return args, demos, flappy.load_internal_model(path), cache, path
 
 
+@pytest.mark.slow
 def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model, tmp_path):
     """From the same states of fresh expert episodes: the reward of the expert's action
     against the reward of the other action (the counterfactual next frame)."""
@@ -220,6 +223,7 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model, tmp
     assert (tmp_path / "reward_series.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_contrast_reward_ranks_expert_above_random_flapping(small_model, tmp_path):
     """theta' (expert videos) against theta_0 (random flapping): on the held-out expert video and
     fresh videos, expert transitions rank above random ones and never flapping earns about nothing."""
@@ -270,6 +274,7 @@ def run_cli(*argv, cwd):
     )
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_values(repo_root, tmp_path):
     for argv, message in ((["--rewards", "game", "nope"], "'nope'"), (["--sigma", "0"], "--sigma"),
                           (["--train-frequency", "0"], "at least 1"),
@@ -278,6 +283,7 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2",
@@ -353,6 +359,7 @@ def test_the_q_networks_foreach_adam_steps_bit_for_bit_as_torchs_one_tensor_at_a
     assert not torch.equal(q.net[0].weight, before)  # the steps moved the weights
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fast", [False, True])
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically, fast):
     """DQN, with a replay memory small enough to wrap around between checkpoints; --fast too (fused
@@ -360,3 +367,14 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     args = replace(flappy.Args(), total_timesteps=600, learning_starts=100, eval_every=200, eval_episodes=1,
                    episode_len=100, buffer_size=200, batch_size=8, fast=fast)
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
+
+
+def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
+    out = run_cli("--preset", "smoke", "--workers", "1", "--run-dir", str(tmp_path), cwd=repo_root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "flappy_smoke"
+    for name in flappy.CURVES:
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
+    assert "| proposed (13)" in (exp / "reward_analysis.md").read_text()
+    assert "| game reward (12) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import common
+import runner
 from conftest import HAVE_GAME, needs_game
 import mario
 
@@ -80,6 +81,7 @@ def test_a_lost_life_ends_the_episode_and_reset_starts_at_the_stage_start(env):
     assert info["x_pos"] == 40 and info["world"] == 1 and info["stage"] == 1 and info["time"] == 400
 
 
+@pytest.mark.slow
 @needs_game
 def test_expert_search_goes_far_beyond_random_play():
     args = mario.Args()
@@ -115,6 +117,7 @@ def test_videos_of_another_size_are_usable_and_bad_ones_refused(tmp_path):
         mario.expert_data(replace(args, demos=str(tmp_path / "short.npz"), demo_skip=2), tmp_path)
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_values(repo_root, tmp_path):
     for argv, message in ((["--rewards", "nope"], "'nope'"), (["--demo-skip", "0"], "at least 1")):
         out = subprocess.run([sys.executable, "mario.py", *argv, "--run-dir", str(tmp_path)], cwd=repo_root,
@@ -161,6 +164,7 @@ def _adam_steps(model, state, n, seed):
         optimizer.step()
 
 
+@pytest.mark.slow
 def test_the_shared_adam_state_is_shared_between_worker_processes():
     model = mario.nn.Linear(3, 2)
     model.share_memory()
@@ -242,6 +246,7 @@ def small_analysis(tmp_path_factory):
     return dict(analysis, picture=cache / "reward_series.png")
 
 
+@pytest.mark.slow
 def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small_analysis):
     zeta = small_analysis["zeta"]
     assert 0 < zeta < 0.2
@@ -256,10 +261,12 @@ def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small
     reason="measured, not reproduced: the model predicts a still screen better than expert "
     "play, so the hinge calibrated on standing still pays expert play almost nothing (README)",
 )
+@pytest.mark.slow
 def test_the_reward_ranks_held_out_expert_play_above_random_play(small_analysis):
     assert small_analysis["proposed"]["margin"] > 0 and small_analysis["proposed"]["auc"] > 0.5
 
 
+@pytest.mark.slow
 def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_still(small_analysis):
     """theta' (expert videos) against theta_0 (random play from the start): what the hinge cannot do."""
     contrast = small_analysis["contrast"]
@@ -271,3 +278,16 @@ def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_sti
     assert contrast["auc_ties_half"] > 0.6 and contrast["expert_mean"] > contrast["random_mean"]
     assert abs(contrast["standing_still_300_steps"]) / 300 < 0.05  # the reward lies in [-1, 1]
     assert small_analysis["picture"].stat().st_size > 10_000  # these rewards, step by step
+
+
+@needs_game
+def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
+    out = subprocess.run([sys.executable, "mario.py", "--preset", "smoke", "--workers", "1", "--run-dir",
+                          str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "mario_smoke"
+    for name in mario.CURVES:
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert list(metrics["step"]) == [0, 10, 20] and (metrics["score"] >= 40).all()  # Mario starts at x = 40
+    assert "| proposed (17) max(0, -e + zeta)" in (exp / "reward_analysis.md").read_text()
+    assert (exp / "reward_series.png").stat().st_size > 10_000 and (exp / "figure.png").stat().st_size > 10_000

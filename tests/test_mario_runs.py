@@ -16,6 +16,8 @@ import runner
 from conftest import gif_frames, needs_game
 import mario
 
+pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
+
 @needs_game
 def test_a_failing_worker_stops_the_run_with_its_error(tmp_path):
     bad = tmp_path / "internal_model.pt"

@@ -6,6 +6,7 @@ from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
@@ -121,6 +122,7 @@ def test_recorder_saves_a_valid_demo_file_from_synthetic_mouse_events(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_position_model_reward_ranks_expert_above_random(tmp_path):
     args = replace(mover.Args(), n_demos=200, model_epochs=5)
     (path, calibration), = mover.train_models(args, tmp_path, {"proposed_pos"}).values()
@@ -145,6 +147,7 @@ def test_position_model_reward_ranks_expert_above_random(tmp_path):
     assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75
 
 
+@pytest.mark.slow
 def test_cli_bad_values_and_demo_file(repo_root, tmp_path):
     out = subprocess.run(
         [sys.executable, "mover.py", "--rewards", "sparse"],
@@ -166,6 +169,7 @@ def test_cli_bad_values_and_demo_file(repo_root, tmp_path):
     assert out.returncode == 1 and "needs 12" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_the_recorder_without_a_window_says_so_in_one_line_and_writes_nothing(repo_root, tmp_path):
     path = tmp_path / "recorded.npz"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
@@ -176,6 +180,7 @@ def test_the_recorder_without_a_window_says_so_in_one_line_and_writes_nothing(re
         assert "Traceback" not in out.stderr and not path.exists()
 
 
+@pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--n-demos", "20", "--model-epochs", "1",
@@ -198,6 +203,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     ).read_text()
 
 
+@pytest.mark.slow
 def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little(tmp_path):
     """theta (demonstrator) against theta_0 (random commands), the default input: fresh demonstrator
     transitions rank above random ones, and doing nothing earns little of what the expert earns."""
@@ -219,7 +225,20 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little
     assert np.median(ranks) >= 0.5 and (tmp_path / "reward_maps.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
     args = replace(mover.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
                    episode_len=120)
     assert_resumes_identically(mover.train_run, args, "dense", tmp_path)
+
+
+def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
+    out = subprocess.run([sys.executable, "mover.py", "--preset", "smoke", "--workers", "1", "--run-dir",
+                          str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "mover_smoke"
+    for name in mover.CURVES:
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert len(metrics["step"]) == 2 and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
+    assert "| proposed, next state (10)" in (exp / "reward_analysis.md").read_text()
+    assert "| dense (9) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000

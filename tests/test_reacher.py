@@ -87,6 +87,7 @@ def model_errors(args, name, model, policy, seeds, steps=60):
     return np.array(errors)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model_input", ["position", "history"])
 def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     args, paths = small_models[model_input]
@@ -104,6 +105,7 @@ def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75  # AUC of the ranking (chance: 0.5)
 
 
+@pytest.mark.slow
 def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
     """--fast runs the per-step reward's LSTM on ATen's kernel, not oneDNN's: the same errors, rounded
     otherwise (the figures' runs are without it)."""
@@ -138,6 +140,7 @@ def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
         reacher.train_models(args, tmp_path, {"bc"})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fast", [False, True])
 def test_same_seed_gives_identical_metrics(tmp_path, fast):
     args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
@@ -148,6 +151,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, fast):
     assert a == b and len(a.splitlines()) == 3  # byte-identical: the wall-clock sps is in timing.csv
 
 
+@pytest.mark.slow
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
     args = replace(reacher.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
                    episode_len=120)
@@ -159,6 +163,7 @@ def run_cli(*argv, cwd):
                           timeout=600)
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_values(repo_root, tmp_path):
     for argv, message in ((["--rewards", "dense", "nope"], "'nope'"), (["--seeds", "x"], "--seeds"),
                           (["--total-timesteps", "0"], "at least 1"), (["--device", "tpu"], "--device")):
@@ -199,6 +204,7 @@ def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
     assert out.stderr.strip().splitlines()[-1].startswith("error:") and "needs 7" in out.stderr
 
 
+@pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20",
@@ -231,6 +237,7 @@ def session_alive(sid):
     return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig):
@@ -275,6 +282,7 @@ def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_pa
         reacher.train_models(replace(args, demos=str(tmp_path / "nan.npz")), tmp_path, {"bc"})
 
 
+@pytest.mark.slow
 def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_zero(tmp_path):
     """theta (expert) against theta_0 (random actions), the paper's input: fresh expert transitions
     rank above random ones, and doing nothing earns no more than random actions."""
@@ -297,3 +305,14 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
     ranks = [np.mean(r <= e) for r, _, e in zip(*maps["contrast, as trained: k(e) - k(e_0)"])]
     print("contrast: the expert's action pays at least as much as", ranks, "of the grid")
     assert np.median(ranks) >= 0.5 and (tmp_path / "reward_maps.png").stat().st_size > 10_000
+
+
+def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
+    out = run_cli("--preset", "smoke", "--workers", "1", "--run-dir", str(tmp_path), cwd=repo_root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "reacher_smoke"
+    for name in reacher.CURVES:
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
+    assert "| proposed (8), as trained" in (exp / "reward_analysis.md").read_text()
+    assert "| proposed (8) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000

@@ -12,10 +12,10 @@ import pytest
 import common
 import mover
 
-pytestmark = pytest.mark.skipif(
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     not (shutil.which("Xvfb") and shutil.which("xdotool")),
     reason="needs Debian's xvfb and xdotool (.ci/run installs them: apt-get install xvfb xdotool)",
-)
+)]
 CANVAS = 500  # the recorder's figure: 5 x 5 inches at 100 dpi, the arena on the whole canvas
 
 
