@@ -130,7 +130,7 @@ LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curios
 PRESETS = {
     "smoke": dict(rollout_len=10, episode_len=60, n_videos=2, search_budget=100, model_filters=4,
                   model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=10),
-    "lab": dict(rewards=("position", "proposed"), seeds=(1,), n_videos=5, model_epochs=3,
+    "lab": dict(rewards=("position", "proposed", "contrast"), seeds=(1,), n_videos=5, model_epochs=3,
                 total_timesteps=2000, eval_every=1000),
     "default": {},
     # the paper's budget: for a bigger machine, with --workers 16 (docs/mario.md, "Speed, budget")
