@@ -130,8 +130,9 @@ LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curios
 PRESETS = {
     "smoke": dict(rollout_len=10, episode_len=60, n_videos=2, search_budget=100, model_filters=4,
                   model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=10),
-    "lab": dict(rewards=("position", "proposed", "contrast"), seeds=(1,), n_videos=5, model_epochs=3,
-                total_timesteps=2000, eval_every=1000),
+    # 4 videos (3 to train on), 16 filters, 3 epochs: the analysis and a start of A3C within 5 minutes
+    "lab": dict(rewards=("position", "proposed", "contrast"), seeds=(1,), n_videos=4, model_filters=16,
+                model_epochs=3, random_episodes=2, total_timesteps=1000, eval_every=500),
     "default": {},
     # the paper's budget: for a bigger machine, with --workers 16 (docs/mario.md, "Speed, budget")
     "paper": dict(total_timesteps=3_000_000, eval_every=100_000),
