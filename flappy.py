@@ -4,12 +4,11 @@ Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations
 Reward Shaping", Section "Flappy Bird" and its figure "Performance for Flappy Bird".
 `python flappy.py` generates 10 expert videos, trains the internal model on them, then
 trains DQN on the game reward and on the proposed reward, and behaviour cloning, and
-writes runs/flappy/figure.png and runs/flappy/summary.md. README.md explains the curves.
+writes runs/flappy/figure.png and runs/flappy/summary.md. docs/flappy.md explains the curves.
 """
 
 import copy
 import functools
-import os
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -37,8 +36,8 @@ LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position 
 @dataclass
 class Args:
     preset: runner.Preset = "default"
-    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
-    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
+    """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
+    README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "flappy"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -46,23 +45,23 @@ class Args:
     seeds: tuple[int, ...] = (1,)
     """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 100_000
-    """environment steps per DQN run (the paper's budget is not stated; see README)"""
+    """environment steps per DQN run (the paper's budget is not stated; see docs/flappy.md)"""
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
-    workers: int = os.cpu_count() or 1
+    workers: int = runner.cpus()
     """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run"""
     fast: bool = False
     """fused Adam and a channels-last Q-network: faster, other rounding than the figures' runs"""
     demos: str = ""
-    """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (README, "Set-up")"""
+    """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (docs/engineering.md)"""
     plot_only: bool = False
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
     """rerun runs that already finished with the same settings"""
     launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: runner.Slurm = field(default_factory=runner.Slurm)
@@ -82,7 +81,7 @@ class Args:
     sigma: float = 0.02
     """sigma of the Gaussian reward, in fractions of the screen height (paper: 0.02)"""
     squared_error: bool = True
-    """the Gaussian of the squared error (--no-squared-error: of the error, as printed; README)"""
+    """the Gaussian of the squared error (--no-squared-error: of the error, as printed; docs/flappy.md)"""
     # behaviour cloning
     bc_epochs: int = 10
     """training epochs of behaviour cloning"""
@@ -92,7 +91,7 @@ class Args:
     learning_rate: float = 1e-4
     """Adam learning rate (Keras-FlappyBird: 1e-4)"""
     batch_size: int = 32
-    """replay minibatch (paper: 256, at 0.26 s an update on one core; see README)"""
+    """replay minibatch (paper: 256, at 0.26 s an update on one core; see docs/flappy.md)"""
     train_frequency: int = 4
     """environment steps between updates (paper: 1)"""
     buffer_size: int = 200_000
@@ -133,7 +132,7 @@ PRESETS = {
     "lab": dict(rewards=("game", "proposed"), n_demos=4, model_epochs=10, total_timesteps=6000,
                 learning_starts=1000, eval_every=3000, eval_episodes=3),
     "default": {},
-    # the printed psi, exp(-e / 2 sigma^2); its batch 256 a step would take 7 hours a run here (docs/flappy.md)
+    # the printed psi, exp(-e / 2 sigma^2); its batch 256 a step would take 7 hours a run (docs/flappy.md)
     "paper": dict(squared_error=False),
 }
 
@@ -875,8 +874,8 @@ def train_run(args, run):
     updates = []  # (td_loss, q_mean) of each update since the last evaluation
     first_step = 0
     seconds = 0.0  # of training before this process: sps counts them
-    # a stopped run resumes from its checkpoint, at the start of an episode (README, "Bad input and
-    # interrupted runs"): the same metrics.csv as a run that was never stopped
+    # a stopped run resumes from its checkpoint, at the start of an episode (docs/engineering.md, "Resume"):
+    # the same metrics.csv as a run that was never stopped
     nets = {"q_network": q_network, "target_network": target_network, "optimizer": optimizer}
     rngs = {"rng": rng, "action_space": env.action_space.np_random}
     resumed = runner.load_checkpoint(out, nets, rngs, rb)
@@ -1007,7 +1006,7 @@ def reference_levels(args):
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
-        torch.set_num_threads(os.cpu_count() or 1)
+        torch.set_num_threads(runner.cpus())
         cache = Path(args.run_dir) / "cache" / "flappy"
         demos, demo_key = expert_data(args, cache)
         if "bc" in args.rewards and "actions" not in demos:

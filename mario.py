@@ -5,11 +5,10 @@ Shaping", Section "Super Mario Bros.". `python mario.py` records 15 expert video
 search-based "players"), trains the internal model on the videos only, calibrates zeta from
 standing still, analyses the reward (reward_analysis.md), then trains A3C with four rewards
 (Δposition, Δscore, curiosity, proposed) and draws the paper's Mario figure. The real NES game
-comes from gym-super-mario-bros (Python 3.13 or newer). README.md explains the choices.
+comes from gym-super-mario-bros (Python 3.13 or newer). docs/mario.md explains the choices.
 """
 
 import json
-import os
 import signal
 import sys
 import time
@@ -39,8 +38,8 @@ CURVES = get_args(Curve)
 @dataclass
 class Args:
     preset: runner.Preset = "default"
-    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
-    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
+    """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
+    README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "mario"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -48,23 +47,23 @@ class Args:
     seeds: tuple[int, ...] = (1, 2)
     """seeds; each (reward, seed) is one A3C run"""
     total_timesteps: int = 40_000
-    """agent steps per A3C run, all workers together (paper: millions; see README)"""
+    """agent steps per A3C run, all workers together (paper: millions; see docs/mario.md)"""
     run_dir: str = "runs"
     """folder for runs, cached videos and models"""
-    workers: int = os.cpu_count() or 1
+    workers: int = runner.cpus()
     """A3C worker processes per run (one thread each); runs go one after another"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the internal model's reward runs in the workers"""
     fast: bool = False
     """the workers' 3D-CNN reward in bfloat16 (autocast): about 5x faster on CPUs with AMX, e within 0.1 %"""
     demos: str = ""
-    """gameplay videos of 1-1 instead of the generated ones: .npz, .gif or .mp4 (README, "Set-up")"""
+    """gameplay videos of 1-1 instead of the generated ones: .npz, .gif or .mp4 (docs/engineering.md)"""
     plot_only: bool = False
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
     """rerun runs that already finished with the same settings"""
     launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: runner.Slurm = field(default_factory=runner.Slurm)
@@ -83,7 +82,7 @@ class Args:
     search_budget: int = 6000
     """agent steps a player may spend searching (with save states) for one video"""
     demo_skip: int = 1
-    """video frames between consecutive demonstration states: 1 for the generated videos (README)"""
+    """video frames between consecutive demonstration states: 1 for the generated videos (docs/mario.md)"""
     # internal model
     model_filters: int = 32
     """filters of each 3-D conv layer (paper: 32)"""
@@ -161,7 +160,7 @@ def require_mario():
     """gym-super-mario-bros >= 9 (Gymnasium API, ROM inside the wheel) needs Python >= 3.13."""
     if sys.version_info < (3, 13):
         raise SystemExit(f"error: mario.py needs Python 3.13 or newer for gym-super-mario-bros >= 9 (this is "
-                         f"{sys.version.split()[0]}); see README.md, Super Mario Bros., for the set-up")
+                         f"{sys.version.split()[0]}); see docs/mario.md for the set-up")
     try:
         import gym_super_mario_bros
         from nes_py.wrappers import JoypadSpace
@@ -473,7 +472,7 @@ class VideoReward:
         self.bfloat16 = bfloat16  # --fast
         self.device_type = next(theta.parameters()).device.type  # autocast's
         # channels-last weights: oneDNN's Conv3d is about 1.7x faster on them here, the errors the same
-        # (README, "Where a run's time goes")
+        # (benchmarks/README.md, "Where a run's time goes")
         self.theta = theta.to(memory_format=torch.channels_last_3d)
         self.zeta = zeta
         self.reference = None if reference is None else reference.to(memory_format=torch.channels_last_3d)
@@ -907,8 +906,8 @@ def train_run(args, run, bar=None):
     shared = ActorCritic(run.reward == "curiosity").share_memory()
     state = shared_adam_state(shared)
     counter = ctx.Value("l", 0)
-    # a stopped run resumes from the shared model and Adam of its last evaluation (README, "Bad input and
-    # interrupted runs"); the workers' emulators start the level again
+    # a stopped run resumes from the shared model and Adam of its last evaluation (docs/engineering.md,
+    # "Resume"); the workers' emulators start the level again
     resumed = runner.load_checkpoint(run.out, {"model": shared}, {})
     if resumed:
         for s, saved in zip(state, resumed[1]["adam"]):
@@ -989,7 +988,7 @@ def main(args):
         require_mario()  # on an older Python: one line, before anything is written
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
-        torch.set_num_threads(os.cpu_count() or 1)
+        torch.set_num_threads(runner.cpus())
         signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
         models, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
         if args.plot_reward:

@@ -3,11 +3,10 @@
 Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for
 Reward Shaping", Section "Reacher" and its figure "Performance of RL for reacher".
 `python reacher.py` trains every curve of that figure and writes
-runs/reacher/figure.png and runs/reacher/summary.md; README.md explains the curves.
+runs/reacher/figure.png and runs/reacher/summary.md; docs/reacher.md explains the curves.
 """
 
 import copy
-import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,13 +37,13 @@ NEEDS_ACTIONS = {"pm", "bc"}  # the only curves that read the expert's actions
 
 
 # ---------------------------------------------------------------------------
-# Args (README, "Deviations", says why a default differs from the paper)
+# Args (docs/reacher.md, "Deviations", says why a default differs from the paper)
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
     preset: runner.Preset = "default"
-    """settings to start from, any other flag overrides them: smoke (seconds: what the tests run), lab (minutes:
-    README, "Lab"), default (the figure), paper (the paper's settings where this script deviates)"""
+    """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
+    README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "reacher"
     """experiment name: outputs go to <run-dir>/<exp-name>/"""
     rewards: tuple[Curve | Literal["all"], ...] = ("all",)
@@ -55,7 +54,7 @@ class Args:
     """environment steps per RL run (the paper does not state its budget)"""
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
-    workers: int = os.cpu_count() or 1
+    workers: int = runner.cpus()
     """how many runs in parallel (one process and one core each)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run (they are small: cpu is usually fastest)"""
@@ -68,7 +67,7 @@ class Args:
     force: bool = False
     """rerun runs that already finished with the same settings"""
     launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (README, "On a cluster")"""
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: runner.Slurm = field(default_factory=runner.Slurm)
@@ -511,7 +510,8 @@ class ShapedReward(gym.Wrapper):
     """Replaces the env's reward by one curve's r_t; keeps the agent's own recent states (the model's window).
 
     `c` divides the model error inside tanh (paper: c = 1; --calibrate: the median error of uniformly random
-    actions, README "Deviations"). The contrast curve also reads theta_0 and sigma^2. info["model_error"]: e.
+    actions: docs/reacher.md, "Deviations"). The contrast curve also reads theta_0 and sigma^2.
+    info["model_error"]: e.
     """
 
     def __init__(self, env, name, args, model=None, c=1.0, reference=None, sigma2=1.0):
@@ -797,8 +797,8 @@ def train_run(args, run):
     updates = []  # (critic_loss, actor_loss, q_mean) of each update since the last evaluation
     first_step = 0
     seconds = 0.0  # of training before this process: sps counts them
-    # a stopped run resumes from its checkpoint, at the start of an episode (README, "Bad input and
-    # interrupted runs"): the same metrics.csv as a run that was never stopped
+    # a stopped run resumes from its checkpoint, at the start of an episode (docs/engineering.md, "Resume"):
+    # the same metrics.csv as a run that was never stopped
     nets = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
             "actor_opt": actor_opt, "critic_opt": critic_opt}
     rngs = {"rng": rng, "action_space": env.action_space.np_random}
@@ -928,7 +928,7 @@ def save_gif(actor, args, device, path):
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     if not args.plot_only:
-        torch.set_num_threads(os.cpu_count() or 1)
+        torch.set_num_threads(runner.cpus())
         paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", set(args.rewards))
         models = calibrated(args, paths)
         analyse_rewards(args, models, exp_dir)

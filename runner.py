@@ -143,6 +143,15 @@ class Run:
     calibration: dict = dataclasses.field(default_factory=dict)
 
 
+def cpus():
+    """How many CPUs this process may use: its affinity mask (a container, `taskset`, a test worker pinned
+    to one core), or SLURM's --cpus-per-task where that is set. os.cpu_count() counts the machine's, and
+    torch threads beyond the CPUs one really has spin against each other."""
+    count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    return min(count, int(slurm)) if slurm.isdigit() and int(slurm) > 0 else count
+
+
 def pick_device(name):
     """auto, cpu or cuda (Args refuses cuda where there is none)."""
     return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
@@ -152,7 +161,7 @@ def pick_device(name):
 def native_lstm(on=True):
     """With `on` (--fast), ATen's own LSTM in place of oneDNN's: faster for the one window a step of a
     reward (oneDNN reorders the weights at every call), slower for training batches; it rounds
-    differently (README, "Where a run's time goes")."""
+    differently (benchmarks/README.md, "Where a run's time goes")."""
     enabled = torch.backends.mkldnn.enabled
     torch.backends.mkldnn.enabled = enabled and not on
     try:
@@ -466,7 +475,7 @@ def _stop(pool):
 
 
 # ---------------------------------------------------------------------------
-# On a cluster: the runs of a command as one SLURM job array, through submitit (README, "On a cluster")
+# On a cluster: the runs of a command as one SLURM job array, through submitit (docs/engineering.md)
 # ---------------------------------------------------------------------------
 @dataclasses.dataclass
 class Slurm:
@@ -691,7 +700,8 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
                     ax.plot(steps, seed_scores, lw=0.7, alpha=0.6, color=line.get_color())
         per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
         interval = f"{ci[-1]:.4f}" if len(scores) > 1 else "—"  # one seed has no interval
-        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
+        label = labels.get(name, name)
+        rows.append(f"| {label} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
     for label, value in levels.items():
         ax.axhline(value, color="gray", ls=":", lw=1)
         ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",

@@ -259,7 +259,7 @@ def test_standing_still_at_the_start_earns_about_nothing_after_calibration(small
 @pytest.mark.xfail(
     strict=True,
     reason="measured, not reproduced: the model predicts a still screen better than expert "
-    "play, so the hinge calibrated on standing still pays expert play almost nothing (README)",
+    "play, so the hinge calibrated on standing still pays expert play almost nothing (docs/mario.md)",
 )
 @pytest.mark.slow
 def test_the_reward_ranks_held_out_expert_play_above_random_play(small_analysis):
@@ -273,7 +273,7 @@ def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_sti
     print(
         {k: contrast[k] for k in ("expert_mean", "random_mean", "auc_ties_half", "standing_still_300_steps")}
     )
-    # a small, weak pair (the full-size one: README): still ranked the right way round, where the
+    # a small, weak pair (the full-size one: docs/mario.md): still ranked the right way round, where the
     # hinge's strict AUC is about 0 and the naive reward pays standing still about 1 a step
     assert contrast["auc_ties_half"] > 0.6 and contrast["expert_mean"] > contrast["random_mean"]
     assert abs(contrast["standing_still_300_steps"]) / 300 < 0.05  # the reward lies in [-1, 1]

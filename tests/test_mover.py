@@ -216,7 +216,7 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little
         f"{still.mean():.4f}"
     )
     assert common.auc(expert, random_play) > 0.7  # chance: 0.5
-    # the paper's reward (10) pays doing nothing about half of what the expert earns (README)
+    # the paper's reward (10) pays doing nothing about half of what the expert earns (docs/mover.md)
     assert still.mean() < 0.2 * expert.mean()
     # the same reward as a picture: over a grid of commands, the demonstrator's scores in the upper half
     maps = mover.reward_maps(args, models, tmp_path)

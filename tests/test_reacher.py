@@ -296,8 +296,8 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
         f"contrast: expert {expert.mean():.3f}, random median {np.median(random_play):.3f}, still "
         f"{still.mean():.4f}"
     )
-    assert common.auc(expert, random_play) > 0.75  # chance: 0.5; with the velocity-free input 0.07 (README)
-    # doing nothing earns no more than random play (the paper's reward pays it far more: README)
+    assert common.auc(expert, random_play) > 0.75  # chance: 0.5; with the velocity-free input 0.07 (docs/reacher.md)
+    # doing nothing earns no more than random play (the paper's reward pays it far more: docs/reacher.md)
     assert still.mean() <= np.median(random_play) + 0.01 * (expert.mean() - np.median(random_play))
     assert "| contrast, as trained" in (tmp_path / "reward_analysis.md").read_text()
     # the same reward as a picture: over a grid of actions, the expert's scores in the upper half

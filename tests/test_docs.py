@@ -1,0 +1,42 @@
+"""The README and the docs a reader follows: short enough to read, every link lands, nothing points outside."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def anchors(page):
+    """GitHub's anchors of a page's headings: lower case, punctuation dropped, spaces to hyphens."""
+    heads = re.findall(r"^#+ (.*)$", page.read_text(), flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in heads}
+
+
+def test_the_readme_fits_in_15_kb():
+    assert len((ROOT / "README.md").read_bytes()) <= 15_000
+
+
+def test_every_relative_link_lands_on_a_file_and_heading():
+    broken = []
+    for page in PAGES:
+        for target in LINK.findall(page.read_text()):
+            if target.startswith(("http://", "https://", "mailto:")):
+                continue
+            path, _, anchor = target.partition("#")
+            dest = (page.parent / path).resolve() if path else page
+            if not dest.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target}")
+            elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
+    assert not broken, broken
+
+
+def test_nothing_in_the_repository_points_outside_it():
+    files = [p for p in ROOT.rglob("*") if p.is_file() and p.suffix in {".md", ".py", ".txt", ".ini"}
+             and not any(part.startswith(".") or part in {"runs", "__pycache__"} for part in p.relative_to(ROOT).parts)]
+    outside = re.compile(r"\.\./shared|/work/|/root/|shared/notes")
+    hits = [f"{p.relative_to(ROOT)}:{n}" for p in files for n, line in enumerate(p.read_text().splitlines(), 1)
+            if outside.search(line) and p.name != "test_docs.py"]
+    assert not hits, hits
