@@ -127,7 +127,7 @@ class Args:
 
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
 PRESETS = {
-    "smoke": dict(total_timesteps=200, learning_starts=100, eval_every=100, eval_episodes=1, episode_len=80,
+    "smoke": dict(total_timesteps=200, learning_starts=150, eval_every=100, eval_episodes=1, episode_len=80,
                   n_demos=2, model_epochs=1, bc_epochs=1, batch_size=8),
     "lab": dict(rewards=("game", "proposed"), n_demos=4, model_epochs=10, total_timesteps=6000,
                 learning_starts=1000, eval_every=3000, eval_episodes=3),

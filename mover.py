@@ -127,7 +127,7 @@ class Args:
 
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
 PRESETS = {
-    "smoke": dict(total_timesteps=200, learning_starts=100, eval_every=100, eval_episodes=1, n_demos=20,
+    "smoke": dict(total_timesteps=200, learning_starts=150, eval_every=100, eval_episodes=1, n_demos=20,
                   model_epochs=1, episode_len=100),
     "lab": dict(rewards=("dense", "proposed"), seeds=(1, 2), total_timesteps=20_000, n_demos=400),
     "default": {},

@@ -131,7 +131,7 @@ class Args:
 
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
 PRESETS = {
-    "smoke": dict(total_timesteps=200, learning_starts=100, eval_every=100, eval_episodes=1, episode_len=60,
+    "smoke": dict(total_timesteps=200, learning_starts=150, eval_every=100, eval_episodes=1, episode_len=60,
                   n_demos=20, model_epochs=1),
     "lab": dict(rewards=("dense", "sparse", "proposed"), total_timesteps=10_000, n_demos=200),
     "default": {},

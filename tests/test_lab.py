@@ -37,7 +37,7 @@ def test_the_handout_has_five_or_six_exercises_each_with_a_command_a_file_and_an
     assert 5 <= len(exercises()) <= 7
     for title, commands, files, _ in exercises():
         assert commands and files, title
-    assert HANDOUT.count("<details>") == len(exercises())
+    assert HANDOUT.count("<details><summary>Answer") == len(exercises())
 
 
 @pytest.mark.parametrize("title, commands, files, edit", exercises(), ids=[e[0][:40] for e in exercises()])
