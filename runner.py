@@ -38,17 +38,15 @@ import common
 # Command line: each script's `Args` dataclass, parsed by tyro (CleanRL's convention), and a Run
 # ---------------------------------------------------------------------------
 Preset = Literal["smoke", "lab", "default", "paper"]
-PRESETS = get_args(Preset)
+PRESET_NAMES = get_args(Preset)
 
 
 def preset_args(cls, presets, name):
     """The Args a preset starts from: the script's defaults with that preset's settings in place (README,
     "Presets"); every preset but `default` writes to its own experiment folder, <exp-name>_<preset>."""
-    if name not in PRESETS:
-        raise ValueError(f"--preset {name}: choose one of {', '.join(PRESETS)}")
-    changes = presets.get(name, {})
+    changes = presets[name]
     if name != "default":
-        changes = {"exp_name": f"{cls().exp_name}_{name}", **changes}
+        changes = {"exp_name": f"{cls.exp_name}_{name}", **changes}
     return cls(preset=name, **changes)
 
 
@@ -67,8 +65,8 @@ def parse_args(cls, presets, argv):
     """Args from a command line, starting from the settings of its --preset: any other flag overrides them."""
     description = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
     name = preset_in(argv)
-    if name not in PRESETS:  # the default is built from it before tyro reads the line
-        print(f"error: --preset {name}: choose one of {', '.join(PRESETS)}", file=sys.stderr)
+    if name not in PRESET_NAMES:  # the default is built from it before tyro reads the line
+        print(f"error: --preset {name}: choose one of {', '.join(PRESET_NAMES)}", file=sys.stderr)
         raise SystemExit(2)
     default = preset_args(cls, presets, name)
     return tyro.cli(cls, args=argv, default=default, description=description)  # a bad value: exit 2

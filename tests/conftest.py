@@ -39,6 +39,25 @@ def repo_root():
 
 
 @pytest.fixture
+def smoke_run(repo_root, tmp_path):
+    """smoke_run(module): `python <script>.py --preset smoke` in a subprocess, one worker; it must end with
+    exit 0. Returns the experiment folder and each curve's metrics (seed 1), for the test's own checks."""
+    import subprocess
+
+    import runner
+
+    def run(module):
+        script = Path(module.__file__).name
+        out = subprocess.run([sys.executable, script, "--preset", "smoke", "--workers", "1", "--run-dir",
+                              str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        exp = tmp_path / f"{Path(script).stem}_smoke"
+        return exp, {name: runner.read_metrics(exp / name / "seed1" / "metrics.csv") for name in module.CURVES}
+
+    return run
+
+
+@pytest.fixture
 def assert_resumes_identically(monkeypatch, capsys):
     """check(train_run, args, reward, tmp_path): a run stopped as a kill would at the worst moment (its
     second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first

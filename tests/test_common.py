@@ -248,7 +248,7 @@ SCRIPTS = ("reacher", "mover", "flappy", "mario")
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp_path):
     module = __import__(script)
-    assert set(module.PRESETS) == set(runner.PRESETS)
+    assert set(module.PRESETS) == set(runner.PRESET_NAMES)
     figure = runner.parse_args(module.Args, module.PRESETS, [])
     assert figure == module.Args() and figure.exp_name == script  # `python reacher.py`: the figure's settings
     assert runner.settings(figure, set()) == runner.settings(module.Args(), set())  # no new key in config.json

@@ -369,12 +369,9 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
 
 
-def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
-    out = run_cli("--preset", "smoke", "--workers", "1", "--run-dir", str(tmp_path), cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "flappy_smoke"
-    for name in flappy.CURVES:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
+    exp, curves = smoke_run(flappy)
+    for name, metrics in curves.items():
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
     assert "| proposed (13)" in (exp / "reward_analysis.md").read_text()
     assert "| game reward (12) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000

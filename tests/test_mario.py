@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 import common
-import runner
 from conftest import HAVE_GAME, needs_game
 import mario
 
@@ -281,13 +280,9 @@ def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_sti
 
 
 @needs_game
-def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
-    out = subprocess.run([sys.executable, "mario.py", "--preset", "smoke", "--workers", "1", "--run-dir",
-                          str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "mario_smoke"
-    for name in mario.CURVES:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
+    exp, curves = smoke_run(mario)
+    for metrics in curves.values():
         assert list(metrics["step"]) == [0, 10, 20] and (metrics["score"] >= 40).all()  # Mario starts at x = 40
     assert "| proposed (17) max(0, -e + zeta)" in (exp / "reward_analysis.md").read_text()
     assert (exp / "reward_series.png").stat().st_size > 10_000 and (exp / "figure.png").stat().st_size > 10_000

@@ -232,13 +232,9 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     assert_resumes_identically(mover.train_run, args, "dense", tmp_path)
 
 
-def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
-    out = subprocess.run([sys.executable, "mover.py", "--preset", "smoke", "--workers", "1", "--run-dir",
-                          str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "mover_smoke"
-    for name in mover.CURVES:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
+    exp, curves = smoke_run(mover)
+    for metrics in curves.values():
         assert len(metrics["step"]) == 2 and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
     assert "| proposed, next state (10)" in (exp / "reward_analysis.md").read_text()
     assert "| dense (9) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000

@@ -307,12 +307,9 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
     assert np.median(ranks) >= 0.5 and (tmp_path / "reward_maps.png").stat().st_size > 10_000
 
 
-def test_the_smoke_preset_runs_every_curve_end_to_end(repo_root, tmp_path):
-    out = run_cli("--preset", "smoke", "--workers", "1", "--run-dir", str(tmp_path), cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "reacher_smoke"
-    for name in reacher.CURVES:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
+    exp, curves = smoke_run(reacher)
+    for name, metrics in curves.items():
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert "| proposed (8), as trained" in (exp / "reward_analysis.md").read_text()
     assert "| proposed (8) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
