@@ -128,7 +128,7 @@ LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curios
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
 PRESETS = {
     "smoke": dict(rollout_len=10, episode_len=60, n_videos=2, search_budget=100, model_filters=4,
-                  model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=10),
+                  model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=20),
     # 4 videos (3 to train on), 16 filters, 3 epochs: the analysis and a start of A3C within 5 minutes
     "lab": dict(rewards=("position", "proposed", "contrast"), seeds=(1,), n_videos=4, model_filters=16,
                 model_epochs=3, random_episodes=2, total_timesteps=1000, eval_every=500),
@@ -897,10 +897,19 @@ def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, r
         stop.set()
 
 
+def a3c_context():
+    """New processes fork from one server process that imported torch and the game once, not from this
+    process, whose threads a fork would copy in a bad state: one starts in 0.02 s, not the 2-4 s of
+    importing torch again. (Its own imports are quick then.)"""
+    ctx = torch.multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["torch", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
+    return ctx
+
+
 def train_run(args, run, bar=None):
     """One (reward, seed) A3C run: `workers` Hogwild processes and the evaluator. Ctrl-C or an
     error in any of them stops them all (no orphans); the evaluated rows stay on disk."""
-    ctx = torch.multiprocessing.get_context("spawn")
+    ctx = a3c_context()
     runner.one_blas_thread_per_child()
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()

@@ -16,6 +16,7 @@ import importlib
 import json
 import math
 import multiprocessing as mp
+import multiprocessing.forkserver  # noqa: F401 (mp.forkserver, init_worker)
 import os
 import shlex
 import signal
@@ -400,6 +401,13 @@ def init_worker(queue=None):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
+    # started by a forkserver (mario.py), the parent is that server, which lives while any process holds
+    # its "alive" pipe, and each child is given one: closed here, the server ends with the script that
+    # started it, and this process with the server
+    alive = getattr(mp.forkserver._forkserver, "_forkserver_alive_fd", None)
+    if alive is not None:
+        os.close(alive)
+        mp.forkserver._forkserver._forkserver_alive_fd = None
 
 
 def sigterm_as_interrupt(*_):

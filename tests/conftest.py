@@ -1,9 +1,14 @@
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
-import pytest
-import torch
+# two test files run at once on two cores, and a script's torch threads busy-wait for the other's
+# (benchmarks/threads.py): they sleep instead, which changes no number. Read when torch loads: first.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)

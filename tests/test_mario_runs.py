@@ -122,6 +122,27 @@ def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_e
     assert rows["snapshot_step"][len(kept)] >= checkpoint["values"]["counter"]  # the shared model went on
 
 
+@needs_game
+def test_a_hard_kill_of_the_script_leaves_no_process_behind(repo_root, tiny_dir):
+    """kill -9 gives the script no chance to stop anything: its forkserver, workers and evaluator must end
+    by themselves (the workers hold no pipe that keeps the server alive; they die with it)."""
+    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "killed",
+            "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
+    partial = tiny_dir / "killed" / "position" / "seed1" / "metrics.partial.csv"
+    proc = subprocess.Popen(argv, cwd=repo_root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) < 3):
+        time.sleep(0.5)
+    assert len(_group(proc.pid)) >= 4  # the script, the server, two workers and the evaluator
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 15
+    while _group(proc.pid) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not _group(proc.pid), [Path(f"/proc/{pid}/cmdline").read_bytes()[:200] for pid in _group(proc.pid)]
+
+
 def _group(pgid):
     """The processes of a process group (Linux /proc)."""
     members = []
