@@ -668,7 +668,7 @@ def make_env(args, run=None):
     else:
         model = load_internal_model(run.model) if run.reward == "proposed" else None
         env = ShapedReward(env, run.reward, args, model)
-    return gym.wrappers.RecordEpisodeStatistics(env)
+    return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
 
 def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
@@ -847,50 +847,31 @@ def q_networks(args, device):
     return q_network, target_network, optimizer
 
 
+METRICS = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
+
+
 def train_run(args, run):
     """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
-    out = Path(run.out)
     device = runner.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    columns = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        log = runner.MetricsLog(out, columns)
         policy = train_bc(read_cached_videos(run.model), args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
-        log.log(step=0, score=score, pipes=pipes, epsilon=0.0)
-        log.finish()
-        return
+        return runner.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
 
     env = make_env(args, run)
     env.action_space.seed(run.seed)
     q_network, target_network, optimizer = q_networks(args, device)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
+    stats = runner.LoopStats(run.out, METRICS, ["td_loss", "q_mean"], args.eval_every)
+    checkpoint = runner.Checkpointer(stats, env, rb, q_network=q_network,
+                                     target_network=target_network, optimizer=optimizer, rng=rng)
 
     obs, _ = env.reset(seed=run.seed)
     rb.start(obs)
-    train_return = float("nan")
-    reward_sum = 0.0  # of the training rewards since the last evaluation
-    updates = []  # (td_loss, q_mean) of each update since the last evaluation
-    first_step = 0
-    seconds = 0.0  # of training before this process: sps counts them
-    # a stopped run resumes from its checkpoint, at the start of an episode (docs/engineering.md, "Resume"):
-    # the same metrics.csv as a run that was never stopped
-    nets = {"q_network": q_network, "target_network": target_network, "optimizer": optimizer}
-    rngs = {"rng": rng, "action_space": env.action_space.np_random}
-    resumed = runner.load_checkpoint(out, nets, rngs, rb)
-    if resumed:
-        first_step, saved = resumed
-        env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
-        obs, _ = env.reset()  # the episode that started at the checkpoint, started again (rb holds its frame)
-        train_return = saved["train_return"]
-        reward_sum = saved["reward_sum"]
-        updates = list(saved["updates"])
-        seconds = saved["seconds"]
-    log = runner.MetricsLog(out, columns, resume_step=first_step if resumed else None)
-    checkpoint_due = False
-    start = time.time() - seconds
-    for global_step in range(first_step, args.total_timesteps):
+    obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint (rb has obs)
+    for global_step in checkpoint.steps(first_step, args.total_timesteps):  # checkpoints at episode starts
         eps = epsilon(args, global_step)
         if rng.random() < eps:
             action = int(env.action_space.sample())
@@ -899,11 +880,9 @@ def train_run(args, run):
                 action = int(q_network(torch.as_tensor(obs, device=device)[None]).argmax(1)[0])
         next_obs, reward, terminated, truncated, info = env.step(action)
         rb.add(action, reward, next_obs, terminated)  # truncation bootstraps: only terminations are "done"
-        reward_sum += reward
+        stats.step(reward, info)
         obs = next_obs
         if terminated or truncated:
-            train_return = float(info["episode"]["r"])
-            reset_rng = runner.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             rb.start(obs)
 
@@ -916,29 +895,16 @@ def train_run(args, run):
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            updates.append(torch.stack([loss, q.mean()]).detach())
+            stats.update(loss, q.mean())
         if global_step % args.target_update == 0:
             target_network.load_state_dict(q_network.state_dict())
 
         if (global_step + 1) % args.eval_every == 0:
             score, pipes = evaluate(q_network, args, device)
-            losses = torch.stack(updates).mean(0).tolist() if updates else [float("nan")] * 2
-            log.log(step=global_step + 1, score=score, pipes=pipes, train_return=train_return, epsilon=eps,
-                    reward_mean=reward_sum / args.eval_every, td_loss=losses[0], q_mean=losses[1],
-                    sps=(global_step + 1) / (time.time() - start))
-            reward_sum = 0.0
-            updates = []
-            checkpoint_due = True
-            runner.report_progress(args.eval_every)
-        if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
-            runner.save_checkpoint(
-                out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
-                reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 2),
-                seconds=time.time() - start)
-            checkpoint_due = False
+            stats.log(global_step + 1, score=score, pipes=pipes, epsilon=eps)
     if args.gif:
-        save_gif(q_network, args, device, out / "policy.gif")
-    log.finish()
+        save_gif(q_network, args, device, Path(run.out) / "policy.gif")
+    stats.finish()
 
 
 # ---------------------------------------------------------------------------

@@ -643,7 +643,7 @@ def make_env(args, run=None):
     else:
         model = load_model(run.model) if run.model else None
         env = ShapedReward(env, run.reward, args, model, **run.calibration)
-    return gym.wrappers.RecordEpisodeStatistics(env)
+    return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
 
 def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
@@ -802,16 +802,17 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
+METRICS = ["step", "score", "steps_to_target", "collisions", "train_return", "reward_mean", "critic_loss",
+           "actor_loss", "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
+
+
 def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    out = Path(run.out)
     device = runner.pick_device(args.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     env = make_env(args, run)
     env.action_space.seed(run.seed)
-    columns = ["step", "score", "steps_to_target", "collisions", "train_return", "reward_mean", "critic_loss",
-               "actor_loss", "q_mean", "sps"]
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim).to(device)
@@ -825,31 +826,14 @@ def train_run(args, run):
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
+    stats = runner.LoopStats(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every)
+    checkpoint = runner.Checkpointer(stats, env, rb, actor=actor, critic=critic, actor_opt=actor_opt,
+                                     critic_opt=critic_opt, actor_target=actor_target,
+                                     critic_target=critic_target, rng=rng)
 
     obs, _ = env.reset(seed=run.seed)
-    train_return = float("nan")
-    reward_sum = 0.0  # of the training rewards since the last evaluation
-    updates = []  # (critic_loss, actor_loss, q_mean) of each update since the last evaluation
-    first_step = 0
-    seconds = 0.0  # of training before this process: sps counts them
-    # a stopped run resumes from its checkpoint, at the start of an episode (docs/engineering.md, "Resume"):
-    # the same metrics.csv as a run that was never stopped
-    nets = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
-            "actor_opt": actor_opt, "critic_opt": critic_opt}
-    rngs = {"rng": rng, "action_space": env.action_space.np_random}
-    resumed = runner.load_checkpoint(out, nets, rngs, rb)
-    if resumed:
-        first_step, saved = resumed
-        env.unwrapped.np_random.bit_generator.state = saved["reset_rng"]
-        obs, _ = env.reset()  # the episode that started at the checkpoint, started again
-        train_return = saved["train_return"]
-        reward_sum = saved["reward_sum"]
-        updates = list(saved["updates"])
-        seconds = saved["seconds"]
-    log = runner.MetricsLog(out, columns, resume_step=first_step if resumed else None)
-    checkpoint_due = False
-    start = time.time() - seconds
-    for global_step in range(first_step, args.total_timesteps):
+    obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint
+    for global_step in checkpoint.steps(first_step, args.total_timesteps):  # checkpoints at episode starts
         if global_step < args.learning_starts:
             action = env.action_space.sample()
         else:
@@ -859,11 +843,9 @@ def train_run(args, run):
         next_obs, reward, terminated, truncated, info = env.step(action)
         # truncation bootstraps: only terminations are "done"
         rb.add(obs, next_obs, action, reward, terminated)
-        reward_sum += reward
+        stats.step(reward, info)
         obs = next_obs
         if terminated or truncated:
-            train_return = float(info["episode"]["r"])
-            reset_rng = runner.rng_state(env.unwrapped.np_random)  # what this reset draws from
             obs, _ = env.reset()
             noise.reset()
 
@@ -885,28 +867,14 @@ def train_run(args, run):
                 for net, target in ((actor, actor_target), (critic, critic_target)):
                     for p, tp in zip(net.parameters(), target.parameters()):
                         tp.lerp_(p, args.tau)
-            updates.append(torch.stack([critic_loss, actor_loss, q.mean()]).detach())
+            stats.update(critic_loss, actor_loss, q.mean())
 
         if (global_step + 1) % args.eval_every == 0:
             score, steps, collisions = evaluate(actor, args, device)
-            losses = torch.stack(updates).mean(0).tolist() if updates else [float("nan")] * 3
-            log.log(step=global_step + 1, score=score, steps_to_target=steps, collisions=collisions,
-                    train_return=train_return, reward_mean=reward_sum / args.eval_every,
-                    critic_loss=losses[0], actor_loss=losses[1], q_mean=losses[2],
-                    sps=(global_step + 1) / (time.time() - start))
-            reward_sum = 0.0
-            updates = []
-            checkpoint_due = True
-            runner.report_progress(args.eval_every)
-        if checkpoint_due and (terminated or truncated):  # the first episode start after an evaluation
-            runner.save_checkpoint(
-                out, global_step + 1, nets, rngs, rb, reset_rng=reset_rng, train_return=train_return,
-                reward_sum=reward_sum, updates=torch.stack(updates) if updates else torch.zeros(0, 3),
-                seconds=time.time() - start)
-            checkpoint_due = False
+            stats.log(global_step + 1, score=score, steps_to_target=steps, collisions=collisions)
     if args.gif:
-        save_gif(actor, args, device, out / "policy.gif")
-    log.finish()
+        save_gif(actor, args, device, Path(run.out) / "policy.gif")
+    stats.finish()
 
 
 # ---------------------------------------------------------------------------

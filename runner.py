@@ -21,12 +21,14 @@ import os
 import shlex
 import signal
 import sys
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from queue import Empty
 from typing import Literal, get_args
 
+import gymnasium as gym
 import numpy as np
 import torch
 import tyro
@@ -216,6 +218,13 @@ class MetricsLog:
         remove_checkpoint(self.dir)  # a finished run does not resume
 
 
+def log_once(out, columns, **row):
+    """The metrics.csv of a run that is one row (behaviour cloning: its policy, evaluated once)."""
+    log = MetricsLog(out, columns)
+    log.log(**row)
+    log.finish()
+
+
 def _write_rows(path, rows):
     with open(path, "w", newline="") as fh:
         csv.writer(fh).writerows(rows)
@@ -285,6 +294,122 @@ def load_checkpoint(out, modules, rngs, replay=None):
         vars(replay).update(state["replay"])
     print(f"{out}: resumed from step {state['step']} (its checkpoint)")
     return state["step"], state["values"]
+
+
+class LoopStats:
+    """A DDPG or DQN run's metrics.csv: a row at each evaluation, with what the training did since the row
+    before: the return of the last finished episode, the mean training reward a step, the mean of each
+    update's `losses` (named) and steps a second. The loop gives it each step's reward and info, each
+    update's losses, and each evaluation's scores (log)."""
+
+    def __init__(self, out, columns, losses, every):
+        self.out = out
+        self.columns = columns
+        self.losses = list(losses)
+        self.every = every  # steps between rows
+        self.train_return = float("nan")
+        self.reward_sum = 0.0
+        self.updates = []
+        self.start = time.time()
+        self.rows = 0  # rows written so far: a Checkpointer saves at the first episode start after one
+        self.metrics = None
+
+    def open(self, resume_step=None):
+        """Start metrics.partial.csv, keeping its rows up to `resume_step` (Checkpointer.resume)."""
+        self.metrics = MetricsLog(self.out, self.columns, resume_step=resume_step)
+
+    def step(self, reward, info):
+        self.reward_sum += reward
+        if "episode" in info:  # gymnasium's RecordEpisodeStatistics, at an episode's end
+            self.train_return = float(info["episode"]["r"])
+
+    def update(self, *losses):
+        self.updates.append(torch.stack(losses).detach())
+
+    def log(self, step, **evaluation):
+        """The row of the evaluation at `step`; the next interval starts."""
+        nan = [float("nan")] * len(self.losses)
+        means = torch.stack(self.updates).mean(0).tolist() if self.updates else nan
+        self.metrics.log(step=step, **evaluation, train_return=self.train_return,
+                         reward_mean=self.reward_sum / self.every, **dict(zip(self.losses, means)),
+                         sps=step / (time.time() - self.start))
+        self.reward_sum = 0.0
+        self.updates = []
+        self.rows += 1
+        report_progress(self.every)
+
+    def finish(self):
+        self.metrics.finish()
+
+    def state(self):
+        updates = torch.stack(self.updates) if self.updates else torch.zeros(0, len(self.losses))
+        return dict(train_return=self.train_return, reward_sum=self.reward_sum, updates=updates,
+                    seconds=time.time() - self.start)
+
+    def load(self, values):
+        self.train_return = values["train_return"]
+        self.reward_sum = values["reward_sum"]
+        self.updates = list(values["updates"])
+        self.start = time.time() - values["seconds"]  # sps counts the training before this process
+
+
+class ResetRNG(gym.Wrapper):
+    """Counts the env's resets and keeps its RNG state from before the last one without a seed: a run
+    checkpointed at an episode start resumes by doing that reset again (Checkpointer)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.resets = 0
+        self.rng_before_reset = None
+
+    def reset(self, *, seed=None, options=None):
+        if seed is None:
+            self.rng_before_reset = rng_state(self.unwrapped.np_random)
+        self.resets += 1
+        return self.env.reset(seed=seed, options=options)
+
+
+class Checkpointer:
+    """A DDPG or DQN run's resume (docs/engineering.md, "Resume"). The loop runs over its steps(); before
+    the first episode start after a metrics row, it saves the run (save_checkpoint): the `named` networks,
+    optimizers and numpy Generators, the env's action-space RNG and its RNG before that reset, the replay
+    memory's new slots and the LoopStats. The same command resumes from there, with the metrics.csv of a
+    run that was never stopped."""
+
+    def __init__(self, stats, env, replay, **named):
+        self.out = stats.out
+        self.stats = stats
+        self.env = env  # made with ResetRNG outermost
+        self.replay = replay
+        self.modules = {k: v for k, v in named.items() if not isinstance(v, np.random.Generator)}
+        self.rngs = {k: v for k, v in named.items() if isinstance(v, np.random.Generator)}
+        self.rngs["action_space"] = env.action_space.np_random
+        self.rows = 0  # the stats' rows at the last checkpoint
+
+    def resume(self, obs):
+        """(obs, first step): the episode that started at the checkpoint, started again, and its step, or
+        (obs, 0) where there is no usable checkpoint. Opens the stats' metrics file."""
+        resumed = load_checkpoint(self.out, self.modules, self.rngs, self.replay)
+        self.stats.open(resumed[0] if resumed else None)
+        if not resumed:
+            return obs, 0
+        step, values = resumed
+        self.stats.load(values)
+        self.env.unwrapped.np_random.bit_generator.state = values["reset_rng"]
+        return self.env.reset()[0], step
+
+    def steps(self, first, last):
+        """range(first, last), saving a checkpoint before the step that starts an episode, the first one
+        after a metrics row."""
+        resets = self.env.resets
+        for step in range(first, last):
+            if self.env.resets != resets:  # the step before ended an episode: this one is the next's first
+                resets = self.env.resets
+                if self.stats.rows > self.rows:
+                    save_checkpoint(self.out, step, self.modules, self.rngs, self.replay,
+                                    reset_rng=self.env.rng_before_reset, **self.stats.state())
+                    self.rows = self.stats.rows
+            yield step
 
 
 def remove_checkpoint(out):
