@@ -46,29 +46,8 @@ class Args:
     """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 100_000
     """environment steps per DQN run (the paper's budget is not stated; see docs/flappy.md)"""
-    run_dir: str = "runs"
-    """folder for runs, cached demos and models"""
-    workers: int = runner.cpus()
-    """how many runs in parallel (one process and one core each)"""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """where the networks run"""
-    fast: bool = False
-    """fused Adam and a channels-last Q-network: faster, other rounding than the figures' runs"""
     demos: str = ""
     """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (docs/engineering.md)"""
-    plot_only: bool = False
-    """only gather finished runs into figure.png and summary.md"""
-    force: bool = False
-    """rerun runs that already finished with the same settings"""
-    launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
-    wait: bool = False
-    """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: runner.Slurm = field(default_factory=runner.Slurm)
-    gif: bool = False
-    """save a GIF of each trained greedy policy (the game frames) next to its metrics.csv"""
-    plot_reward: bool = False
-    """write the reward analysis and reward_series.png (each reward of flap and no flap), then exit: no RL"""
     # environment
     episode_len: int = 1000
     """steps per episode at most (paper: 1000)"""
@@ -111,6 +90,8 @@ class Args:
     """environment steps between greedy evaluations"""
     eval_episodes: int = 10
     """fixed-seed episodes per evaluation"""
+    job: runner.Job = field(default_factory=runner.RunOptions)
+    """how the runs are run (runner.RunOptions): the same flags in every script"""
 
     def __post_init__(self):
         runner.check_args(self, CURVES)
@@ -136,8 +117,6 @@ PRESETS = {
     "paper": dict(squared_error=False),
 }
 
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
-               "plot_only", "force", "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------
@@ -839,10 +818,10 @@ def q_networks(args, device):
     q_network = QNetwork().to(device)
     target_network = QNetwork().to(device)
     target_network.load_state_dict(q_network.state_dict())
-    if args.fast:
+    if args.job.fast:
         q_network.to(memory_format=torch.channels_last)
         target_network.to(memory_format=torch.channels_last)
-    kind = {"fused": True} if args.fast else {"foreach": True}
+    kind = {"fused": True} if args.job.fast else {"foreach": True}
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, **kind)
     return q_network, target_network, optimizer
 
@@ -852,7 +831,7 @@ METRICS = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "
 
 def train_run(args, run):
     """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
-    device = runner.pick_device(args.device)
+    device = runner.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
@@ -902,7 +881,7 @@ def train_run(args, run):
         if (global_step + 1) % args.eval_every == 0:
             score, pipes = evaluate(q_network, args, device)
             stats.log(global_step + 1, score=score, pipes=pipes, epsilon=eps)
-    if args.gif:
+    if args.job.gif:
         save_gif(q_network, args, device, Path(run.out) / "policy.gif")
     stats.finish()
 
@@ -971,9 +950,9 @@ def reference_levels(args):
 # ---------------------------------------------------------------------------
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    if not args.plot_only:
+    if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
-        cache = Path(args.run_dir) / "cache" / "flappy"
+        cache = Path(args.job.run_dir) / "cache" / "flappy"
         demos, demo_key = expert_data(args, cache)
         if "bc" in args.rewards and "actions" not in demos:
             raise common.DemoError(
@@ -988,7 +967,7 @@ def main(args):
         if "contrast" in args.rewards:
             models["contrast"] = train_reference(args, cache, demos, models["proposed"][0])
         analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
-        if args.plot_reward:
+        if args.job.plot_reward:
             reward_series(args, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
             print(f"wrote {exp_dir / 'reward_series.png'}")
             return
@@ -996,15 +975,15 @@ def main(args):
         def model_for(name, seed):
             return models.get(name, (None, {}))
 
-        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        if args.launcher == "slurm":
-            if not runner.run_on_cluster(args, runs, "flappy", args.slurm.cpus or 1):
+        runs = runner.plan_runs(exp_dir, args, model_for)
+        if args.job.launcher == "slurm":
+            if not runner.run_on_cluster(args, runs, "flappy", args.job.slurm.cpus or 1):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
-            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
+            runner.run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = runner.plot_and_summarise(

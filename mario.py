@@ -48,29 +48,8 @@ class Args:
     """seeds; each (reward, seed) is one A3C run"""
     total_timesteps: int = 40_000
     """agent steps per A3C run, all workers together (paper: millions; see docs/mario.md)"""
-    run_dir: str = "runs"
-    """folder for runs, cached videos and models"""
-    workers: int = runner.cpus()
-    """A3C worker processes per run (one thread each); runs go one after another"""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """where the internal model's reward runs in the workers"""
-    fast: bool = False
-    """the workers' 3D-CNN reward in bfloat16 (autocast): about 5x faster on CPUs with AMX, e within 0.1 %"""
     demos: str = ""
     """gameplay videos of 1-1 instead of the generated ones: .npz, .gif or .mp4 (docs/engineering.md)"""
-    plot_only: bool = False
-    """only gather finished runs into figure.png and summary.md"""
-    force: bool = False
-    """rerun runs that already finished with the same settings"""
-    launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
-    wait: bool = False
-    """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: runner.Slurm = field(default_factory=runner.Slurm)
-    gif: bool = False
-    """save a GIF of each trained greedy policy (NES frames, half size, its first 60 s) by its metrics.csv"""
-    plot_reward: bool = False
-    """write the reward analysis and reward_series.png (each reward step by step), then exit: no RL"""
     # environment
     episode_len: int = 2000
     """agent steps per episode at most (the game's own timer ends 1-1 after about 1600)"""
@@ -109,10 +88,12 @@ class Args:
     # evaluation
     eval_every: int = 4_000
     """agent steps between greedy evaluations of the shared model (a separate process)"""
+    job: runner.Job = field(default_factory=runner.RunOptions)
+    """how the runs are run (runner.RunOptions): the same flags in every script"""
 
     def __post_init__(self):
-        if self.launcher == "slurm" and self.slurm.cpus:  # a job's CPUs are its run's A3C workers
-            self.workers = self.slurm.cpus
+        if self.job.launcher == "slurm" and self.job.slurm.cpus:  # a job's CPUs are its run's A3C workers
+            self.job.workers = self.job.slurm.cpus
         runner.check_args(self, CURVES)
         at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
                                   "model_epochs", "random_episodes", "rollout_len"), 1)
@@ -136,9 +117,8 @@ PRESETS = {
     # the paper's budget: for a bigger machine, with --workers 16 (docs/mario.md, "Speed, budget")
     "paper": dict(total_timesteps=3_000_000, eval_every=100_000),
 }
-# what does not change a run's result (not in its config.json); workers do, for A3C
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "device", "fast", "plot_only",
-               "force", "random_episodes", "gif", "plot_reward"}
+NOT_IN_CONFIG = {"random_episodes"}  # theta_0's data: not in a run's config.json (runner.settings)
+JOB_IN_CONFIG = {"workers"}  # in it: A3C's worker processes change a run's result
 
 
 # ---------------------------------------------------------------------------
@@ -772,15 +752,15 @@ def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors
         env = make_env(args)
         local = ActorCritic(run.reward == "curiosity")
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
-        device = runner.pick_device(args.device)
+        device = runner.pick_device(args.job.device)
         video_reward = None
         if run.reward == "proposed":  # calibration: zeta
             theta = load_internal_model(run.model, args.model_filters).to(device)
-            video_reward = VideoReward(run.reward, theta, **run.calibration, bfloat16=args.fast)
+            video_reward = VideoReward(run.reward, theta, **run.calibration, bfloat16=args.job.fast)
         elif run.reward == "contrast":  # calibration: sigma^2
             theta, reference = (load_internal_model(p, args.model_filters).to(device) for p in run.model)
             video_reward = VideoReward(run.reward, theta, reference=reference, **run.calibration,
-                                       bfloat16=args.fast)
+                                       bfloat16=args.job.fast)
         obs, info = env.reset()
         hc = None
         done = False
@@ -927,7 +907,7 @@ def train_run(args, run, bar=None):
     stop = ctx.Event()
     errors = ctx.Queue()
     procs = [ctx.Process(target=a3c_worker, args=(r, args, run, shared, state, counter, stats, stop, errors),
-                         daemon=True) for r in range(args.workers)]
+                         daemon=True) for r in range(args.job.workers)]
     procs.append(ctx.Process(target=a3c_evaluator, daemon=True,
                              args=(args, run, shared, state, counter, stats, stop, errors, resumed)))
     for p in procs:
@@ -951,7 +931,7 @@ def train_run(args, run, bar=None):
             if p.is_alive():
                 p.terminate()
                 p.join()
-    if args.gif:
+    if args.job.gif:
         save_gif(shared, args, Path(run.out) / "policy.gif")
 
 
@@ -979,8 +959,8 @@ def prepare_reward(args, cache, exp_dir):
     names = [path.name, reference.name if reference else ""]
     analysis = exp_dir / "reward_analysis.json"
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
-    if results.get("models") != names or args.plot_reward:
-        device = runner.pick_device(args.device)
+    if results.get("models") != names or args.job.plot_reward:
+        device = runner.pick_device(args.job.device)
         model = load_internal_model(path, args.model_filters).to(device)
         theta0 = load_internal_model(reference, args.model_filters).to(device) if reference else None
         picture = exp_dir / "reward_series.png"
@@ -993,14 +973,14 @@ def prepare_reward(args, cache, exp_dir):
 
 
 def main(args):
-    if not args.plot_only:
+    if not args.job.plot_only:
         require_mario()  # on an older Python: one line, before anything is written
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    if not args.plot_only:
+    if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
-        models, report = prepare_reward(args, Path(args.run_dir) / "cache" / "mario", exp_dir)
-        if args.plot_reward:
+        models, report = prepare_reward(args, Path(args.job.run_dir) / "cache" / "mario", exp_dir)
+        if args.job.plot_reward:
             print(f"wrote {exp_dir / 'reward_series.png'}")
             return
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
@@ -1008,9 +988,9 @@ def main(args):
         def model_for(name, seed):
             return models.get(name, (None, {}))
 
-        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        if args.launcher == "slurm":  # one job a run, as many CPUs as A3C workers
-            if not runner.run_on_cluster(args, runs, "mario", args.workers):
+        runs = runner.plan_runs(exp_dir, args, model_for)
+        if args.job.launcher == "slurm":  # one job a run, as many CPUs as A3C workers
+            if not runner.run_on_cluster(args, runs, "mario", args.job.workers):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         else:
             bar = runner.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs",
@@ -1019,7 +999,7 @@ def main(args):
                 bar.set_postfix_str(f"{run.reward} seed {run.seed}")
                 train_run(args, run, bar)
             bar.close()
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
@@ -1034,7 +1014,7 @@ def main(args):
         lower_is_better=False,
         bounds=(0.0, np.inf),
         note=f"Score: the furthest x of one greedy episode (deterministic), after "
-        f"{args.total_timesteps} agent steps of A3C with {args.workers} workers. reward_analysis.md: the "
+        f"{args.total_timesteps} agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the "
         "internal model's reward on expert and random play.",
     )
     rows = [f"| {LABELS[name]} | {scores.mean():.0f} | {scores[:, :len(steps) // 2 + 1].mean():.0f} |"

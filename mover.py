@@ -50,31 +50,10 @@ class Args:
     """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 40000
     """environment steps per RL run (the paper does not state its budget)"""
-    run_dir: str = "runs"
-    """folder for runs, cached demos and models"""
-    workers: int = runner.cpus()
-    """how many runs in parallel (one process and one core each)"""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """where the networks run (they are small: cpu is usually fastest)"""
-    fast: bool = False
-    """fused Adam, ATen's LSTM for the per-step reward: faster, other rounding than the figures' runs"""
     demos: str = ""
     """npz file of states ('states', (episodes, steps, 12), and 'lengths') instead of the generated ones"""
     record_demos: str = ""
     """open a window, record demonstrations guided with the mouse into this npz file, and exit"""
-    plot_only: bool = False
-    """only gather finished runs into figure.png and summary.md"""
-    force: bool = False
-    """rerun runs that already finished with the same settings"""
-    launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
-    wait: bool = False
-    """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: runner.Slurm = field(default_factory=runner.Slurm)
-    gif: bool = False
-    """save a GIF of each trained greedy policy (its path drawn) next to its metrics.csv"""
-    plot_reward: bool = False
-    """write the reward analysis and reward_maps.png (each reward over the commands), then exit: no RL"""
     # environment
     episode_len: int = 500
     """steps per episode at most (paper: 500)"""
@@ -115,6 +94,8 @@ class Args:
     """environment steps between greedy evaluations"""
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
+    job: runner.Job = field(default_factory=runner.RunOptions)
+    """how the runs are run (runner.RunOptions): the same flags in every script"""
 
     def __post_init__(self):
         runner.check_args(self, CURVES)
@@ -134,9 +115,7 @@ PRESETS = {
     "paper": dict(model_input="history"),  # the paper's input; its sigmas belong to its units (docs/mover.md)
 }
 
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
-               "plot_only", "force", "record_demos",
-               "gif", "plot_reward"}
+NOT_IN_CONFIG = {"record_demos"}  # not in a run's config.json either (runner.settings)
 
 
 # ---------------------------------------------------------------------------
@@ -624,7 +603,7 @@ class ShapedReward(gym.Wrapper):
             np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
         )
         self.history.append(next_obs)
-        with runner.native_lstm(self.args.fast):
+        with runner.native_lstm(self.args.job.fast):
             if self.name == "contrast":  # theta and theta_0 both predict the next state
                 models = (self.model, self.reference)
                 return [float(prediction_error(m, window, next_obs[None])[0]) for m in models]
@@ -808,7 +787,7 @@ METRICS = ["step", "score", "steps_to_target", "collisions", "train_return", "re
 
 def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    device = runner.pick_device(args.device)
+    device = runner.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     env = make_env(args, run)
@@ -821,7 +800,7 @@ def train_run(args, run):
     critic_target = Critic(obs_dim, act_dim).to(device)
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
-    fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
+    fused = True if args.job.fast else None  # one pass over each tensor a step; None: torch's default
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
@@ -872,7 +851,7 @@ def train_run(args, run):
         if (global_step + 1) % args.eval_every == 0:
             score, steps, collisions = evaluate(actor, args, device)
             stats.log(global_step + 1, score=score, steps_to_target=steps, collisions=collisions)
-    if args.gif:
+    if args.job.gif:
         save_gif(actor, args, device, Path(run.out) / "policy.gif")
     stats.finish()
 
@@ -948,11 +927,11 @@ def main(args):
     if args.record_demos:
         return DemoRecorder(args.record_demos, args).run()
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    if not args.plot_only:
+    if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
-        models = train_models(args, Path(args.run_dir) / "cache" / "mover", set(args.rewards))
+        models = train_models(args, Path(args.job.run_dir) / "cache" / "mover", set(args.rewards))
         analyse_rewards(args, models, exp_dir)
-        if args.plot_reward:
+        if args.job.plot_reward:
             reward_maps(args, models, exp_dir)
             print(f"wrote {exp_dir / 'reward_maps.png'}")
             return
@@ -960,14 +939,14 @@ def main(args):
         def model_for(name, seed):
             return models.get(name, (None, {}))
 
-        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        if args.launcher == "slurm":
-            if not runner.run_on_cluster(args, runs, "mover", args.slurm.cpus or 1):
+        runs = runner.plan_runs(exp_dir, args, model_for)
+        if args.job.launcher == "slurm":
+            if not runner.run_on_cluster(args, runs, "mover", args.job.slurm.cpus or 1):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             total = len(runs) * (args.total_timesteps // args.eval_every * args.eval_every)
-            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
+            runner.run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = runner.plot_and_summarise(

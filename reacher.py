@@ -52,29 +52,8 @@ class Args:
     """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 30000
     """environment steps per RL run (the paper does not state its budget)"""
-    run_dir: str = "runs"
-    """folder for runs, cached demos and models"""
-    workers: int = runner.cpus()
-    """how many runs in parallel (one process and one core each)"""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """where the networks run (they are small: cpu is usually fastest)"""
-    fast: bool = False
-    """fused Adam, ATen's LSTM for the per-step reward: faster, other rounding than the figures' runs"""
     demos: str = ""
     """npz file of expert states ('states', (episodes, steps, 7)) to use instead of the generated ones"""
-    plot_only: bool = False
-    """only gather finished runs into figure.png and summary.md"""
-    force: bool = False
-    """rerun runs that already finished with the same settings"""
-    launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
-    wait: bool = False
-    """with --launcher slurm: wait for the jobs, then draw the figure"""
-    slurm: runner.Slurm = field(default_factory=runner.Slurm)
-    gif: bool = False
-    """save a GIF of each trained greedy policy next to its metrics.csv"""
-    plot_reward: bool = False
-    """write the reward analysis and reward_maps.png (each reward over the actions), then exit: no RL"""
     # environment
     episode_len: int = 400
     """steps per episode (paper: 400)"""
@@ -121,6 +100,8 @@ class Args:
     """environment steps between greedy evaluations"""
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
+    job: runner.Job = field(default_factory=runner.RunOptions)
+    """how the runs are run (runner.RunOptions): the same flags in every script"""
 
     def __post_init__(self):
         runner.check_args(self, CURVES)
@@ -140,10 +121,6 @@ PRESETS = {
     "paper": dict(gamma=0.99, model_input="history", calibrate=False),
 }
 
-# Settings that do not change what a run computes (they are left out of its cache key); device and fast
-# change only how, and so the rounding: a run made with either is reused for the other.
-RUN_CONTROL = {"rewards", "seeds", "run_dir", "launcher", "wait", "slurm", "workers", "device", "fast",
-               "plot_only", "force", "gif", "plot_reward"}
 
 
 # ---------------------------------------------------------------------------
@@ -571,7 +548,7 @@ class ShapedReward(gym.Wrapper):
             window = next_obs[None, None]
         elif self.args.model_input == "position":
             window = obs[POSITION][None, None]
-        with runner.native_lstm(self.args.fast):
+        with runner.native_lstm(self.args.job.fast):
             e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
             if self.reference is None:
                 return e
@@ -766,7 +743,7 @@ METRICS = ["step", "score", "dense_return", "train_return", "reward_mean", "crit
 
 def train_run(args, run):
     """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    device = runner.pick_device(args.device)
+    device = runner.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
@@ -783,7 +760,7 @@ def train_run(args, run):
     critic_target = Critic(obs_dim, act_dim).to(device)
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
-    fused = True if args.fast else None  # one pass over each tensor a step; None: torch's default
+    fused = True if args.job.fast else None  # one pass over each tensor a step; None: torch's default
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
@@ -834,7 +811,7 @@ def train_run(args, run):
         if (global_step + 1) % args.eval_every == 0:
             score, dense_return = evaluate(actor, args, device)
             stats.log(global_step + 1, score=score, dense_return=dense_return)
-    if args.gif:
+    if args.job.gif:
         save_gif(actor, args, device, Path(run.out) / "policy.gif")
     stats.finish()
 
@@ -893,12 +870,12 @@ def save_gif(actor, args, device, path):
 # ---------------------------------------------------------------------------
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    if not args.plot_only:
+    if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
-        paths = train_models(args, Path(args.run_dir) / "cache" / "reacher", set(args.rewards))
+        paths = train_models(args, Path(args.job.run_dir) / "cache" / "reacher", set(args.rewards))
         models = calibrated(args, paths)
         analyse_rewards(args, models, exp_dir)
-        if args.plot_reward:
+        if args.job.plot_reward:
             reward_maps(args, models, exp_dir)
             print(f"wrote {exp_dir / 'reward_maps.png'}")
             return
@@ -906,15 +883,15 @@ def main(args):
         def model_for(name, seed):
             return models.get(("bc", seed) if name == "bc" else name, (None, {}))
 
-        runs = runner.plan_runs(exp_dir, args, RUN_CONTROL, model_for)
-        if args.launcher == "slurm":
-            if not runner.run_on_cluster(args, runs, "reacher", args.slurm.cpus or 1):
+        runs = runner.plan_runs(exp_dir, args, model_for)
+        if args.job.launcher == "slurm":
+            if not runner.run_on_cluster(args, runs, "reacher", args.job.slurm.cpus or 1):
                 return  # submitted: --plot-only draws the figure once the jobs have finished
         elif runs:
             steps = args.total_timesteps // args.eval_every * args.eval_every
             total = steps * sum(run.reward != "bc" for run in runs)
-            runner.run_parallel(train_run, args, runs, min(args.workers, len(runs)), total)
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args, RUN_CONTROL))
+            runner.run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
+    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = runner.plot_and_summarise(

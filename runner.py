@@ -26,7 +26,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from queue import Empty
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -101,10 +101,12 @@ def check_args(args, curves):
         raise ValueError("--rewards and --seeds need at least one value each")
     if not 0 <= min(args.seeds) <= max(args.seeds) < 2 ** 32:
         raise ValueError("--seeds must be integers from 0 to 2^32 - 1 (numpy's seed range)")
-    for name in ("total_timesteps", "workers", "episode_len", "batch_size", "buffer_size", "eval_every",
+    for name in ("total_timesteps", "episode_len", "batch_size", "buffer_size", "eval_every",
                  "eval_episodes"):
         if getattr(args, name, 1) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+    if args.job.workers < 1:
+        raise ValueError("--workers must be at least 1")
     for name in ("learning_rate", "actor_lr", "critic_lr", "tau"):
         if not getattr(args, name, 1) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive")
@@ -115,16 +117,16 @@ def check_args(args, curves):
         raise ValueError("--gamma must be in [0, 1)")
     if args.demos and not Path(args.demos).is_file():
         raise ValueError(f"--demos {args.demos}: no such file")
-    if args.device == "cuda" and not torch.cuda.is_available() and args.launcher == "local":
+    if args.job.device == "cuda" and not torch.cuda.is_available() and args.job.launcher == "local":
         raise ValueError("--device cuda: no CUDA device is available here (use --device cpu)")
-    if args.wait and args.launcher != "slurm":
+    if args.job.wait and args.job.launcher != "slurm":
         raise ValueError("--wait waits for SLURM jobs: give it with --launcher slurm")
     for name in ("time", "cpus", "parallel"):
-        if (getattr(args.slurm, name) or 1) < 1:
+        if (getattr(args.job.slurm, name) or 1) < 1:
             raise ValueError(f"--slurm.{name} must be at least 1")
-    if args.slurm.gpus < 0 or args.slurm.mem_gb <= 0:
+    if args.job.slurm.gpus < 0 or args.job.slurm.mem_gb <= 0:
         raise ValueError("--slurm.gpus must be at least 0 and --slurm.mem-gb positive")
-    run_dir = Path(args.run_dir)
+    run_dir = Path(args.job.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise ValueError(f"--run-dir {run_dir}: a file, not a folder")
     existing = next(p for p in [run_dir, *run_dir.absolute().parents] if p.exists())
@@ -438,16 +440,21 @@ def read_metrics(path):
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
 
 
-def settings(args, run_control):
-    """The options that change what a run computes: every Args field but `run_control` and the preset
-    (a name for some of the others' values)."""
-    return {k: v for k, v in dataclasses.asdict(args).items() if k not in run_control and k != "preset"}
+def settings(args):
+    """The options that change what a run computes, its config.json: every Args field but the run options
+    (`job`, but for the fields the script's JOB_IN_CONFIG names), the preset (a name for some of the others'
+    values), the curves and seeds (a run is one of each), and those the script's NOT_IN_CONFIG names."""
+    module = sys.modules[type(args).__module__]
+    left_out = {"job", "preset", "rewards", "seeds", *getattr(module, "NOT_IN_CONFIG", ())}
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name not in left_out}
+    values.update({name: getattr(args.job, name) for name in getattr(module, "JOB_IN_CONFIG", ())})
+    return {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in values.items()}
 
 
 _locks = {}  # run folder -> its lock file, held (fcntl) by the process that planned it, until that one ends
 
 
-def plan_runs(exp_dir, args, run_control, model_for):
+def plan_runs(exp_dir, args, model_for):
     """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
     same settings (config.json) unless --force, and runs that another command is running now (their
     lock). model_for(reward, seed) -> (model, calibration). The previous result of a rerun stays
@@ -462,19 +469,27 @@ def plan_runs(exp_dir, args, run_control, model_for):
                       "again when that one has ended to plot it)")
                 continue
             model, calibration = model_for(name, seed)
-            config = dict(settings(args, run_control), reward=name, seed=seed, model=_model_id(model),
+            config = dict(settings(args), reward=name, seed=seed, model=_model_id(model),
                           calibration=calibration)
             cfg = json.dumps(config, indent=1)
             cfg_path = out / "config.json"
-            finished = (out / "metrics.csv").exists() and cfg_path.exists() and cfg_path.read_text() == cfg
-            if finished and not args.force:
+            finished = (out / "metrics.csv").exists() and _same_config(cfg_path, cfg)
+            if finished and not args.job.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
                 continue
-            if args.force:
+            if args.job.force:
                 remove_checkpoint(out)
             common.atomic_write(out / "config.partial.json", lambda tmp: Path(tmp).write_text(cfg))
             runs.append(Run(name, seed, str(out), model, calibration))
     return runs
+
+
+def _same_config(path, text):
+    """Whether a config.json holds these settings, in any order of its keys."""
+    try:
+        return json.loads(path.read_text()) == json.loads(text)
+    except (OSError, ValueError):  # none, or damaged: not the same
+        return False
 
 
 def experiment_dir(args):
@@ -483,12 +498,12 @@ def experiment_dir(args):
     the same name with the other's settings and overwritten its reward analysis: one line, exit 1."""
     module = sys.modules[type(args).__module__]  # the script's Args, run as __main__ or imported
     script = Path(getattr(module, "__file__", None) or module.__name__).name
-    exp_dir = Path(args.run_dir) / args.exp_name
+    exp_dir = Path(args.job.run_dir) / args.exp_name
     owner = exp_dir / "script.txt"
     if owner.exists() and owner.read_text() != script:
         raise SystemExit(f"error: {exp_dir} holds the runs of {owner.read_text()}: give {script} another "
                          "--exp-name (or --run-dir)")
-    if not owner.exists() and not args.plot_only:  # atomic_write makes the folder
+    if not owner.exists() and not args.job.plot_only:  # atomic_write makes the folder
         common.atomic_write(owner, lambda tmp: Path(tmp).write_text(script))
     return exp_dir
 
@@ -630,6 +645,39 @@ class Slurm:
     """print the sbatch script of the array and submit nothing"""
 
 
+@dataclasses.dataclass
+class RunOptions:
+    """How a script's runs are run, the same in every script: where they write, how many at once, what is
+    reused. None of it changes a run's result (Mario's --workers does: A3C's worker processes), so none of
+    it is in a run's config.json. Each script's Args holds one as `job`; its flags have no prefix."""
+
+    run_dir: str = "runs"
+    """folder for runs, cached demos and models"""
+    workers: int = dataclasses.field(default_factory=cpus)
+    """processes at once: runs in parallel, one core each (mario.py: the A3C workers of each run)"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where the networks run (auto: cuda where there is one)"""
+    fast: bool = False
+    """faster arithmetic, with other rounding than the figures' runs (docs/engineering.md says which)"""
+    plot_only: bool = False
+    """only gather finished runs into figure.png and summary.md"""
+    force: bool = False
+    """rerun runs that already finished with the same settings"""
+    launcher: Literal["local", "slurm"] = "local"
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
+    wait: bool = False
+    """with --launcher slurm: wait for the jobs, then draw the figure"""
+    slurm: Slurm = dataclasses.field(default_factory=Slurm)
+    gif: bool = False
+    """save a GIF of each trained greedy policy next to its metrics.csv"""
+    plot_reward: bool = False
+    """write the reward analysis and its picture (reward_maps.png or reward_series.png), then exit: no RL"""
+
+
+# the type of Args.job: its flags are --run-dir, --workers, ..., not --job.run-dir
+Job = Annotated[RunOptions, tyro.conf.arg(name="")]
+
+
 class ClusterRun:
     """One run as a submitit job: run(train_run) of `script` in a fresh process, under the run's lock.
     Preempted or at its time limit, submitit calls checkpoint(): the job is requeued and the run resumes
@@ -666,37 +714,37 @@ def run_on_cluster(args, runs, script, cpus):
         import submitit
     except ImportError:
         raise SystemExit("error: --launcher slurm needs submitit: pip install submitit") from None
-    folder = Path(args.run_dir).absolute() / args.exp_name / "slurm"
+    folder = Path(args.job.run_dir).absolute() / args.exp_name / "slurm"
     # sbatch's options in submitit's names; SLURM warns a job 120 s before its time limit (USR2), and
     # submitit then requeues it
-    params = {"job_name": args.exp_name, "partition": args.slurm.partition, "time": args.slurm.time,
-              "cpus_per_task": cpus, "gpus_per_node": args.slurm.gpus or None,
-              "mem": f"{args.slurm.mem_gb:g}GB", "array_parallelism": args.slurm.parallel,
+    params = {"job_name": args.exp_name, "partition": args.job.slurm.partition, "time": args.job.slurm.time,
+              "cpus_per_task": cpus, "gpus_per_node": args.job.slurm.gpus or None,
+              "mem": f"{args.job.slurm.mem_gb:g}GB", "array_parallelism": args.job.slurm.parallel,
               "signal_delay_s": 120, "stderr_to_stdout": True}
-    if args.slurm.sbatch_only:
+    if args.job.slurm.sbatch_only:
         command = f"{shlex.quote(sys.executable)} -u -m submitit.core._submit {shlex.quote(str(folder))}"
         print(submitit.slurm.slurm._make_sbatch_string(command, folder, map_count=len(runs), **params))
         return False
-    if args.slurm.cluster == "slurm":
+    if args.job.slurm.cluster == "slurm":
         executor = submitit.SlurmExecutor(folder)
         executor.update_parameters(**params)
     else:
         executor = submitit.LocalExecutor(folder)
-        executor.update_parameters(timeout_min=args.slurm.time, stderr_to_stdout=True)
+        executor.update_parameters(timeout_min=args.job.slurm.time, stderr_to_stdout=True)
     # the jobs import the script, runner and common from this folder, wherever they start
     here = str(Path(__file__).resolve().parent)
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
-    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name != "slurm"}
-    fields.update(launcher="local", wait=False)
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)}
+    fields["job"] = dataclasses.replace(args.job, launcher="local", wait=False)
     for lock in _locks.values():  # each job takes its run's lock
         lock.close()
     _locks.clear()
     with executor.batch():
         jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]
     ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array: one id; the local stand-in: many
-    print(f"submitted {len(jobs)} runs as {args.slurm.cluster} job{' array' if len(ids) == 1 else 's'} "
+    print(f"submitted {len(jobs)} runs as {args.job.slurm.cluster} job{' array' if len(ids) == 1 else 's'} "
           f"{', '.join(ids)}; their logs: {folder}")
-    if not args.wait:
+    if not args.job.wait:
         print(f"when they have finished, draw the figure: python {shlex.join(sys.argv)} --plot-only")
         return False
     for job in jobs:

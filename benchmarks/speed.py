@@ -115,7 +115,7 @@ def ddpg_update_rate(module, args, seconds, device):
     env = module.make_env(args)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
-    update, _ = ddpg_update(module, args, obs_dim, act_dim, device, "fused" if args.fast else "default")
+    update, _ = ddpg_update(module, args, obs_dim, act_dim, device, "fused" if args.job.fast else "default")
     rb = module.ReplayBuffer(10_000, obs_dim, act_dim)
     rng = np.random.default_rng(0)
     for _ in range(10_000):
@@ -210,7 +210,7 @@ def main():
         torch.set_num_threads(1)  # as in a run: one core each
         steps = opts.steps or module.Args().eval_every
         args = replace(module.Args(), total_timesteps=steps, eval_every=steps, learning_starts=200,
-                       device=opts.device, fast=opts.fast)
+                       job=runner.RunOptions(device=opts.device, fast=opts.fast))
         env = env_rate(module, args, opts.seconds)
         measure = dqn_update_rate if name == "flappy" else ddpg_update_rate
         updates, per_step = measure(module, args, opts.seconds, torch.device(opts.device))

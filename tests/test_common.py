@@ -156,8 +156,8 @@ def test_unfinished_runs_are_not_gathered(tmp_path):
 class _PlanArgs:
     rewards: tuple = ("proposed",)
     seeds: tuple = (1,)
-    force: bool = False
     learning_rate: float = 0.1
+    job: runner.RunOptions = dataclasses.field(default_factory=runner.RunOptions)
 
 
 def finish(run):
@@ -167,11 +167,10 @@ def finish(run):
 
 
 def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_a_setting_changes(tmp_path):
-    control = {"rewards", "seeds", "force"}
     model = Path("cache") / "model_0123abcd.pt"
 
     def plan(model, sigma, args=_PlanArgs()):
-        return runner.plan_runs(tmp_path / "exp", args, control, lambda name, seed: (model, {"sigma": sigma}))
+        return runner.plan_runs(tmp_path / "exp", args, lambda name, seed: (model, {"sigma": sigma}))
 
     first = plan(model, 0.5)
     out = str(tmp_path / "exp" / "proposed" / "seed1")
@@ -188,26 +187,25 @@ def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(t
     import mover
     import reacher
 
-    first = reacher.Args(run_dir=str(tmp_path), exp_name="check")
+    first = reacher.Args(exp_name="check", job=runner.RunOptions(run_dir=str(tmp_path)))
     exp = runner.experiment_dir(first)
     assert exp == tmp_path / "check" and (exp / "script.txt").read_text() == "reacher.py"
     (exp / "reward_analysis.md").write_text("reacher's")
-    for second in (mover.Args(run_dir=str(tmp_path), exp_name="check"),
-                   mover.Args(run_dir=str(tmp_path), exp_name="check", plot_only=True)):
+    for job in (runner.RunOptions(run_dir=str(tmp_path)), runner.RunOptions(run_dir=str(tmp_path), plot_only=True)):
+        second = mover.Args(exp_name="check", job=job)
         with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of reacher.py: give mover.py "
                                              "another --exp-name"):
             runner.experiment_dir(second)
     assert sorted(p.name for p in exp.iterdir()) == ["reward_analysis.md", "script.txt"]
     assert runner.experiment_dir(first) == exp  # its own script's again
-    assert runner.experiment_dir(mover.Args(run_dir=str(tmp_path), exp_name="other")) == tmp_path / "other"
+    assert runner.experiment_dir(mover.Args(exp_name="other", job=runner.RunOptions(run_dir=str(tmp_path)))) == tmp_path / "other"
 
 
 def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):
     """An interrupted rerun (a changed setting, --force) leaves the previous finished result whole, and a
     second command planning a run that the first one holds skips it with one line."""
     model = Path("cache") / "model_0123abcd.pt"
-    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), {"rewards", "seeds", "force"},
-                              lambda name, seed: (model, {}))
+    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), lambda name, seed: (model, {}))
     log = runner.MetricsLog(run.out, ["step", "score", "sps"])
     log.log(step=1, score=0.5, sps=100.0)
     log.finish()
@@ -219,13 +217,12 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
                            text=True, cwd=Path(__file__).parent.parent, timeout=60)
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
     runner._locks.pop(out.resolve()).close()  # the first command ends
-    (rerun,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"},
-                                lambda name, seed: (model, {}))
+    (rerun,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(learning_rate=0.2), lambda name, seed: (model, {}))
     runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
     assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n"  # the old result, whole
     assert (out / "config.json").read_text() == first_config
     capsys.readouterr()
-    wanted = runner.settings(_PlanArgs(learning_rate=0.2), {"rewards", "seeds", "force"})
+    wanted = runner.settings(_PlanArgs(learning_rate=0.2))
     assert runner.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
     assert "made with other settings (learning_rate)" in capsys.readouterr().out
     runner._locks.pop(out.resolve()).close()
@@ -236,8 +233,7 @@ import sys
 from pathlib import Path
 import runner
 from tests.test_common import _PlanArgs
-runs = runner.plan_runs(sys.argv[1], _PlanArgs(), {"rewards", "seeds", "force"},
-                        lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
+runs = runner.plan_runs(sys.argv[1], _PlanArgs(), lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
 assert runs == []
 """
 
@@ -251,7 +247,7 @@ def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp
     assert set(module.PRESETS) == set(runner.PRESET_NAMES)
     figure = runner.parse_args(module.Args, module.PRESETS, [])
     assert figure == module.Args() and figure.exp_name == script  # `python reacher.py`: the figure's settings
-    assert runner.settings(figure, set()) == runner.settings(module.Args(), set())  # no new key in config.json
+    assert runner.settings(figure) == runner.settings(module.Args())  # no new key in config.json
     for name in ("smoke", "lab", "paper"):
         args = runner.parse_args(module.Args, module.PRESETS, ["--preset", name])
         assert args.exp_name == f"{script}_{name}" and args.preset == name
@@ -262,7 +258,7 @@ def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp
                                                            str(lab["total_timesteps"] * 2), "--exp-name", "mine"])
     assert args.total_timesteps == lab["total_timesteps"] * 2 and args.exp_name == "mine"
     assert args.rewards == lab["rewards"]  # the preset's other settings stay
-    assert runner.settings(args, set()) == runner.settings(dataclasses.replace(args, preset="default"), set())
+    assert runner.settings(args) == runner.settings(dataclasses.replace(args, preset="default"))
 
 
 def test_an_unknown_preset_is_refused_in_one_line(repo_root, tmp_path):

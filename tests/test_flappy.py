@@ -253,7 +253,7 @@ def never_flap_video(seed, steps=5):
 def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
     frames = never_flap_video(0)
     common.save_npz(tmp_path / "video.npz", frames=frames)
-    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), run_dir=str(tmp_path))
+    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="needs the expert's actions"):
         flappy.main(args)
 
@@ -263,7 +263,7 @@ def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_p
     with pytest.raises(common.DemoError, match="not one bird in 100% of the frames"):
         flappy.process_videos([noise], source="noise.npz")
     np.savez(tmp_path / "video.npz", frames=never_flap_video(0), actions=np.array([None] * 5, dtype=object))
-    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), run_dir=str(tmp_path))
+    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="holds Python objects"):
         flappy.expert_data(args, tmp_path)
 
@@ -328,7 +328,7 @@ def test_the_channels_last_q_network_of_fast_gives_the_same_q_values_and_gradien
     torch.manual_seed(0)
     default, *_ = flappy.q_networks(flappy.Args(), "cpu")
     torch.manual_seed(0)
-    fast, *_ = flappy.q_networks(flappy.Args(fast=True), "cpu")
+    fast, *_ = flappy.q_networks(flappy.Args(job=runner.RunOptions(fast=True)), "cpu")
     assert fast.net[0].weight.is_contiguous(memory_format=torch.channels_last)
     assert not default.net[0].weight.is_contiguous(memory_format=torch.channels_last)
     obs = torch.randint(0, 256, (8, flappy.STACK, 80, 80), dtype=torch.uint8)
@@ -365,7 +365,7 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     """DQN, with a replay memory small enough to wrap around between checkpoints; --fast too (fused
     Adam, channels-last Q-network)."""
     args = replace(flappy.Args(), total_timesteps=600, learning_starts=100, eval_every=200, eval_episodes=1,
-                   episode_len=100, buffer_size=200, batch_size=8, fast=fast)
+                   episode_len=100, buffer_size=200, batch_size=8, job=runner.RunOptions(fast=fast))
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
 
 

@@ -116,7 +116,7 @@ def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
     errors = []
     for fast in (False, True):
         steps = iter(actions)
-        fast_args = replace(args, fast=fast)
+        fast_args = replace(args, job=replace(args.job, fast=fast))
         errors.append(model_errors(fast_args, "proposed", model, lambda env: next(steps), [7], steps=200))
     assert np.allclose(errors[0], errors[1], rtol=1e-5, atol=1e-6) and errors[0].std() > 0
     assert reacher.torch.backends.mkldnn.enabled  # switched back after each step
@@ -144,7 +144,7 @@ def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
 @pytest.mark.parametrize("fast", [False, True])
 def test_same_seed_gives_identical_metrics(tmp_path, fast):
     args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
-                   episode_len=100, fast=fast)
+                   episode_len=100, job=runner.RunOptions(fast=fast))
     for out in ("a", "b"):
         reacher.train_run(args, runner.Run("dense", 3, str(tmp_path / out)))
     a, b = ((tmp_path / out / "metrics.csv").read_bytes() for out in ("a", "b"))
@@ -177,8 +177,8 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
     (dict(seeds=(-1,)), "--seeds must be integers"),
     (dict(actor_lr=-1e-4), "--actor-lr must be positive"),
     (dict(tau=0.0), "--tau must be positive"),
-    (dict(run_dir=__file__), "a file, not a folder"),
-    (dict(run_dir=f"{__file__}/runs"), "is not a folder that can be written to"),
+    (dict(job=runner.RunOptions(run_dir=__file__)), "a file, not a folder"),
+    (dict(job=runner.RunOptions(run_dir=f"{__file__}/runs")), "is not a folder that can be written to"),
 ])
 def test_bad_settings_are_refused_before_anything_is_built(bad, message):
     with pytest.raises(ValueError, match=message):
@@ -188,7 +188,7 @@ def test_bad_settings_are_refused_before_anything_is_built(bad, message):
 @pytest.mark.skipif(reacher.torch.cuda.is_available(), reason="a GPU is here")
 def test_device_cuda_without_a_gpu_is_refused_at_once():
     with pytest.raises(ValueError, match="no CUDA device"):
-        reacher.Args(device="cuda")
+        reacher.Args(job=runner.RunOptions(device="cuda"))
 
 
 def test_repeated_curves_and_seeds_count_once():
