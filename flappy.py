@@ -950,6 +950,7 @@ def reference_levels(args):
 # ---------------------------------------------------------------------------
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         cache = Path(args.job.run_dir) / "cache" / "flappy"
@@ -959,9 +960,7 @@ def main(args):
                 f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
                 "actions (leave it out with --rewards game proposed contrast)"
             )
-        models = {
-            "bc": (cache / f"demos80_{demo_key}.npz", {})
-        }  # curve -> (model file(s), the reward's constants)
+        models["bc"] = (cache / f"demos80_{demo_key}.npz", {})
         if {"proposed", "contrast"} & set(args.rewards):
             models["proposed"] = (train_internal_model(args, cache, demos, demo_key), {})
         if "contrast" in args.rewards:
@@ -971,21 +970,9 @@ def main(args):
             reward_series(args, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
             print(f"wrote {exp_dir / 'reward_series.png'}")
             return
-
-        def model_for(name, seed):
-            return models.get(name, (None, {}))
-
-        runs = runner.plan_runs(exp_dir, args, model_for)
-        if args.job.launcher == "slurm":
-            if not runner.run_on_cluster(args, runs, "flappy", args.job.slurm.cpus or 1):
-                return  # submitted: --plot-only draws the figure once the jobs have finished
-        elif runs:
-            steps = args.total_timesteps // args.eval_every * args.eval_every
-            total = steps * sum(run.reward != "bc" for run in runs)
-            runner.run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
-    if not finished:
-        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    finished = runner.run_curves(exp_dir, args, models, train_run)
+    if finished is None:
+        return  # submitted to SLURM
     text = runner.plot_and_summarise(
         exp_dir,
         finished,

@@ -976,6 +976,7 @@ def main(args):
     if not args.job.plot_only:
         require_mario()  # on an older Python: one line, before anything is written
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
@@ -984,24 +985,9 @@ def main(args):
             print(f"wrote {exp_dir / 'reward_series.png'}")
             return
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
-
-        def model_for(name, seed):
-            return models.get(name, (None, {}))
-
-        runs = runner.plan_runs(exp_dir, args, model_for)
-        if args.job.launcher == "slurm":  # one job a run, as many CPUs as A3C workers
-            if not runner.run_on_cluster(args, runs, "mario", args.job.workers):
-                return  # submitted: --plot-only draws the figure once the jobs have finished
-        else:
-            bar = runner.tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} A3C runs",
-                              unit="step", mininterval=2 if sys.stderr.isatty() else 30)
-            for run in runs:
-                bar.set_postfix_str(f"{run.reward} seed {run.seed}")
-                train_run(args, run, bar)
-            bar.close()
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
-    if not finished:
-        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    finished = runner.run_curves(exp_dir, args, models, train_run, one_at_a_time=True)
+    if finished is None:
+        return  # submitted to SLURM
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
     levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
     text = runner.plot_and_summarise(

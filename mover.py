@@ -927,6 +927,7 @@ def main(args):
     if args.record_demos:
         return DemoRecorder(args.record_demos, args).run()
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         models = train_models(args, Path(args.job.run_dir) / "cache" / "mover", set(args.rewards))
@@ -935,20 +936,9 @@ def main(args):
             reward_maps(args, models, exp_dir)
             print(f"wrote {exp_dir / 'reward_maps.png'}")
             return
-
-        def model_for(name, seed):
-            return models.get(name, (None, {}))
-
-        runs = runner.plan_runs(exp_dir, args, model_for)
-        if args.job.launcher == "slurm":
-            if not runner.run_on_cluster(args, runs, "mover", args.job.slurm.cpus or 1):
-                return  # submitted: --plot-only draws the figure once the jobs have finished
-        elif runs:
-            total = len(runs) * (args.total_timesteps // args.eval_every * args.eval_every)
-            runner.run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
-    finished = runner.gather_runs(exp_dir, args.rewards, runner.settings(args))
-    if not finished:
-        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    finished = runner.run_curves(exp_dir, args, models, train_run)
+    if finished is None:
+        return  # submitted to SLURM
     text = runner.plot_and_summarise(
         exp_dir,
         finished,

@@ -568,6 +568,41 @@ def report_progress(steps):
         _progress_queue.put(steps)
 
 
+def run_curves(exp_dir, args, models, train_run, one_at_a_time=False):
+    """Step 2 of Algorithm 1 for each (curve, seed) of args not finished yet with these settings:
+    train_run(args, run), the run reading its curve's model file(s) and constants, `models`: {curve or
+    (curve, seed): (model, constants)}; a curve that reads no model is not in it. In parallel processes
+    here (one_at_a_time: one after another, for runs that start processes of their own, Mario's A3C), or
+    as one SLURM job array. Returns {curve: (steps, scores)} of the finished runs, or None when they were
+    submitted to SLURM (--plot-only draws the figure once the jobs have finished). With --plot-only, only
+    the finished runs are gathered."""
+    if not args.job.plot_only:
+        def model_for(name, seed):
+            return models.get((name, seed), models.get(name, (None, {})))
+
+        runs = plan_runs(exp_dir, args, model_for)
+        script = Path(sys.modules[type(args).__module__].__file__).stem
+        if args.job.launcher == "slurm":  # a job's CPUs: its run's A3C workers, or --slurm.cpus (1)
+            cpus = args.job.workers if one_at_a_time else args.job.slurm.cpus or 1
+            if not run_on_cluster(args, runs, script, cpus):
+                return None
+        elif one_at_a_time:
+            bar = tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} runs", unit="step",
+                       mininterval=2 if sys.stderr.isatty() else 30)
+            for run in runs:
+                bar.set_postfix_str(f"{run.reward} seed {run.seed}")
+                train_run(args, run, bar)
+            bar.close()
+        elif runs:
+            evaluated = args.total_timesteps // args.eval_every * args.eval_every  # the steps the bar counts
+            total = evaluated * sum(run.reward != "bc" for run in runs)  # behaviour cloning: no steps
+            run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
+    finished = gather_runs(exp_dir, args.rewards, settings(args))
+    if not finished:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    return finished
+
+
 def run_parallel(fn, args, runs, workers, total_steps):
     """Run fn(args, run) for every Run in `workers` processes; returns the results in order.
 
