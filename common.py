@@ -29,9 +29,25 @@ def seed_everything(seed):
 # reference theta_0 that predicts the same target from the same input, trained the same way on uniformly
 # random actions. One definition and one calibration for all four scripts.
 # ---------------------------------------------------------------------------
-def psi_gaussian(e, sigma):
-    """The paper writes r = exp(-||.|| / 2 sigma^2) (the norm, not its square): psi = -that."""
-    return -np.exp(-e / (2.0 * sigma ** 2))
+def linear_reward(e, b=0.0):
+    """psi linear: r = b - e (Mario's naive first try: b = 1)."""
+    return b - e
+
+
+def tanh_reward(e, k=1.0, c=1.0):
+    """psi tanh, the paper's (5)-(8): r = -k tanh(e / c) (paper: c = 1)."""
+    return -k * np.tanh(e / c)
+
+
+def gaussian_reward(e, sigma):
+    """psi Gaussian, the paper's (10)-(11), (14): r = exp(-e / 2 sigma^2) (the paper writes the norm, not
+    its square)."""
+    return np.exp(-e / (2.0 * sigma ** 2))
+
+
+def hinge_reward(e, zeta):
+    """psi the thresholded hinge, the paper's (17) for Mario: r = max(0, zeta - e)."""
+    return np.maximum(0.0, zeta - e)
 
 
 def contrast_sigma2(expert_errors):
@@ -285,6 +301,23 @@ def auc(positive, negative):
     below = np.searchsorted(negative, positive, side="left")
     not_above = np.searchsorted(negative, positive, side="right")
     return float((below + not_above).mean() / (2 * len(negative)))
+
+
+def ranking_table(rewards, nothing="doing nothing"):
+    """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
+    against random transitions, and where doing nothing lies between the two, as the fraction
+    (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
+    like the expert. "yes" where doing nothing earns no more than the median random transition (to 1 %
+    of the expert-random gap, so that two zeros compare equal)."""
+    rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
+            f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
+    for label, (expert, random_play, still) in rewards.items():
+        gap = np.mean(expert) - np.median(random_play)
+        where = f"{(np.mean(still) - np.median(random_play)) / gap:.3f}" if gap > 0 else "expert below random"
+        rows.append(f"| {label} | {auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
+                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where} | "
+                    f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
+    return "\n".join(rows)
 
 
 def contrast_analysis_rows(e, e0, sigma2):

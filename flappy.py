@@ -632,7 +632,7 @@ class ShapedReward(gym.Wrapper):
         if self.name == "contrast":
             e0 = abs(y - float(self.reference.predict(obs[None])[0]))
             return float(common.contrast_reward(e, e0, self.sigma2))
-        return -float(common.psi_gaussian(e ** 2 if self.args.squared_error else e, self.args.sigma))
+        return float(common.gaussian_reward(e ** 2 if self.args.squared_error else e, self.args.sigma))
 
 
 def make_env(args, run=None):
@@ -664,10 +664,10 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         e = [bird_errors(load_internal_model(models["proposed"][0]), *s) for s in sets]
         trained = ", as trained" if args.squared_error else ""
         rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
-            -common.psi_gaussian(v ** 2, args.sigma) for v in e]
+            common.gaussian_reward(v ** 2, args.sigma) for v in e]
         trained = "" if args.squared_error else ", as trained"
         rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2){trained}"] = [
-            -common.psi_gaussian(v, args.sigma) for v in e]
+            common.gaussian_reward(v, args.sigma) for v in e]
     if "contrast" in models:
         (theta_path, reference_path), calibration = models["contrast"]
         sigma2 = calibration["sigma2"]
@@ -682,7 +682,7 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         "and as many transitions of fresh videos of uniformly random flapping and of never flapping; "
         "reward per "
         "transition, errors on the bird's height found in the frames.\n\n"
-        + runner.ranking_table(rewards, nothing="never flap")
+        + common.ranking_table(rewards, nothing="never flap")
         + "\n"
     )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))

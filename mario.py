@@ -438,11 +438,6 @@ def load_internal_model(path, filters):
 # ---------------------------------------------------------------------------
 # Reward functions; the paper's equation numbers
 # ---------------------------------------------------------------------------
-def proposed_reward(e, zeta):
-    """(17) r = max(0, -||s'_{t+1} - theta'(s_t)|| + zeta): psi is the thresholded hinge."""
-    return np.maximum(0.0, zeta - e)
-
-
 class VideoReward:
     """The internal-model reward of a rollout, one per transition: proposed (17) max(0, zeta - e), or
     ours, the contrast k(e) - k(e_0) of theta' and theta_0 (common.contrast_reward)."""
@@ -462,14 +457,9 @@ class VideoReward:
         with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.bfloat16):
             e = prediction_error(self.theta, obs, next_frames)
             if self.name == "proposed":
-                return proposed_reward(e, self.zeta)
+                return common.hinge_reward(e, self.zeta)  # (17) max(0, zeta - e)
             e0 = prediction_error(self.reference, obs, next_frames)
         return common.contrast_reward(e, e0, self.sigma2)
-
-
-def naive_reward(e):
-    """The naive linear variant the paper tried first: r = -||s'_{t+1} - theta'(s_t)|| + 1."""
-    return 1.0 - e
 
 
 def game_reward(name, info, prev):
@@ -536,8 +526,8 @@ def analyse_reward(args, model, demos, reference=None, picture=None):
         "random_play_x_mean": float(np.mean(random_x)),
         "random_play_x_max": int(np.max(random_x)),
     }
-    per_step = {"proposed": [proposed_reward(e, zeta) for e in (expert, random_play, still)],
-                "naive": [naive_reward(e) for e in (expert, random_play, still)]}
+    per_step = {"proposed": [common.hinge_reward(e, zeta) for e in (expert, random_play, still)],
+                "naive": [common.linear_reward(e, 1.0) for e in (expert, random_play, still)]}  # 1 - e
     if reference is not None:
         sigma2 = common.contrast_sigma2(expert)
         out["sigma2"] = sigma2
@@ -552,7 +542,7 @@ def analyse_reward(args, model, demos, reference=None, picture=None):
         out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()),
                      "margin": float(re.mean() - rr.mean()), "auc": float((re[:, None] > rr[None, :]).mean()),
                      "auc_ties_half": common.auc(re, rr), "standing_still_300_steps": float(rs.sum())}
-    out["ranking_table"] = runner.ranking_table(
+    out["ranking_table"] = common.ranking_table(
         {RANKED[k]: v for k, v in per_step.items()}, nothing="standing still"
     )
     if picture is not None:

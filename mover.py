@@ -544,13 +544,15 @@ def train_reference(args, cache, theta_path, train, test):
     return (theta_path, path), {"sigma2": sigma2}
 
 
-def load_model(path):
+def load_model(path, fast=False):
+    """A cached internal model; fast: for a reward's one window a step, ATen's LSTM kernel
+    (runner.native_lstm_forward)."""
     state = common.load_torch(path)
     n_in = len(state["in_mean"])
     n_out = len(state["mean"])
     model = InternalModel(n_in, n_out, np.zeros(n_in), np.ones(n_in), np.zeros(n_out), np.ones(n_out))
     model.load_state_dict(state)
-    return model.eval()
+    return runner.native_lstm_forward(model.eval(), fast)
 
 
 # ---------------------------------------------------------------------------
@@ -586,7 +588,7 @@ class ShapedReward(gym.Wrapper):
         if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2)
             reward = float(common.contrast_reward(*self.error(self.obs, next_obs), self.sigma2))
         elif self.name != "dense":  # (10), (11): r = exp(-e / 2 sigma^2)
-            reward = -float(common.psi_gaussian(self.error(self.obs, next_obs), self.sigma))
+            reward = float(common.gaussian_reward(self.error(self.obs, next_obs), self.sigma))
         self.obs = next_obs
         return next_obs, reward, terminated, truncated, info
 
@@ -603,11 +605,10 @@ class ShapedReward(gym.Wrapper):
             np.stack(self.history)[None] if self.args.model_input == "history" else obs[POSITION][None, None]
         )
         self.history.append(next_obs)
-        with runner.native_lstm(self.args.job.fast):
-            if self.name == "contrast":  # theta and theta_0 both predict the next state
-                models = (self.model, self.reference)
-                return [float(prediction_error(m, window, next_obs[None])[0]) for m in models]
-            return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
+        if self.name == "contrast":  # theta and theta_0 both predict the next state
+            models = (self.model, self.reference)
+            return [float(prediction_error(m, window, next_obs[None])[0]) for m in models]
+        return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
 
 
 def make_env(args, run=None):
@@ -617,10 +618,10 @@ def make_env(args, run=None):
     if run is None:
         return env
     if run.reward == "contrast":
-        theta, reference = (load_model(path) for path in run.model)
+        theta, reference = (load_model(path, args.job.fast) for path in run.model)
         env = ShapedReward(env, run.reward, args, theta, reference=reference, **run.calibration)
     else:
-        model = load_model(run.model) if run.model else None
+        model = load_model(run.model, args.job.fast) if run.model else None
         env = ShapedReward(env, run.reward, args, model, **run.calibration)
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
@@ -652,7 +653,7 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
             sigma = calibration["sigma"]
             e = errors(load_model(path), OUTPUTS[name])
             rewards[f"{LABELS[name]}: exp(-e / 2 sigma^2), sigma = {sigma:.3f}"] = [
-                -common.psi_gaussian(v, sigma) for v in e]
+                common.gaussian_reward(v, sigma) for v in e]
     if "contrast" in models:
         (theta_path, reference_path), calibration = models["contrast"]
         sigma2 = calibration["sigma2"]
@@ -666,7 +667,7 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
         "fresh episodes each of the demonstrator, uniformly random commands and doing nothing (the command "
         "is "
         "the agent's own position); reward per transition.\n\n"
-        + runner.ranking_table(rewards, nothing="doing nothing")
+        + common.ranking_table(rewards, nothing="doing nothing")
         + "\n"
     )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
@@ -684,11 +685,11 @@ def reward_maps(args, models, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=
     curves = {"dense (9), the task's reward": ("dense", None, None, {})}
     for name, (path, calibration) in models.items():
         if name == "contrast":
-            pair = tuple(load_model(p) for p in path)
+            pair = tuple(load_model(p, args.job.fast) for p in path)
             curves["contrast, as trained: k(e) - k(e_0)"] = (name, pair[0], pair[1], calibration)
         elif name in ("proposed", "proposed_pos") and name in args.rewards:
-            curves[f"{LABELS[name]}, sigma = {calibration['sigma']:.3f}"] = (name, load_model(path), None,
-                                                                             calibration)
+            model = load_model(path, args.job.fast)
+            curves[f"{LABELS[name]}, sigma = {calibration['sigma']:.3f}"] = (name, model, None, calibration)
     maps = {}
     for label, (name, model, reference, calibration) in curves.items():
         env = ShapedReward(MoverEnv(), name, args, model, reference=reference, **calibration)

@@ -461,8 +461,9 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
     return paths[0], paths[1], sigma2
 
 
-def load_model(name, path):
-    """Rebuild a cached model; its statistics are buffers restored with the weights."""
+def load_model(name, path, fast=False):
+    """Rebuild a cached model; its statistics are buffers restored with the weights. fast: for a reward's
+    one window a step, ATen's LSTM kernel (runner.native_lstm_forward)."""
     zeros = np.zeros(7)
     ones = np.ones(7)
     state = common.load_torch(path)
@@ -472,17 +473,12 @@ def load_model(name, path):
              "gm": lambda: GenerativeModel(7, zeros, ones),
              "bc": lambda: BCPolicy(list(range(len(state.get("features", zeros)))))}[name]()
     model.load_state_dict(state)
-    return model.eval()
+    return runner.native_lstm_forward(model.eval(), fast)
 
 
 # ---------------------------------------------------------------------------
 # Reward functions of the figure, r_t(s_t, a_t, s_{t+1}), as a gymnasium wrapper; the paper's equation numbers
 # ---------------------------------------------------------------------------
-def psi_tanh(e, k=1.0, c=1.0):
-    """The paper's psi of (5)-(8): r = -k tanh(e / c) (paper: c = 1)."""
-    return k * np.tanh(e / c)
-
-
 class ShapedReward(gym.Wrapper):
     """Replaces the env's reward by one curve's r_t; keeps the agent's own recent states (the model's window).
 
@@ -513,16 +509,16 @@ class ShapedReward(gym.Wrapper):
         if self.name == "dense":  # (4) r = -||p_ee - p_tgt|| + r_env
             reward = -info["distance"] + r_env
         elif self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
-            reward = -float(psi_tanh(info["distance"], 100.0)) + r_env
+            reward = float(common.tanh_reward(info["distance"], 100.0)) + r_env
         else:
             e = self.error(self.obs, action, next_obs)
             info["model_error"] = e
             if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), + r_env
                 reward = float(common.contrast_reward(*e, self.sigma2)) + r_env
             elif self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
-                reward = -float(psi_tanh(e, 1.0, self.c)) + r_env
+                reward = float(common.tanh_reward(e, 1.0, self.c)) + r_env
             else:  # (6) pm and (8) proposed: r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env
-                reward = -float(psi_tanh(e, 10.0, self.c)) + r_env
+                reward = float(common.tanh_reward(e, 10.0, self.c)) + r_env
         self.obs = next_obs
         return next_obs, reward, terminated, truncated, info
 
@@ -548,12 +544,11 @@ class ShapedReward(gym.Wrapper):
             window = next_obs[None, None]
         elif self.args.model_input == "position":
             window = obs[POSITION][None, None]
-        with runner.native_lstm(self.args.job.fast):
-            e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
-            if self.reference is None:
-                return e
-            e0 = float(prediction_error(self.reference, window, next_obs[None], self.args.standardize)[0])
-            return e, e0
+        e = float(prediction_error(self.model, window, next_obs[None], self.args.standardize)[0])
+        if self.reference is None:
+            return e
+        e0 = float(prediction_error(self.reference, window, next_obs[None], self.args.standardize)[0])
+        return e, e0
 
 
 def make_env(args, run=None):
@@ -563,10 +558,10 @@ def make_env(args, run=None):
     if run is None:
         return env
     if run.reward == "contrast":
-        theta, reference = (load_model("proposed", path) for path in run.model)
+        theta, reference = (load_model("proposed", path, args.job.fast) for path in run.model)
         env = ShapedReward(env, run.reward, args, theta, reference=reference, **run.calibration)
     else:
-        model = load_model(run.reward, run.model) if run.model else None
+        model = load_model(run.reward, run.model, args.job.fast) if run.model else None
         env = ShapedReward(env, run.reward, args, model, **run.calibration)
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
@@ -593,7 +588,7 @@ def calibrated(args, paths):
             theta, reference, sigma2 = path
             models[name] = ((theta, reference), {"sigma2": sigma2})
         elif name in ("pm", "gm", "proposed") and args.calibrate:
-            models[name] = (path, {"c": calibrate(name, load_model(name, path), args)})
+            models[name] = (path, {"c": calibrate(name, load_model(name, path, args.job.fast), args)})
         else:
             models[name] = (path, {})
     return models
@@ -635,7 +630,7 @@ def analyse_rewards(args, models, exp_dir, episodes=20, seed=30_000):
         f"{episodes} fresh episodes of {args.episode_len} steps each of the analytic expert, uniformly "
         "random "
         "actions and doing nothing (a = 0); reward per transition, model term only (r_env left out).\n\n"
-        + runner.ranking_table(rewards, nothing="doing nothing")
+        + common.ranking_table(rewards, nothing="doing nothing")
         + "\n"
     )
     common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
@@ -654,10 +649,10 @@ def reward_maps(args, models, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed
     curves = {"dense (4), the task's reward": ("dense", None, {})}
     for name, (path, calibration) in models.items():
         if name == "contrast":
-            pair = tuple(load_model("proposed", p) for p in path)
+            pair = tuple(load_model("proposed", p, args.job.fast) for p in path)
             curves["contrast, as trained: k(e) - k(e_0)"] = ("contrast", pair, calibration)
         elif name == "proposed":
-            model = load_model(name, path)
+            model = load_model(name, path, args.job.fast)
             label = f"proposed (8), as trained: c = {calibration.get('c', 1.0):.3f}"
             curves[label] = (name, model, calibration)
             if args.calibrate:

@@ -173,6 +173,20 @@ def native_lstm(on=True):
         torch.backends.mkldnn.enabled = enabled
 
 
+def native_lstm_forward(model, on=True):
+    """`model` with its forward run under native_lstm() when `on` (--fast): the kernel chosen once, where a
+    reward's model is loaded. Returns the model."""
+    if on:
+        forward = model.forward
+
+        def native_forward(*args, **kwargs):
+            with native_lstm():
+                return forward(*args, **kwargs)
+
+        model.forward = native_forward
+    return model
+
+
 def config_hash(*parts):
     """Short stable hash of settings, used to name cache files: a changed setting retrains."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
@@ -833,23 +847,6 @@ def plot_reward_maps(path, maps, grid, states, xlabel, ylabel, title):
     fig.tight_layout()
     common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
     plt.close(fig)
-
-
-def ranking_table(rewards, nothing="doing nothing"):
-    """Markdown rows for {label: (expert, random, nothing)} per-transition rewards: the AUC of expert
-    against random transitions, and where doing nothing lies between the two, as the fraction
-    (nothing mean - random median) / (expert mean - random median): 0 pays it like random play, 1
-    like the expert. "yes" where doing nothing earns no more than the median random transition (to 1 %
-    of the expert-random gap, so that two zeros compare equal)."""
-    rows = [f"| reward | AUC expert > random | expert mean | random median | {nothing} mean | {nothing}, "
-            f"from random (0) to expert (1) | {nothing} <= random |", "|---|---|---|---|---|---|---|"]
-    for label, (expert, random_play, still) in rewards.items():
-        gap = np.mean(expert) - np.median(random_play)
-        where = f"{(np.mean(still) - np.median(random_play)) / gap:.3f}" if gap > 0 else "expert below random"
-        rows.append(f"| {label} | {common.auc(expert, random_play):.3f} | {np.mean(expert):.4g} | "
-                    f"{np.median(random_play):.4g} | {np.mean(still):.4g} | {where} | "
-                    f"{'yes' if np.mean(still) <= np.median(random_play) + 0.01 * abs(gap) else 'no'} |")
-    return "\n".join(rows)
 
 
 _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,

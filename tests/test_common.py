@@ -10,11 +10,14 @@ import common
 import runner
 
 
-def test_psi_gaussian():
+def test_the_psi_family_returns_the_reward():
     e = np.array([0.0, 0.5, 100.0])
-    # r = -psi: Gaussian reward is 1 for a perfect prediction and falls towards 0
-    r = -common.psi_gaussian(e, sigma=0.5)
+    r = common.gaussian_reward(e, sigma=0.5)  # 1 for a perfect prediction, falling towards 0
     assert r[0] == 1.0 and 0 < r[1] < 1 and r[2] < 1e-12
+    assert np.allclose(common.tanh_reward(e, 10.0), [0.0, -10 * np.tanh(0.5), -10.0])  # saturates at -k
+    assert np.allclose(common.tanh_reward(e, 1.0, c=0.5)[1], -np.tanh(1.0))
+    assert np.allclose(common.linear_reward(e, 1.0), [1.0, 0.5, -99.0])
+    assert np.allclose(common.hinge_reward(e, 0.7), [0.7, 0.2, 0.0])  # nothing below the threshold
 
 
 def test_contrast_reward_signs_on_synthetic_transitions():
@@ -54,7 +57,7 @@ def test_auc_counts_ties_half():
     assert common.auc([2, 3], [0, 1]) == 1.0 and common.auc([0, 1], [2, 3]) == 0.0
     assert common.auc([0, 0], [0, 0]) == 0.5
     assert common.auc([1, 2], [1, 0]) == pytest.approx((0.5 + 1 + 1 + 1) / 4)
-    table = runner.ranking_table({"r": (np.ones(5), np.zeros(5), np.full(5, -1.0))}, nothing="still")
+    table = common.ranking_table({"r": (np.ones(5), np.zeros(5), np.full(5, -1.0))}, nothing="still")
     assert "| r | 1.000 |" in table and table.rstrip().endswith("| yes |")
 
 

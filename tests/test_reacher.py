@@ -51,12 +51,6 @@ def test_env_passes_check_env_and_renders():
         assert 0.01 < np.linalg.norm(obs[5:7]) < 0.21
 
 
-def test_psi_tanh_saturates_at_k():
-    e = np.array([0.0, 0.5, 100.0])
-    assert np.allclose(reacher.psi_tanh(e, 10.0), [0.0, 10 * np.tanh(0.5), 10.0])  # saturates at k
-    assert np.allclose(reacher.psi_tanh(e, 1.0, c=0.5)[1], np.tanh(1.0))
-
-
 def test_expert_reaches_the_target():
     args = replace(reacher.Args(), n_demos=100)
     states, actions, final = reacher.generate_demos(args)
@@ -95,10 +89,10 @@ def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     c = reacher.calibrate("proposed", model, args, episodes=2)
     rng = np.random.default_rng(0)
     seeds = range(50_000, 50_020)  # held out: the demos use seeds from 12345 on
-    r_expert = -reacher.psi_tanh(
+    r_expert = common.tanh_reward(
         model_errors(args, "proposed", model, lambda env: reacher.expert_action(env, 0.3), seeds), 10.0, c
     )
-    r_random = -reacher.psi_tanh(
+    r_random = common.tanh_reward(
         model_errors(args, "proposed", model, lambda env: rng.uniform(-1, 1, 2), seeds), 10.0, c
     )
     assert r_expert.mean() > r_random.mean() + 2.0  # rewards lie in [-10, 0]
