@@ -190,18 +190,19 @@ def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(t
     import mover
     import reacher
 
-    first = reacher.Args(exp_name="check", job=runner.RunOptions(run_dir=str(tmp_path)))
+    here = runner.RunOptions(run_dir=str(tmp_path))
+    first = reacher.Args(exp_name="check", job=here)
     exp = runner.experiment_dir(first)
     assert exp == tmp_path / "check" and (exp / "script.txt").read_text() == "reacher.py"
     (exp / "reward_analysis.md").write_text("reacher's")
-    for job in (runner.RunOptions(run_dir=str(tmp_path)), runner.RunOptions(run_dir=str(tmp_path), plot_only=True)):
+    for job in (here, dataclasses.replace(here, plot_only=True)):
         second = mover.Args(exp_name="check", job=job)
         with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of reacher.py: give mover.py "
                                              "another --exp-name"):
             runner.experiment_dir(second)
     assert sorted(p.name for p in exp.iterdir()) == ["reward_analysis.md", "script.txt"]
     assert runner.experiment_dir(first) == exp  # its own script's again
-    assert runner.experiment_dir(mover.Args(exp_name="other", job=runner.RunOptions(run_dir=str(tmp_path)))) == tmp_path / "other"
+    assert runner.experiment_dir(mover.Args(exp_name="other", job=here)) == tmp_path / "other"
 
 
 def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):
@@ -220,12 +221,13 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
                            text=True, cwd=Path(__file__).parent.parent, timeout=60)
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
     runner._locks.pop(out.resolve()).close()  # the first command ends
-    (rerun,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(learning_rate=0.2), lambda name, seed: (model, {}))
+    changed = _PlanArgs(learning_rate=0.2)
+    (rerun,) = runner.plan_runs(tmp_path / "exp", changed, lambda name, seed: (model, {}))
     runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
     assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n"  # the old result, whole
     assert (out / "config.json").read_text() == first_config
     capsys.readouterr()
-    wanted = runner.settings(_PlanArgs(learning_rate=0.2))
+    wanted = runner.settings(changed)
     assert runner.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
     assert "made with other settings (learning_rate)" in capsys.readouterr().out
     runner._locks.pop(out.resolve()).close()
@@ -236,7 +238,8 @@ import sys
 from pathlib import Path
 import runner
 from tests.test_common import _PlanArgs
-runs = runner.plan_runs(sys.argv[1], _PlanArgs(), lambda name, seed: (Path("cache") / "model_0123abcd.pt", {}))
+model = Path("cache") / "model_0123abcd.pt"
+runs = runner.plan_runs(sys.argv[1], _PlanArgs(), lambda name, seed: (model, {}))
 assert runs == []
 """
 

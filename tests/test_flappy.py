@@ -253,7 +253,7 @@ def never_flap_video(seed, steps=5):
 def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
     frames = never_flap_video(0)
     common.save_npz(tmp_path / "video.npz", frames=frames)
-    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
+    args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="needs the expert's actions"):
         flappy.main(args)
 
@@ -263,7 +263,7 @@ def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_p
     with pytest.raises(common.DemoError, match="not one bird in 100% of the frames"):
         flappy.process_videos([noise], source="noise.npz")
     np.savez(tmp_path / "video.npz", frames=never_flap_video(0), actions=np.array([None] * 5, dtype=object))
-    args = replace(flappy.Args(), demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
+    args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="holds Python objects"):
         flappy.expert_data(args, tmp_path)
 
