@@ -19,6 +19,7 @@ import multiprocessing as mp
 import multiprocessing.forkserver  # noqa: F401 (mp.forkserver, init_worker)
 import os
 import shlex
+import shutil
 import signal
 import sys
 import time
@@ -429,13 +430,14 @@ class Checkpointer:
 
 
 def remove_checkpoint(out):
+    """A run's checkpoint.pt and replay/, with what a kill while they were written left (atomic_write's
+    .tmp files): a folder that stays would stop the run's end, and every later --force, with an error."""
     out = Path(out)
-    for n in _replay_files(out):
-        (out / "replay" / f"{n}.npz").unlink()
-    for path in (out / "checkpoint.pt", out / "replay"):
-        if path.is_dir():
-            path.rmdir()
-        elif path.exists():
+    replay = out / "replay"
+    if replay.is_dir():
+        shutil.rmtree(replay)
+    for path in [replay, out / "checkpoint.pt", *out.glob(".checkpoint.pt*.tmp")]:
+        if path.exists():
             path.unlink()
 
 

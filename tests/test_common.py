@@ -281,3 +281,17 @@ def test_one_seed_has_no_interval_in_the_summary(tmp_path):
     text = runner.plot_and_summarise(tmp_path, runs, {}, {}, "distance", "title", lower_is_better=True)
     assert "| dense | 0.0500 ± — | 1 | 0.05 |" in text
     assert "| sparse | 0.1500 ± 0.1242 | 3 |" in text
+
+
+def test_a_finished_run_removes_its_checkpoint_with_what_a_kill_left_half_written(tmp_path):
+    """A kill while replay/<n>.npz or checkpoint.pt was written leaves atomic_write's .tmp file: the run's
+    end (and --force) must still remove the checkpoint, not stop with "Directory not empty"."""
+    out = tmp_path / "run"
+    log = runner.MetricsLog(out, ["step", "score"])
+    common.save_npz(out / "replay" / "100.npz", slots=np.arange(3))
+    (out / "replay" / ".200.npzk3j2.tmp").write_bytes(b"half")
+    common.save_torch(out / "checkpoint.pt", {"step": 100})
+    (out / ".checkpoint.ptq81x.tmp").write_bytes(b"")
+    log.log(step=1, score=0.5)
+    log.finish()
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "timing.csv"]
