@@ -23,6 +23,7 @@ import shutil
 import signal
 import sys
 import time
+import zipfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -293,21 +294,27 @@ def load_checkpoint(out, modules, rngs, replay=None):
     if state is None or state["config"] != _config_text(out):
         remove_checkpoint(out)
         return None
+    if replay is not None:
+        writes = state["replay"]["writes"]
+        for n in _replay_files(out):
+            if n > writes:  # written after the checkpoint, by the run that was stopped
+                (out / "replay" / f"{n}.npz").unlink()
+        try:  # read whole before anything is restored: a damaged file leaves the run to start anew
+            saved = [_read_replay(out / "replay" / f"{n}.npz", replay) for n in sorted(_replay_files(out))]
+        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+            print(f"{out}: its replay memory cannot be read ({type(err).__name__}: {err}), the run starts "
+                  "anew")
+            remove_checkpoint(out)
+            return None
     for k, m in modules.items():
         m.load_state_dict(state["modules"][k])
     for k, g in rngs.items():
         g.bit_generator.state = state["rngs"][k]
     torch.set_rng_state(state["torch_rng"])
     if replay is not None:
-        writes = state["replay"]["writes"]
-        for n in sorted(_replay_files(out)):  # oldest first: a later file overwrites the slots it reuses
-            if n > writes:  # written after the checkpoint, by the run that was stopped
-                (out / "replay" / f"{n}.npz").unlink()
-                continue
-            with np.load(out / "replay" / f"{n}.npz", allow_pickle=False) as data:
-                for k in data.files:
-                    if k != "slots":
-                        getattr(replay, k)[data["slots"]] = data[k]
+        for slots, arrays in saved:  # oldest first: a later file overwrites the slots it reuses
+            for k, v in arrays.items():
+                getattr(replay, k)[slots] = v
         vars(replay).update(state["replay"])
     print(f"{out}: resumed from step {state['step']} (its checkpoint)")
     return state["step"], state["values"]
@@ -427,6 +434,20 @@ class Checkpointer:
                                     reset_rng=self.env.rng_before_reset, **self.stats.state())
                     self.rows = self.stats.rows
             yield step
+
+
+def _read_replay(path, replay):
+    """(slots, {array name: rows}) of one replay file, checked against the memory it goes into."""
+    with np.load(path, allow_pickle=False) as data:
+        slots = data["slots"]
+        arrays = {k: data[k] for k in data.files if k != "slots"}
+    if slots.ndim != 1 or len(slots) and not 0 <= slots.min() <= slots.max() < replay.size:
+        raise ValueError(f"{path.name}: slots outside the replay memory")
+    for k, v in arrays.items():
+        memory = getattr(replay, k, None)
+        if not isinstance(memory, np.ndarray) or v.shape != (len(slots), *memory.shape[1:]):
+            raise ValueError(f"{path.name}: '{k}' does not fit the replay memory")
+    return slots, arrays
 
 
 def remove_checkpoint(out):

@@ -152,6 +152,38 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     assert assert_resumes_identically(reacher.train_run, args, "dense", tmp_path) == [360, 600]
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", [b"", b"PK\x03\x04 not a zip", None])
+def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, capsys, damage):
+    """A replay file cut short, garbage, or holding arrays of another shape: the run says so in one line
+    and starts anew, to the metrics.csv of a run never stopped (no traceback on every rerun)."""
+    args = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
+                   episode_len=120)
+    whole = runner.Run("dense", 3, str(tmp_path / "whole"))
+    stopped = runner.Run("dense", 3, str(tmp_path / "stopped"))
+    reacher.train_run(args, whole)
+    with pytest.MonkeyPatch.context() as patch:  # stopped as a kill would, right after its first checkpoint
+        saved = common.save_torch
+
+        def save_then_stop(path, obj):
+            saved(path, obj)
+            if Path(path).name == "checkpoint.pt":
+                raise KeyboardInterrupt
+
+        patch.setattr(common, "save_torch", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            reacher.train_run(args, stopped)
+    (replay,) = (Path(stopped.out) / "replay").glob("*.npz")
+    if damage is None:  # a readable file whose arrays do not fit the memory
+        common.save_npz(replay, slots=np.arange(3), obs=np.zeros((3, 2), np.float32))
+    else:
+        replay.write_bytes(damage)
+    capsys.readouterr()
+    reacher.train_run(args, stopped)
+    assert "its replay memory cannot be read" in capsys.readouterr().out
+    assert (Path(stopped.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
+
+
 def run_cli(*argv, cwd):
     return subprocess.run([sys.executable, "reacher.py", *argv], cwd=cwd, capture_output=True, text=True,
                           timeout=600)
