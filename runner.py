@@ -485,7 +485,7 @@ def settings(args):
     left_out = {"job", "preset", "rewards", "seeds", *getattr(module, "NOT_IN_CONFIG", ())}
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name not in left_out}
     values.update({name: getattr(args.job, name) for name in getattr(module, "JOB_IN_CONFIG", ())})
-    return {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in values.items()}
+    return values
 
 
 _locks = {}  # run folder -> its lock file, held (fcntl) by the process that planned it, until that one ends
