@@ -10,6 +10,7 @@ import functools
 import os
 import random
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 
@@ -106,6 +107,21 @@ def save_torch(path, obj):
 
 def load_torch(path):
     return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def model_file(model, **init):
+    """What a model's file holds: the keyword arguments that build it again (numbers and lists, its data's
+    statistics among them) and its weights."""
+    plain = {k: v.tolist() if isinstance(v, (np.ndarray, torch.Tensor)) else v for k, v in init.items()}
+    return {"init": plain, "state": model.state_dict()}
+
+
+def load_model(path, cls):
+    """The model that a model_file at path holds: cls(**its init arguments), its weights, in eval mode."""
+    saved = load_torch(path)
+    model = cls(**saved["init"])
+    model.load_state_dict(saved["state"])
+    return model.eval()
 
 
 def load_demos(path, key="states", dim=None):
@@ -289,6 +305,14 @@ def fit(model, x, y, epochs, batch_size=256, lr=1e-3, seed=0, desc="fit", loss_f
         losses.append(total / len(x))
     model.eval()
     return losses
+
+
+def fit_model(name, model, init, x, y, epochs, **fit_args):
+    """Train one model of step 1 of Algorithm 1 (fit), say so in a line; returns its file (model_file)."""
+    start = time.time()
+    losses = fit(model, x, y, epochs, desc=f"train {name}", **fit_args)
+    print(f"{name}: trained on {len(x)} samples in {time.time() - start:.0f} s, final loss {losses[-1]:.5f}")
+    return model_file(model, **init)
 
 
 # ---------------------------------------------------------------------------

@@ -395,36 +395,37 @@ def expert_data(args, cache):
         key = "file-" + runner.file_hash(args.demos)
     else:
         key = runner.config_hash("demos", args.n_demos, args.episode_len)
-    path = cache / f"demos80_{key}.npz"
-    if not path.exists():
-        if args.demos:
-            videos = common.load_videos(args.demos)
-            actions = None
-            if Path(args.demos).suffix == ".npz":
-                with np.load(args.demos, allow_pickle=False) as data:
-                    has_actions = "actions" in data.files
-                actions = common.read_npz(Path(args.demos), "actions")[0] if has_actions else None
-            source = args.demos
-        else:
-            frames, lengths, actions, steps = generate_demos(args)
-            videos_path = cache / f"expert_videos_{key}.npz"  # the videos, as a user's would be
-            common.save_npz(videos_path, frames=frames, lengths=lengths)
-            print(f"expert: {len(steps)} videos, steps survived {[s for s, _, _ in steps]}, "
-                  f"pipes {[p for _, p, _ in steps]}; saved {videos_path}")
-            videos = [frames[k, :m] for k, m in enumerate(lengths)]
-            source = str(videos_path)
-        save_cached_videos(path, *process_videos(videos, actions, source))
+    path = runner.cached(cache / f"demos80_{key}.npz", lambda: expert_videos(args, cache, key))
     return read_cached_videos(path), key
 
 
-def save_cached_videos(path, frames, heights, actions=None):
-    """process_videos' output as one npz: gray frames, heights and (if known) actions, one fewer than
-    frames, zero-padded to the longest video, with the lengths."""
+def expert_videos(args, cache, key):
+    """A --demos file's videos, or the expert's (saved as a user's videos would be), as a cache file."""
+    if args.demos:
+        videos = common.load_videos(args.demos)
+        actions = None
+        if Path(args.demos).suffix == ".npz":
+            with np.load(args.demos, allow_pickle=False) as data:
+                has_actions = "actions" in data.files
+            actions = common.read_npz(Path(args.demos), "actions")[0] if has_actions else None
+        return video_file(*process_videos(videos, actions, args.demos))
+    frames, lengths, actions, steps = generate_demos(args)
+    videos_path = cache / f"expert_videos_{key}.npz"  # the videos, as a user's would be
+    common.save_npz(videos_path, frames=frames, lengths=lengths)
+    print(f"expert: {len(steps)} videos, steps survived {[s for s, _, _ in steps]}, "
+          f"pipes {[p for _, p, _ in steps]}; saved {videos_path}")
+    videos = [frames[k, :m] for k, m in enumerate(lengths)]
+    return video_file(*process_videos(videos, actions, str(videos_path)))
+
+
+def video_file(frames, heights, actions=None):
+    """process_videos' output as the arrays of one npz: gray frames, heights and (if known) actions, one
+    fewer than frames, zero-padded to the longest video, with the lengths."""
     lengths = np.array([len(f) for f in frames])
     n = lengths.max()
     extra = {"actions": common.pad_episodes(actions, n - 1)} if actions is not None else {}
-    common.save_npz(path, frames=common.pad_episodes(frames), heights=common.pad_episodes(heights),
-                    lengths=lengths, **extra)
+    return dict(frames=common.pad_episodes(frames), heights=common.pad_episodes(heights), lengths=lengths,
+                **extra)
 
 
 def read_cached_videos(path):
@@ -484,43 +485,42 @@ class InternalModel(nn.Module):
             return (self(torch.as_tensor(obs)) * self.std + self.mean).numpy()
 
 
-def train_internal_model(args, cache, demos, demo_key):
-    """Train theta' (or load it) on all demo videos but the last, which measures its error."""
-    key = runner.config_hash("model", demo_key, args.model_epochs)
-    path = cache / f"internal_model_{key}.pt"
+def train_models(args, cache, demos, demo_key, needed):
+    """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there:
+    theta' on all demo videos but the last, which measures its error. Returns {curve: what its reward
+    reads, as runner.Run's fields}; behaviour cloning's is the demos' cache file (each of its runs trains
+    its policy: train_bc)."""
+    models = {"bc": dict(model=cache / f"demos80_{demo_key}.npz")}
     held_out = 1 if len(demos["frames"]) > 1 else 0
     train = slice(0, len(demos["frames"]) - held_out)
-    if not path.exists():
-        common.seed_everything(0)
-        x = np.concatenate([stack(f)[:-1] for f in demos["frames"][train]])
-        y = np.concatenate([h[1:] for h in demos["heights"][train]])
-        model = InternalModel(y.mean(), y.std() + 1e-6)
-        losses = common.fit(
-            model,
-            x,
-            ((y - y.mean()) / (y.std() + 1e-6)).astype(np.float32),
-            args.model_epochs,
-            batch_size=64,
-            desc="train internal model",
-        )
-        print(f"internal model: trained on {len(x)} transitions, final loss {losses[-1]:.4f}")
-        common.save_torch(path, model.state_dict())
-    model = load_internal_model(path)
     test = slice(-1, None) if held_out else train
-    x = np.concatenate([stack(f)[:-1] for f in demos["frames"][test]])
-    e = np.abs(model.predict(x) - np.concatenate([h[1:] for h in demos["heights"][test]]))
-    print(
-        f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % "
-        f"{np.quantile(e, 0.9) * HEIGHT:.2f} px "
-        f"(sigma = {args.sigma * HEIGHT:.1f} px)"
-    )
-    return path
+    if {"proposed", "contrast"} & needed:
+        key = runner.config_hash("internal_model", demo_key, args.model_epochs)
+        theta = runner.cached(cache / f"internal_model_{key}.pt",
+                              lambda: train_theta(args, demos["frames"][train], demos["heights"][train]))
+        e = bird_errors(load_internal_model(theta), demos["frames"][test], demos["heights"][test])
+        print(f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % "
+              f"{np.quantile(e, 0.9) * HEIGHT:.2f} px (sigma = {args.sigma * HEIGHT:.1f} px)")
+        models["proposed"] = dict(model=theta)
+    if "contrast" in needed:
+        models["contrast"] = train_reference(args, cache, demos, models["proposed"]["model"])
+    return models
+
+
+def train_theta(args, frames, heights, name="internal model", stats=None):
+    """theta' (and the contrast curve's theta_0, given theta's stats): the frames s_t -> the bird's height
+    in the next frame, in units of the training heights' mean and std (theta's, for theta_0)."""
+    common.seed_everything(0)
+    x = np.concatenate([stack(f)[:-1] for f in frames])
+    y = np.concatenate([h[1:] for h in heights])
+    init = stats or dict(mean=float(y.mean()), std=float(y.std() + 1e-6))
+    model = InternalModel(**init)
+    y = (y - init["mean"]) / init["std"]
+    return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs, batch_size=64)
 
 
 def load_internal_model(path):
-    model = InternalModel()
-    model.load_state_dict(common.load_torch(path))
-    return model.eval()
+    return common.load_model(path, InternalModel)
 
 
 def bird_errors(model, frames, heights):
@@ -533,35 +533,32 @@ def train_reference(args, cache, demos, theta_path):
     """theta_0 of the contrast curve: theta's network, input (4 frames), target (the bird's next
     height found by image processing), statistics and training, on videos of uniformly random
     flapping, as many transitions as theta had. sigma^2 from theta's errors on the held-out video
-    (common.contrast_sigma2). Returns (theta, theta_0, sigma^2)."""
+    (common.contrast_sigma2)."""
     theta = load_internal_model(theta_path)
     n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
-    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs)
-    path = cache / f"contrast_theta0_{key}.pt"
-    if not path.exists():
-        random_path = cache / f"random80_{runner.config_hash('random', n_transitions, args.episode_len)}.npz"
-        if not random_path.exists():  # cached like the demos: gray frames and the heights found in them
-            videos = play_videos(args, n_transitions, seed=54321, flap_probability=0.5)
-            save_cached_videos(random_path, *process_videos(videos, source="random flapping"))
-        random_play = read_cached_videos(random_path)
-        frames = random_play["frames"]
-        heights = random_play["heights"]
-        common.seed_everything(0)
-        x = np.concatenate([stack(f)[:-1] for f in frames])
-        y = np.concatenate([h[1:] for h in heights])
-        reference = InternalModel(float(theta.mean), float(theta.std))
-        start = time.time()
-        losses = common.fit(reference, x, ((y - float(theta.mean)) / float(theta.std)).astype(np.float32),
-                            args.model_epochs, batch_size=64, desc="train theta_0")
-        print(f"contrast theta_0: trained on {len(x)} transitions of {len(frames)} random-flapping videos in "
-              f"{time.time() - start:.0f} s, final loss {losses[-1]:.4f}")
-        common.save_torch(path, reference.state_dict())
+    key = runner.config_hash("contrast_theta0", args.model_epochs, n_transitions, args.episode_len)
+    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
+                         lambda: train_theta0(args, cache, n_transitions, theta))
     sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
     print(
         f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "
         "held-out video)"
     )
-    return (theta_path, path), {"sigma2": sigma2}
+    return dict(model=theta_path, reference=path, sigma2=sigma2)
+
+
+def train_theta0(args, cache, n_transitions, theta):
+    random_key = runner.config_hash("random", n_transitions, args.episode_len)
+    path = runner.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
+    random_play = read_cached_videos(path)
+    stats = dict(mean=float(theta.mean), std=float(theta.std))
+    return train_theta(args, random_play["frames"], random_play["heights"], "contrast theta_0", stats)
+
+
+def random_videos(args, n_transitions):
+    """Gray frames and the heights found in them, of uniformly random flapping: cached like the demos."""
+    videos = play_videos(args, n_transitions, seed=54321, flap_probability=0.5)
+    return video_file(*process_videos(videos, source="random flapping"))
 
 
 class QNetwork(nn.Module):
@@ -641,12 +638,9 @@ def make_env(args, run=None):
     env = gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
     if run is None:
         return env
-    if run.reward == "contrast":
-        theta, reference = (load_internal_model(path) for path in run.model)
-        env = ShapedReward(env, run.reward, args, theta, reference, **run.calibration)
-    else:
-        model = load_internal_model(run.model) if run.reward == "proposed" else None
-        env = ShapedReward(env, run.reward, args, model)
+    model = load_internal_model(run.model) if run.model else None
+    reference = load_internal_model(run.reference) if run.reference else None
+    env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
 
@@ -661,7 +655,7 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         sets.append((frames, heights))
     rewards = {}
     if "proposed" in models:
-        e = [bird_errors(load_internal_model(models["proposed"][0]), *s) for s in sets]
+        e = [bird_errors(load_internal_model(models["proposed"]["model"]), *s) for s in sets]
         trained = ", as trained" if args.squared_error else ""
         rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
             common.gaussian_reward(v ** 2, args.sigma) for v in e]
@@ -669,11 +663,10 @@ def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
         rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2){trained}"] = [
             common.gaussian_reward(v, args.sigma) for v in e]
     if "contrast" in models:
-        (theta_path, reference_path), calibration = models["contrast"]
-        sigma2 = calibration["sigma2"]
-        e = [bird_errors(load_internal_model(theta_path), *s) for s in sets]
-        e0 = [bird_errors(load_internal_model(reference_path), *s) for s in sets]
-        rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
+        contrast = models["contrast"]
+        e = [bird_errors(load_internal_model(contrast["model"]), *s) for s in sets]
+        e0 = [bird_errors(load_internal_model(contrast["reference"]), *s) for s in sets]
+        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
     if not rewards:
         return {}
     text = (
@@ -697,18 +690,18 @@ def reward_series(args, models, exp_dir, seed=50_000, steps=300):
     import matplotlib.pyplot as plt
 
     curves = {}
-    for name, (path, calibration) in models.items():
-        if name == "proposed":
-            curves[f"{LABELS[name]}, as trained"] = ShapedReward(FlappyBirdEnv(), name, args,
-                                                                 load_internal_model(path))
-            if args.squared_error:
-                printed = replace(args, squared_error=False)
-                curves[f"{LABELS[name]}, as printed (of e, not e^2)"] = ShapedReward(
-                    FlappyBirdEnv(), name, printed, load_internal_model(path))
-        elif name == "contrast":
-            theta, reference = (load_internal_model(p) for p in path)
-            curves["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(FlappyBirdEnv(), name, args, theta,
-                                                                        reference, **calibration)
+    if "proposed" in models:
+        model = load_internal_model(models["proposed"]["model"])
+        curves[f"{LABELS['proposed']}, as trained"] = ShapedReward(FlappyBirdEnv(), "proposed", args, model)
+        if args.squared_error:
+            printed = replace(args, squared_error=False)
+            curves[f"{LABELS['proposed']}, as printed (of e, not e^2)"] = ShapedReward(
+                FlappyBirdEnv(), "proposed", printed, model)
+    if "contrast" in models:
+        contrast = models["contrast"]
+        theta, theta0 = (load_internal_model(contrast[k]) for k in ("model", "reference"))
+        curves["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
+            FlappyBirdEnv(), "contrast", args, theta, theta0, sigma2=contrast["sigma2"])
     env = FlappyBirdEnv()
     expert = LookAheadExpert()
     obs, _ = env.reset(seed=seed)
@@ -950,7 +943,7 @@ def reference_levels(args):
 # ---------------------------------------------------------------------------
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
+    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         cache = Path(args.job.run_dir) / "cache" / "flappy"
@@ -960,11 +953,7 @@ def main(args):
                 f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
                 "actions (leave it out with --rewards game proposed contrast)"
             )
-        models["bc"] = (cache / f"demos80_{demo_key}.npz", {})
-        if {"proposed", "contrast"} & set(args.rewards):
-            models["proposed"] = (train_internal_model(args, cache, demos, demo_key), {})
-        if "contrast" in args.rewards:
-            models["contrast"] = train_reference(args, cache, demos, models["proposed"][0])
+        models = train_models(args, cache, demos, demo_key, set(args.rewards))
         analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
         if args.job.plot_reward:
             reward_series(args, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)

@@ -966,7 +966,7 @@ def main(args):
     if not args.job.plot_only:
         require_mario()  # on an older Python: one line, before anything is written
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
+    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)

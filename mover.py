@@ -436,123 +436,119 @@ def prediction_error(model, x, target):
 OUTPUTS = {"proposed": list(range(12)), "proposed_pos": [0, 1]}  # what each model predicts
 
 
-def model_inputs(args, episodes):
-    """Per-episode inputs and window length of the models (--model-input)."""
+def model_windows(args, episodes):
+    """(inputs, s_{t+1}) of every transition, as the models read them (--model-input)."""
     if args.model_input == "history":
-        return episodes, args.model_window
-    return [e[:, POSITION] for e in episodes], 1
+        return common.make_windows(episodes, args.model_window)
+    return common.make_windows(episodes, 1, inputs=[e[:, POSITION] for e in episodes])
 
 
 def expert_data(args, cache):
     if args.demos:
         return common.load_demos(args.demos, "states", dim=12), "file-" + runner.file_hash(args.demos)
     key = runner.config_hash("demos", args.n_demos, args.episode_len)
-    path = cache / f"demos_{key}.npz"
-    if not path.exists():
-        (states, lengths), outcomes = generate_demos(args)
-        print(f"demonstrator: {args.n_demos} episodes, {outcomes.mean():.1%} reach the target, "
-              f"median {np.median(lengths) - 1:.0f} steps")
-        common.save_npz(path, states=states, lengths=lengths)
+    path = runner.cached(cache / f"demos_{key}.npz", lambda: expert_demos(args))
     return common.load_demos(path, "states", dim=12), key
 
 
+def expert_demos(args):
+    (states, lengths), outcomes = generate_demos(args)
+    print(f"demonstrator: {args.n_demos} episodes, {outcomes.mean():.1%} reach the target, "
+          f"median {np.median(lengths) - 1:.0f} steps")
+    return dict(states=states, lengths=lengths)
+
+
 def train_models(args, cache, needed):
-    """Train (or load) theta and theta'; returns {curve: (model file(s), the reward's constants)}: sigma
-    of the Gaussian from held-out expert errors; the contrast curve's (theta, theta_0) and sigma^2."""
+    """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
+    Returns {curve: what its reward reads, as runner.Run's fields}: theta's (theta''s) file and sigma of
+    the Gaussian, from held-out expert errors; the contrast curve's theta, theta_0 and sigma^2."""
     episodes, demo_key = expert_data(args, cache)
     held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
     train = episodes[:-held_out] or episodes
     test = episodes[-held_out:]
-    out = {}
-    names = needed - {"dense", "contrast"} | ({"proposed"} if "contrast" in needed else set())
+    models = {}
+    names = needed & {"proposed", "proposed_pos"} | ({"proposed"} if "contrast" in needed else set())
     for name in sorted(names):
-        key = runner.config_hash(name, demo_key, args.model_input, args.model_window, args.model_epochs)
-        path = cache / f"{name}_{key}.pt"
-        if not path.exists():
-            common.seed_everything(0)
-            inputs, window = model_inputs(args, train)
-            x, y = common.make_windows(train, window, inputs=inputs)
-            flat_in = np.concatenate(inputs)
-            flat_out = np.concatenate(train)[:, OUTPUTS[name]]
-            mean = flat_out.mean(0)
-            std = flat_out.std(0) + 1e-6
-            model = InternalModel(
-                flat_in.shape[1], len(OUTPUTS[name]), flat_in.mean(0), flat_in.std(0) + 1e-6, mean, std
-            )
-            losses = common.fit(
-                model,
-                x,
-                ((y[:, OUTPUTS[name]] - mean) / std).astype(np.float32),
-                args.model_epochs,
-                desc=f"train {name}",
-            )
-            print(f"{name}: trained on {len(x)} transitions, final loss {losses[-1]:.4f}")
-            common.save_torch(path, model.state_dict())
-        model = load_model(path)
-        inputs, window = model_inputs(args, test)
-        x, y = common.make_windows(test, window, inputs=inputs)
-        e = prediction_error(model, x, y[:, OUTPUTS[name]])
-        # Gaussian reward exp(-e / 2 sigma^2) = 0.5 at the chosen quantile of held-out expert errors
-        sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
-        print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
-        out[name] = (path, {"sigma": sigma})
+        key = runner.config_hash(name, demo_key, args.model_epochs, args.model_input, args.model_window)
+        file = runner.cached(cache / f"{name}_{key}.pt", lambda: train_theta(args, train, name))
+        models[name] = dict(model=file, sigma=held_out_sigma(args, load_model(file), test, name))
     if "contrast" in needed:
-        out["contrast"] = train_reference(args, cache, out["proposed"][0], train, test)
-    return out
+        models["contrast"] = train_reference(args, cache, models["proposed"]["model"], train, test)
+    return models
+
+
+def train_theta(args, episodes, name):
+    """theta (proposed: the next state) or theta' (proposed_pos: the next position)."""
+    common.seed_everything(0)
+    x, y = model_windows(args, episodes)
+    flat_in = np.concatenate(episodes)[:, list(range(12)) if args.model_input == "history" else POSITION]
+    flat_out = np.concatenate(episodes)[:, OUTPUTS[name]]
+    mean = flat_out.mean(0)
+    std = flat_out.std(0) + 1e-6
+    init = dict(in_dim=flat_in.shape[1], out_dim=len(OUTPUTS[name]), in_mean=flat_in.mean(0),
+                in_std=flat_in.std(0) + 1e-6, mean=mean, std=std)
+    model = InternalModel(**init)
+    y = (y[:, OUTPUTS[name]] - mean) / std
+    return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs)
+
+
+def held_out_sigma(args, model, test, name):
+    """sigma of (10), (11): the Gaussian reward exp(-e / 2 sigma^2) is 0.5 at the --sigma-quantile of the
+    model's errors on held-out expert episodes."""
+    x, y = model_windows(args, test)
+    e = prediction_error(model, x, y[:, OUTPUTS[name]])
+    sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
+    print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
+    return sigma
 
 
 def train_reference(args, cache, theta_path, train, test):
-    """theta_0 of the contrast curve: theta's network, input, target (the next state), statistics
-    and training, on uniformly random position commands, as many transitions as theta had.
-    sigma^2 from theta's errors on the held-out expert episodes (common.contrast_sigma2)."""
+    """theta_0 of the contrast curve (train_theta0), and sigma^2 from theta's errors on the held-out expert
+    episodes (common.contrast_sigma2)."""
     n_transitions = sum(len(e) - 1 for e in train)
-    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_input,
-                             args.model_window, args.model_epochs)
-    path = cache / f"contrast_theta0_{key}.pt"
+    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs,
+                             args.model_input, args.model_window)
     theta = load_model(theta_path)
-    if not path.exists():
-        random_path = (
-            cache / f"random_states_{runner.config_hash('random', n_transitions, args.episode_len)}.npz"
-        )
-        if not random_path.exists():  # cached like the demos
-            episodes = []
-            seed = 54321
-            while sum(len(e) - 1 for e in episodes) < n_transitions:
-                episodes += random_play(args, 1, seed + len(episodes))
-            states, lengths = pad(episodes)
-            common.save_npz(random_path, states=states, lengths=lengths)
-        episodes = common.load_demos(random_path, "states", dim=12)
-        common.seed_everything(0)
-        inputs, window = model_inputs(args, episodes)
-        x, y = common.make_windows(episodes, window, inputs=inputs)
-        reference = InternalModel(
-            theta.lstm.input_size, 12, theta.in_mean, theta.in_std, theta.mean, theta.std
-        )
-        start = time.time()
-        losses = common.fit(reference, x, ((y - theta.mean.numpy()) / theta.std.numpy()).astype(np.float32),
-                            args.model_epochs, desc="train theta_0")
-        print(f"contrast theta_0: trained on {len(x)} random transitions in {time.time() - start:.0f} s, "
-              f"final loss {losses[-1]:.4f}")
-        common.save_torch(path, reference.state_dict())
-    inputs, window = model_inputs(args, test)
-    x, y = common.make_windows(test, window, inputs=inputs)
+    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
+                         lambda: train_theta0(args, cache, n_transitions, theta))
+    x, y = model_windows(args, test)
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
     print(
         f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
         "episodes)"
     )
-    return (theta_path, path), {"sigma2": sigma2}
+    return dict(model=theta_path, reference=path, sigma2=sigma2)
+
+
+def train_theta0(args, cache, n_transitions, theta):
+    """theta_0: theta's network, input, target (the next state), statistics and training, on uniformly
+    random position commands, as many transitions as theta had (cached like the demos)."""
+    random_key = runner.config_hash("random", n_transitions, args.episode_len)
+    path = runner.cached(cache / f"random_states_{random_key}.npz",
+                         lambda: random_states(args, n_transitions))
+    episodes = common.load_demos(path, "states", dim=12)
+    common.seed_everything(0)
+    x, y = model_windows(args, episodes)
+    init = dict(in_dim=theta.lstm.input_size, out_dim=12, in_mean=theta.in_mean, in_std=theta.in_std,
+                mean=theta.mean, std=theta.std)
+    model = InternalModel(**init)
+    y = (y - theta.mean.numpy()) / theta.std.numpy()
+    return common.fit_model("contrast theta_0", model, init, x, y.astype(np.float32), args.model_epochs)
+
+
+def random_states(args, n_transitions, seed=54321):
+    """Episodes of uniformly random position commands, at least n_transitions in all."""
+    episodes = []
+    while sum(len(e) - 1 for e in episodes) < n_transitions:
+        episodes += random_play(args, 1, seed + len(episodes))
+    states, lengths = pad(episodes)
+    return dict(states=states, lengths=lengths)
 
 
 def load_model(path, fast=False):
-    """A cached internal model; fast: for a reward's one window a step, ATen's LSTM kernel
-    (runner.native_lstm_forward)."""
-    state = common.load_torch(path)
-    n_in = len(state["in_mean"])
-    n_out = len(state["mean"])
-    model = InternalModel(n_in, n_out, np.zeros(n_in), np.ones(n_in), np.zeros(n_out), np.ones(n_out))
-    model.load_state_dict(state)
-    return runner.native_lstm_forward(model.eval(), fast)
+    """An internal model from its file (common.model_file); fast: for a reward's one window a step,
+    ATen's LSTM kernel (runner.native_lstm_forward)."""
+    return runner.native_lstm_forward(common.load_model(path, InternalModel), fast)
 
 
 # ---------------------------------------------------------------------------
@@ -617,12 +613,9 @@ def make_env(args, run=None):
     env = gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    if run.reward == "contrast":
-        theta, reference = (load_model(path, args.job.fast) for path in run.model)
-        env = ShapedReward(env, run.reward, args, theta, reference=reference, **run.calibration)
-    else:
-        model = load_model(run.model, args.job.fast) if run.model else None
-        env = ShapedReward(env, run.reward, args, model, **run.calibration)
+    model = load_model(run.model, args.job.fast) if run.model else None
+    reference = load_model(run.reference, args.job.fast) if run.reference else None
+    env = ShapedReward(env, run.reward, args, model, reference=reference, **run.constants())
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
 
@@ -641,25 +634,22 @@ def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
     def errors(model, outputs):
         out = []
         for states in sets:
-            inputs, window = model_inputs(args, states)
-            x, y = common.make_windows(states, window, inputs=inputs)
+            x, y = model_windows(args, states)
             out.append(prediction_error(model, x, y[:, outputs]))
         return out
 
     rewards = {}
     for name in ("proposed", "proposed_pos"):
         if name in models and name in args.rewards:
-            path, calibration = models[name]
-            sigma = calibration["sigma"]
-            e = errors(load_model(path), OUTPUTS[name])
+            sigma = models[name]["sigma"]
+            e = errors(load_model(models[name]["model"]), OUTPUTS[name])
             rewards[f"{LABELS[name]}: exp(-e / 2 sigma^2), sigma = {sigma:.3f}"] = [
                 common.gaussian_reward(v, sigma) for v in e]
     if "contrast" in models:
-        (theta_path, reference_path), calibration = models["contrast"]
-        sigma2 = calibration["sigma2"]
-        e = errors(load_model(theta_path), OUTPUTS["proposed"])
-        e0 = errors(load_model(reference_path), OUTPUTS["proposed"])
-        rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
+        contrast = models["contrast"]
+        e = errors(load_model(contrast["model"]), OUTPUTS["proposed"])
+        e0 = errors(load_model(contrast["reference"]), OUTPUTS["proposed"])
+        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
     if not rewards:
         return {}
     text = (
@@ -682,17 +672,21 @@ def reward_maps(args, models, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=
     rewards (states,))}."""
     grid = np.linspace(-1, 1, n)
     actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: y, column: x
-    curves = {"dense (9), the task's reward": ("dense", None, None, {})}
-    for name, (path, calibration) in models.items():
-        if name == "contrast":
-            pair = tuple(load_model(p, args.job.fast) for p in path)
-            curves["contrast, as trained: k(e) - k(e_0)"] = (name, pair[0], pair[1], calibration)
-        elif name in ("proposed", "proposed_pos") and name in args.rewards:
-            model = load_model(path, args.job.fast)
-            curves[f"{LABELS[name]}, sigma = {calibration['sigma']:.3f}"] = (name, model, None, calibration)
+    envs = {"dense (9), the task's reward": ShapedReward(MoverEnv(), "dense", args)}
+    for name in ("proposed", "proposed_pos"):
+        if name in args.rewards:
+            model = load_model(models[name]["model"], args.job.fast)
+            sigma = models[name]["sigma"]
+            env = ShapedReward(MoverEnv(), name, args, model, sigma=sigma)
+            envs[f"{LABELS[name]}, sigma = {sigma:.3f}"] = env
+    if "contrast" in models:
+        contrast = models["contrast"]
+        theta, theta0 = (load_model(contrast[k], args.job.fast) for k in ("model", "reference"))
+        envs["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
+            MoverEnv(), "contrast", args, theta, reference=theta0, sigma2=contrast["sigma2"]
+        )
     maps = {}
-    for label, (name, model, reference, calibration) in curves.items():
-        env = ShapedReward(MoverEnv(), name, args, model, reference=reference, **calibration)
+    for label, env in envs.items():
         rewards = np.zeros((len(points), n, n))
         experts = np.zeros((len(points), 2))
         expert_rewards = np.zeros(len(points))
@@ -928,7 +922,7 @@ def main(args):
     if args.record_demos:
         return DemoRecorder(args.record_demos, args).run()
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
+    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         models = train_models(args, Path(args.job.run_dir) / "cache" / "mover", set(args.rewards))

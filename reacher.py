@@ -340,21 +340,20 @@ def expert_data(args, cache):
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
         return states, actions, "file-" + runner.file_hash(args.demos)
     key = runner.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
-    states_path = cache / f"expert_states_{key}.npz"
-    actions_path = cache / f"expert_actions_{key}.npz"
-    if not states_path.exists() or not actions_path.exists():
-        states, actions, final = generate_demos(args)
-        print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
-              f"{(final < 0.01).mean():.1%} within 0.01")
-        common.save_npz(actions_path, actions=actions)
-        common.save_npz(states_path, states=states)
-    states = common.load_demos(states_path, "states", dim=7)
-    actions = common.load_demos(actions_path, "actions", dim=2)
-    return states, actions, key
+    path = runner.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
+    return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key
+
+
+def expert_demos(args):
+    states, actions, final = generate_demos(args)
+    print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
+          f"{(final < 0.01).mean():.1%} within 0.01")
+    return dict(states=states, actions=actions)
 
 
 def train_models(args, cache, needed):
-    """Train (or load from cache) the models the chosen curves need; returns their paths."""
+    """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
+    Returns {curve, or ("bc", seed): what its reward reads, as runner.Run's fields (model, ...)}."""
     states, actions, demo_key = expert_data(args, cache)
     if actions is not None and [len(a) for a in actions] != [len(s) - 1 for s in states]:
         raise common.DemoError("expert actions do not match the states (need one action per transition)")
@@ -365,50 +364,68 @@ def train_models(args, cache, needed):
     flat = np.concatenate(states)
     mean = flat.mean(0)
     std = flat.std(0) + 1e-6
-    sa = None if actions is None else [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
-    paths = {}
-    features = POSITION if args.model_input == "position" else list(range(7))
-    jobs = [(name, 0) for name in sorted(needed - {"dense", "sparse", "bc", "contrast"})]
-    jobs += [("bc", seed) for seed in args.seeds if "bc" in needed]  # one BC policy per seed
-    for name, seed in jobs:
-        parts = [name, demo_key, args.model_window, args.model_epochs,
-                 args.model_input if name in ("proposed", "bc") else ""] + ([seed] if name == "bc" else [])
-        key = runner.config_hash(*parts)
-        path = paths[name if name != "bc" else ("bc", seed)] = cache / f"{name}_{key}.pt"
-        if path.exists():
-            continue
-        common.seed_everything(seed)
-        if name == "proposed":  # states only: s_{t-3..t} (history) or s_t without joint velocities -> s_{t+1}
-            model = next_state_model(args, mean, std)
-            x, y = model_windows(args, states)
-        elif name == "pm":  # (s, a)_{t-3..t} -> s_{t+1}
-            sa_flat = np.concatenate(sa)
-            model = InternalModel(9, 7, sa_flat.mean(0), sa_flat.std(0) + 1e-6, mean, std)
-            x, y = common.make_windows(states, args.model_window, inputs=[np.vstack([v, v[-1:]]) for v in sa])
-        elif name == "gm":  # s_{t+1} -> s_{t+1}
-            model = GenerativeModel(7, mean, std)
-            x = common.make_windows([s[1:] for s in states], 1)[0]
-            y = x[:, -1]
-        else:  # bc: the actor trained on expert state-action pairs
-            model = BCPolicy(features)
-            x = np.concatenate([s[:-1] for s in states])
-            y = np.concatenate(actions)
-        target = y if name == "bc" else (y - mean) / std
-        losses = common.fit(
-            model, x, target.astype(np.float32), args.model_epochs, seed=seed, desc=f"train {name}"
-        )
-        print(f"{name}: trained on {len(x)} samples, final loss {losses[-1]:.5f}")
-        common.save_torch(path, model.state_dict())
+
+    def path(name, *settings):  # a model's file: its name carries what it was trained on and with
+        return cache / f"{name}_{runner.config_hash(name, demo_key, args.model_epochs, *settings)}.pt"
+
+    models = {}
+    if "proposed" in needed:
+        file = path("proposed", args.model_input, args.model_window)
+        models["proposed"] = dict(model=runner.cached(file, lambda: train_theta(args, states, mean, std)))
+    if "pm" in needed:
+        file = path("pm", args.model_window)
+        models["pm"] = dict(model=runner.cached(file, lambda: train_pm(args, states, actions, mean, std)))
+    if "gm" in needed:
+        models["gm"] = dict(model=runner.cached(path("gm"), lambda: train_gm(args, states, mean, std)))
+    for seed in args.seeds if "bc" in needed else ():  # one BC policy per seed
+        file = path("bc", args.model_input, seed)
+        models["bc", seed] = dict(model=runner.cached(file, lambda: train_bc(args, states, actions, seed)))
     if "contrast" in needed:
-        paths["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
-    return paths
+        models["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
+    return models
 
 
-def next_state_model(args, mean, std):
-    """theta (and theta_0): reads what --model-input says, predicts s_{t+1} in expert-std units."""
-    if args.model_input == "history":
-        return InternalModel(7, 7, mean, std, mean, std)
-    return InternalModel(len(POSITION), 7, mean[POSITION], std[POSITION], mean, std)
+def train_theta(args, episodes, mean, std, name="proposed"):
+    """theta (and the contrast curve's theta_0): reads s_{t-3..t} (--model-input history) or s_t without
+    its joint velocities (position); predicts s_{t+1} in expert-std units."""
+    common.seed_everything(0)
+    features = list(range(7)) if args.model_input == "history" else POSITION
+    init = dict(in_dim=len(features), out_dim=7, in_mean=mean[features], in_std=std[features], mean=mean,
+                std=std)
+    model = InternalModel(**init)
+    x, y = model_windows(args, episodes)
+    return common.fit_model(name, model, init, x, ((y - mean) / std).astype(np.float32), args.model_epochs)
+
+
+def train_pm(args, states, actions, mean, std):
+    """theta_{+a}, the state-action model of (6): (s, a)_{t-3..t} -> s_{t+1}."""
+    sa = [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
+    flat = np.concatenate(sa)
+    common.seed_everything(0)
+    init = dict(in_dim=9, out_dim=7, in_mean=flat.mean(0), in_std=flat.std(0) + 1e-6, mean=mean, std=std)
+    model = InternalModel(**init)
+    x, y = common.make_windows(states, args.model_window, inputs=[np.vstack([v, v[-1:]]) for v in sa])
+    return common.fit_model("pm", model, init, x, ((y - mean) / std).astype(np.float32), args.model_epochs)
+
+
+def train_gm(args, states, mean, std):
+    """theta_g, the generative baseline of (7): s_{t+1} -> s_{t+1}."""
+    common.seed_everything(0)
+    init = dict(dim=7, mean=mean, std=std)
+    model = GenerativeModel(**init)
+    x = common.make_windows([s[1:] for s in states], 1)[0]
+    y = (x[:, -1] - mean) / std
+    return common.fit_model("gm", model, init, x, y.astype(np.float32), args.model_epochs)
+
+
+def train_bc(args, states, actions, seed):
+    """Behaviour cloning: the actor's network trained on the expert's (state, action) pairs."""
+    common.seed_everything(seed)
+    init = dict(features=POSITION if args.model_input == "position" else list(range(7)))
+    model = BCPolicy(**init)
+    x = np.concatenate([s[:-1] for s in states])
+    y = np.concatenate(actions)
+    return common.fit_model("bc", model, init, x, y.astype(np.float32), args.model_epochs, seed=seed)
 
 
 def model_windows(args, episodes):
@@ -421,59 +438,38 @@ def model_windows(args, episodes):
 def train_contrast_pair(args, cache, states, demo_key, mean, std):
     """The contrast curve's theta (90 % of the expert episodes) and theta_0 (as many episodes of
     uniformly random actions, no expert): the same input, target, network and training.
-    sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2).
-    Returns (theta, theta_0, sigma^2)."""
+    sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2)."""
     held_out = max(1, len(states) // 10)
     train = states[:-held_out] or states
     test = states[-held_out:]
     random_key = runner.config_hash("random", len(train), args.episode_len)
-    random_path = cache / f"random_states_{random_key}.npz"
-    if not random_path.exists():
-        common.save_npz(random_path, states=generate_random_play(args, len(train), seed=54321))
+    random_path = runner.cached(cache / f"random_states_{random_key}.npz",
+                                lambda: dict(states=generate_random_play(args, len(train), seed=54321)))
     random_play = common.load_demos(random_path, "states", dim=7)
-    paths = []
+    files = []
     for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
-        key = runner.config_hash(
-            "contrast", name, data_key, args.model_input, args.model_window, args.model_epochs
-        )
-        path = cache / f"contrast_{name}_{key}.pt"
-        paths.append(path)
-        if path.exists():
-            continue
-        common.seed_everything(0)
-        model = next_state_model(args, mean, std)
-        x, y = model_windows(args, episodes)
-        start = time.time()
-        losses = common.fit(
-            model, x, ((y - mean) / std).astype(np.float32), args.model_epochs, desc=f"train {name}"
-        )
-        print(f"contrast {name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, "
-              f"final loss {losses[-1]:.5f}")
-        common.save_torch(path, model.state_dict())
+        key = runner.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
+                                 args.model_epochs)
+        file = cache / f"contrast_{name}_{key}.pt"
+        files.append(runner.cached(file, lambda: train_theta(args, episodes, mean, std, f"contrast {name}")))
     x, y = model_windows(args, test)
-    sigma2 = common.contrast_sigma2(
-        prediction_error(load_model("proposed", paths[0]), x, y, args.standardize)
-    )
+    theta = load_model("contrast", files[0])
+    sigma2 = common.contrast_sigma2(prediction_error(theta, x, y, args.standardize))
     print(
         f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
         "episodes)"
     )
-    return paths[0], paths[1], sigma2
+    return dict(model=files[0], reference=files[1], sigma2=sigma2)
+
+
+MODELS = {"proposed": InternalModel, "contrast": InternalModel, "pm": InternalModel, "gm": GenerativeModel,
+          "bc": BCPolicy}  # each curve's model class
 
 
 def load_model(name, path, fast=False):
-    """Rebuild a cached model; its statistics are buffers restored with the weights. fast: for a reward's
-    one window a step, ATen's LSTM kernel (runner.native_lstm_forward)."""
-    zeros = np.zeros(7)
-    ones = np.ones(7)
-    state = common.load_torch(path)
-    n_in = len(state["in_mean"]) if "in_mean" in state else 7
-    model = {"proposed": lambda: InternalModel(n_in, 7, np.zeros(n_in), np.ones(n_in), zeros, ones),
-             "pm": lambda: InternalModel(9, 7, np.zeros(9), np.ones(9), zeros, ones),
-             "gm": lambda: GenerativeModel(7, zeros, ones),
-             "bc": lambda: BCPolicy(list(range(len(state.get("features", zeros)))))}[name]()
-    model.load_state_dict(state)
-    return runner.native_lstm_forward(model.eval(), fast)
+    """Curve `name`'s model from its file (common.model_file). fast: for a reward's one window a step,
+    ATen's LSTM kernel (runner.native_lstm_forward)."""
+    return runner.native_lstm_forward(common.load_model(path, MODELS[name]), fast)
 
 
 # ---------------------------------------------------------------------------
@@ -557,12 +553,9 @@ def make_env(args, run=None):
     env = gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    if run.reward == "contrast":
-        theta, reference = (load_model("proposed", path, args.job.fast) for path in run.model)
-        env = ShapedReward(env, run.reward, args, theta, reference=reference, **run.calibration)
-    else:
-        model = load_model(run.reward, run.model, args.job.fast) if run.model else None
-        env = ShapedReward(env, run.reward, args, model, **run.calibration)
+    model = load_model(run.reward, run.model, args.job.fast) if run.model else None
+    reference = load_model(run.reward, run.reference, args.job.fast) if run.reference else None
+    env = ShapedReward(env, run.reward, args, model, reference=reference, **run.constants())
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
 
 
@@ -579,18 +572,12 @@ def calibrate(name, model, args, episodes=10, seed=20_000):
     return float(np.median(errors))
 
 
-def calibrated(args, paths):
-    """{curve: (model file(s), the reward's constants)}: c of tanh for the model-based curves
-    (--calibrate), sigma^2 for the contrast pair."""
-    models = {}
-    for name, path in paths.items():
-        if name == "contrast":
-            theta, reference, sigma2 = path
-            models[name] = ((theta, reference), {"sigma2": sigma2})
-        elif name in ("pm", "gm", "proposed") and args.calibrate:
-            models[name] = (path, {"c": calibrate(name, load_model(name, path, args.job.fast), args)})
-        else:
-            models[name] = (path, {})
+def calibrated(args, models):
+    """models (train_models) with c of tanh for the model-based curves (--calibrate): the median error of
+    uniformly random actions."""
+    for name in ("pm", "gm", "proposed"):
+        if name in models and args.calibrate:
+            models[name]["c"] = calibrate(name, load_model(name, models[name]["model"], args.job.fast), args)
     return models
 
 
@@ -611,18 +598,16 @@ def analyse_rewards(args, models, exp_dir, episodes=20, seed=30_000):
 
     rewards = {}
     if "proposed" in models:
-        path, calibration = models["proposed"]
-        c = calibration.get("c", 1.0)
-        e = errors(load_model("proposed", path))
+        c = models["proposed"].get("c", 1.0)
+        e = errors(load_model("proposed", models["proposed"]["model"]))
         rewards[f"proposed (8), as trained: -10 tanh(e / c), c = {c:.3f}"] = [-10 * np.tanh(v / c) for v in e]
         if args.calibrate:
             rewards["proposed (8), paper's psi: -10 tanh(e)"] = [-10 * np.tanh(v) for v in e]
     if "contrast" in models:
-        (theta_path, reference_path), calibration = models["contrast"]
-        sigma2 = calibration["sigma2"]
-        e = errors(load_model("proposed", theta_path))
-        e0 = errors(load_model("proposed", reference_path))
-        rewards.update(common.contrast_analysis_rows(e, e0, sigma2))
+        contrast = models["contrast"]
+        e = errors(load_model("contrast", contrast["model"]))
+        e0 = errors(load_model("contrast", contrast["reference"]))
+        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
     if not rewards:
         return {}
     text = (
@@ -646,26 +631,26 @@ def reward_maps(args, models, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed
     rewards (states,))}."""
     grid = np.linspace(-1, 1, n)
     actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: a_2, column: a_1
-    curves = {"dense (4), the task's reward": ("dense", None, {})}
-    for name, (path, calibration) in models.items():
-        if name == "contrast":
-            pair = tuple(load_model("proposed", p, args.job.fast) for p in path)
-            curves["contrast, as trained: k(e) - k(e_0)"] = ("contrast", pair, calibration)
-        elif name == "proposed":
-            model = load_model(name, path, args.job.fast)
-            label = f"proposed (8), as trained: c = {calibration.get('c', 1.0):.3f}"
-            curves[label] = (name, model, calibration)
-            if args.calibrate:
-                curves["proposed (8), paper's psi: c = 1"] = (name, model, {})
+    envs = {"dense (4), the task's reward": ShapedReward(ReacherEnv(), "dense", args)}
+    if "proposed" in models:
+        model = load_model("proposed", models["proposed"]["model"], args.job.fast)
+        c = models["proposed"].get("c", 1.0)
+        as_trained = ShapedReward(ReacherEnv(), "proposed", args, model, c=c)
+        envs[f"proposed (8), as trained: c = {c:.3f}"] = as_trained
+        if args.calibrate:
+            envs["proposed (8), paper's psi: c = 1"] = ShapedReward(ReacherEnv(), "proposed", args, model)
+    if "contrast" in models:
+        contrast = models["contrast"]
+        theta, theta0 = (load_model("contrast", contrast[k], args.job.fast) for k in ("model", "reference"))
+        envs["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
+            ReacherEnv(), "contrast", args, theta, reference=theta0, sigma2=contrast["sigma2"]
+        )
+
     def model_term(env, action):  # the reward of `action` in env's state, r_env taken out
         return env.branch().step(action)[1] + args.action_cost * float(np.linalg.norm(action))
 
     maps = {}
-    for label, (name, model, calibration) in curves.items():
-        if name == "contrast":
-            env = ShapedReward(ReacherEnv(), name, args, model[0], reference=model[1], **calibration)
-        else:
-            env = ShapedReward(ReacherEnv(), name, args, model, **calibration)
+    for label, env in envs.items():
         rewards = np.zeros((len(points), n, n))
         experts = np.zeros((len(points), 2))
         expert_rewards = np.zeros(len(points))
@@ -865,7 +850,7 @@ def save_gif(actor, args, device, path):
 # ---------------------------------------------------------------------------
 def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> (its model file(s), the reward's constants); --plot-only trains none
+    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
         paths = train_models(args, Path(args.job.run_dir) / "cache" / "reacher", set(args.rewards))

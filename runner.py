@@ -138,14 +138,35 @@ def check_args(args, curves):
 
 @dataclasses.dataclass(frozen=True)
 class Run:
-    """One (reward, seed) training run: where it writes, the model file(s) its reward reads and the
-    reward's constants from calibration (c, sigma, sigma2, zeta: whichever the curve has)."""
+    """One (reward, seed) training run: where it writes, and what its reward reads, fixed before RL: the
+    model's file (theta, or behaviour cloning's policy), the contrast curve's theta_0 file (reference), and
+    the constants of psi measured from data (c, sigma, sigma2, zeta: whichever the curve has)."""
 
     reward: str
     seed: int
     out: str
-    model: object = None
-    calibration: dict = dataclasses.field(default_factory=dict)
+    model: str | None = None
+    reference: str | None = None
+    c: float | None = None
+    sigma: float | None = None
+    sigma2: float | None = None
+    zeta: float | None = None
+
+    def constants(self):
+        """psi's constants that this run has, by name: {"c": 0.42}, {"sigma2": 0.1}, or {}."""
+        return {k: getattr(self, k) for k in ("c", "sigma", "sigma2", "zeta") if getattr(self, k) is not None}
+
+
+def cached(path, build):
+    """path, once build() has made what it holds: a model file (common.model_file) for a .pt, a dict of
+    arrays for an .npz. A file already there is kept (the cache: its name carries its settings' hash)."""
+    path = Path(path)
+    if not path.exists():
+        if path.suffix == ".npz":
+            common.save_npz(path, **build())
+        else:
+            common.save_torch(path, build())
+    return path
 
 
 def cpus():
@@ -494,8 +515,9 @@ _locks = {}  # run folder -> its lock file, held (fcntl) by the process that pla
 def plan_runs(exp_dir, args, model_for):
     """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the
     same settings (config.json) unless --force, and runs that another command is running now (their
-    lock). model_for(reward, seed) -> (model, calibration). The previous result of a rerun stays
-    until the new one has finished (MetricsLog.finish); --force also drops a run's checkpoint."""
+    lock). model_for(reward, seed) -> what its reward reads, as Run's fields (a dict). The previous
+    result of a rerun stays until the new one has finished (MetricsLog.finish); --force also drops a
+    run's checkpoint."""
     runs = []
     for name in args.rewards:
         for seed in args.seeds:
@@ -505,9 +527,10 @@ def plan_runs(exp_dir, args, model_for):
                 print(f"{name} seed {seed}: another command is running it now, skipped (give this command "
                       "again when that one has ended to plot it)")
                 continue
-            model, calibration = model_for(name, seed)
-            config = dict(settings(args), reward=name, seed=seed, model=_model_id(model),
-                          calibration=calibration)
+            run = Run(name, seed, str(out), **model_for(name, seed))
+            files = run.model if run.reference is None else (run.model, run.reference)
+            config = dict(settings(args), reward=name, seed=seed, model=_model_id(files),
+                          calibration=run.constants())
             cfg = json.dumps(config, indent=1)
             cfg_path = out / "config.json"
             finished = (out / "metrics.csv").exists() and _same_config(cfg_path, cfg)
@@ -517,7 +540,7 @@ def plan_runs(exp_dir, args, model_for):
             if args.job.force:
                 remove_checkpoint(out)
             common.atomic_write(out / "config.partial.json", lambda tmp: Path(tmp).write_text(cfg))
-            runs.append(Run(name, seed, str(out), model, calibration))
+            runs.append(run)
     return runs
 
 
@@ -607,15 +630,15 @@ def report_progress(steps):
 
 def run_curves(exp_dir, args, models, train_run, one_at_a_time=False):
     """Step 2 of Algorithm 1 for each (curve, seed) of args not finished yet with these settings:
-    train_run(args, run), the run reading its curve's model file(s) and constants, `models`: {curve or
-    (curve, seed): (model, constants)}; a curve that reads no model is not in it. In parallel processes
-    here (one_at_a_time: one after another, for runs that start processes of their own, Mario's A3C), or
-    as one SLURM job array. Returns {curve: (steps, scores)} of the finished runs, or None when they were
-    submitted to SLURM (--plot-only draws the figure once the jobs have finished). With --plot-only, only
-    the finished runs are gathered."""
+    train_run(args, run), the run reading its curve's model file(s) and constants. `models`: {curve or
+    (curve, seed): Run's fields (model, reference, c, sigma, sigma2, zeta)}; a curve that reads no model
+    is not in it. In parallel processes here (one_at_a_time: one after another, for runs that start
+    processes of their own, Mario's A3C), or as one SLURM job array. Returns {curve: (steps, scores)} of
+    the finished runs, or None when they were submitted to SLURM (--plot-only draws the figure once the
+    jobs have finished). With --plot-only, only the finished runs are gathered."""
     if not args.job.plot_only:
         def model_for(name, seed):
-            return models.get((name, seed), models.get(name, (None, {})))
+            return models.get((name, seed), models.get(name, {}))
 
         runs = plan_runs(exp_dir, args, model_for)
         script = Path(sys.modules[type(args).__module__].__file__).stem

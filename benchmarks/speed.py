@@ -166,17 +166,13 @@ def dqn_update_rate(module, args, seconds, device):
 
 
 def proposed_run(name, module, args, cache):
-    """The proposed curve's Run: its internal model from the cache (trained if missing)."""
+    """The proposed curve's fields of runner.Run: its internal model from the cache (trained if missing)."""
     if name == "reacher":
-        models = module.calibrated(args, module.train_models(args, cache, {"proposed"}))
-        path, calibration = models["proposed"]
-    elif name == "mover":
-        path, calibration = module.train_models(args, cache, {"proposed"})["proposed"]
-    else:
-        demos, key = module.expert_data(args, cache)
-        path = module.train_internal_model(args, cache, demos, key)
-        calibration = {}
-    return path, calibration
+        return module.calibrated(args, module.train_models(args, cache, {"proposed"}))["proposed"]
+    if name == "mover":
+        return module.train_models(args, cache, {"proposed"})["proposed"]
+    demos, key = module.expert_data(args, cache)
+    return module.train_models(args, cache, demos, key, {"proposed"})["proposed"]
 
 
 def end_to_end(module, args, run):
@@ -215,12 +211,12 @@ def main():
         measure = dqn_update_rate if name == "flappy" else ddpg_update_rate
         updates, per_step = measure(module, args, opts.seconds, torch.device(opts.device))
         bound = 1.0 / (1.0 / env + per_step / updates)
-        model, calibration = proposed_run(name, module, args, Path("runs") / "cache" / name)
+        proposed_fields = proposed_run(name, module, args, Path("runs") / "cache" / name)
         torch.set_num_threads(1)
         with tempfile.TemporaryDirectory() as tmp:
             hand, _ = end_to_end(module, args, runner.Run(HAND_CRAFTED[name], 1, f"{tmp}/hand"))
-            proposed, _ = end_to_end(module, args, runner.Run("proposed", 1, f"{tmp}/proposed", model,
-                                                              calibration))
+            proposed, _ = end_to_end(module, args, runner.Run("proposed", 1, f"{tmp}/proposed",
+                                                              **proposed_fields))
         print(f"| {name} | {env:.0f} | {updates:.0f} | {bound:.0f} | {hand:.0f} | {proposed:.0f} | "
               f"{hand / bound:.2f} | {proposed / hand:.2f} |", flush=True)
 

@@ -188,7 +188,7 @@ def small_model(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     args = replace(flappy.Args(), n_demos=5, episode_len=400, model_epochs=10)
     demos, key = flappy.expert_data(args, cache)
-    path = flappy.train_internal_model(args, cache, demos, key)
+    path = flappy.train_models(args, cache, demos, key, {"proposed"})["proposed"]["model"]
     return args, demos, flappy.load_internal_model(path), cache, path
 
 
@@ -216,7 +216,7 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model, tmp
     assert good.mean() > bad.mean() + 0.1  # rewards lie in [0, 1]
     assert (good > bad).mean() > 0.7
     # the same as a picture, along one fresh expert episode
-    series = flappy.reward_series(args, {"proposed": (path, {})}, tmp_path)
+    series = flappy.reward_series(args, {"proposed": dict(model=path)}, tmp_path)
     flap, no_flap, actions = series["proposed, next bird position (13), as trained"]
     chosen = np.where(actions == 1, flap, no_flap)
     assert len(actions) == 300 and (chosen >= np.where(actions == 1, no_flap, flap)).mean() > 0.7
@@ -228,7 +228,7 @@ def test_contrast_reward_ranks_expert_above_random_flapping(small_model, tmp_pat
     """theta' (expert videos) against theta_0 (random flapping): on the held-out expert video and
     fresh videos, expert transitions rank above random ones and never flapping earns about nothing."""
     args, demos, _, cache, theta = small_model
-    models = {"contrast": flappy.train_reference(args, cache, demos, theta)}
+    models = {"contrast": flappy.train_reference(args, cache, demos, theta)}  # theta_0 beside that theta
     rewards = flappy.analyse_rewards(args, demos, models, tmp_path)
     expert, random_play, never = rewards["contrast, as trained: k(e) - k(e_0)"]
     print(

@@ -125,8 +125,9 @@ def test_recorder_saves_a_valid_demo_file_from_synthetic_mouse_events(tmp_path):
 @pytest.mark.slow
 def test_position_model_reward_ranks_expert_above_random(tmp_path):
     args = replace(mover.Args(), n_demos=200, model_epochs=5)
-    (path, calibration), = mover.train_models(args, tmp_path, {"proposed_pos"}).values()
-    env = mover.ShapedReward(mover.MoverEnv(), "proposed_pos", args, mover.load_model(path), **calibration)
+    (theta,) = mover.train_models(args, tmp_path, {"proposed_pos"}).values()
+    model = mover.load_model(theta["model"])
+    env = mover.ShapedReward(mover.MoverEnv(), "proposed_pos", args, model, sigma=theta["sigma"])
     rng = np.random.default_rng(0)
 
     def rewards(policy):

@@ -85,7 +85,7 @@ def model_errors(args, name, model, policy, seeds, steps=60):
 @pytest.mark.parametrize("model_input", ["position", "history"])
 def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     args, paths = small_models[model_input]
-    model = reacher.load_model("proposed", paths["proposed"])
+    model = reacher.load_model("proposed", paths["proposed"]["model"])
     c = reacher.calibrate("proposed", model, args, episodes=2)
     rng = np.random.default_rng(0)
     seeds = range(50_000, 50_020)  # held out: the demos use seeds from 12345 on
@@ -104,7 +104,7 @@ def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
     """--fast runs the per-step reward's LSTM on ATen's kernel, not oneDNN's: the same errors, rounded
     otherwise (the figures' runs are without it)."""
     args, paths = small_models["history"]
-    model = reacher.load_model("proposed", paths["proposed"])
+    model = reacher.load_model("proposed", paths["proposed"]["model"])
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (200, 2))
     errors = []
@@ -118,12 +118,15 @@ def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
 
 def test_models_are_cached_and_a_changed_setting_retrains(tmp_path):
     args = replace(reacher.Args(), n_demos=5, model_epochs=1)
-    first = reacher.train_models(args, tmp_path, {"gm"})["gm"]
+    def gm_file(args):
+        return reacher.train_models(args, tmp_path, {"gm"})["gm"]["model"]
+
+    first = gm_file(args)
     stamp = first.stat().st_mtime_ns
-    assert reacher.train_models(args, tmp_path, {"gm"})["gm"] == first and first.stat().st_mtime_ns == stamp
-    changed = reacher.train_models(replace(args, model_epochs=2), tmp_path, {"gm"})["gm"]
+    assert gm_file(args) == first and first.stat().st_mtime_ns == stamp
+    changed = gm_file(replace(args, model_epochs=2))
     assert changed != first and changed.exists()
-    assert reacher.train_models(replace(args, n_demos=6), tmp_path, {"gm"})["gm"] not in (first, changed)
+    assert gm_file(replace(args, n_demos=6)) not in (first, changed)
 
 
 def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
@@ -302,7 +305,7 @@ def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_pa
     paths = reacher.train_models(
         replace(args, demos=str(tmp_path / "demos.npz"), model_epochs=1), tmp_path, {"bc"}
     )
-    assert paths[("bc", 1)].exists()
+    assert paths[("bc", 1)]["model"].exists()
     common.save_npz(tmp_path / "nan.npz", states=states, actions=np.full_like(actions, np.nan))
     with pytest.raises(common.DemoError, match="NaN"):
         reacher.train_models(replace(args, demos=str(tmp_path / "nan.npz")), tmp_path, {"bc"})
