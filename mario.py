@@ -368,32 +368,49 @@ def prediction_error(model, obs, next_frame):
         return ((pred - target) ** 2).mean((-2, -1)).sqrt().cpu().numpy()
 
 
-def fit_internal_model(args, episodes, path, name):
-    """Train the 3D-CNN on the transitions of these frame sequences and save it to path."""
+def train_theta(args, episodes, name):
+    """theta' (and the contrast curve's theta_0): the 3D-CNN on the transitions of these frame sequences,
+    4 frames -> the next one."""
     common.seed_everything(0)
     x = np.concatenate([stack(d)[:-1] for d in episodes])
     y = np.concatenate([d[1:] for d in episodes]).astype(np.float32) / 255.0
-    model = InternalModel(args.model_filters)
-    start = time.time()
-    losses = common.fit(model, x, y, args.model_epochs, batch_size=32, desc=f"train {name}")
-    print(
-        f"{name}: trained on {len(x)} transitions in {time.time() - start:.0f} s, final loss {losses[-1]:.5f}"
-    )
-    common.save_torch(path, model.state_dict())
+    init = dict(filters=args.model_filters)
+    model = InternalModel(**init)
+    return common.fit_model(name, model, init, x, y, args.model_epochs, batch_size=32)
 
 
 def train_internal_model(args, cache, demos, demo_key):
-    """Train theta' (or load it) on every video but the last, which measures its error."""
-    key = runner.config_hash("model", demo_key, args.demo_skip, args.model_filters, args.model_epochs)
-    path = cache / f"internal_model_{key}.pt"
-    if not path.exists():
-        fit_internal_model(args, demos[:-1] if len(demos) > 1 else demos, path, "internal model")
-    return path
+    """theta' (or loaded from the cache), on every video but the last, which measures its error."""
+    key = runner.config_hash("internal_model", demo_key, args.demo_skip, args.model_filters,
+                             args.model_epochs)
+    train = demos[:-1] if len(demos) > 1 else demos
+    return runner.cached(cache / f"internal_model_{key}.pt",
+                         lambda: train_theta(args, train, "internal model"))
 
 
-def random_play_frames(args, n_transitions, seed):
+def train_reference(args, cache, demos):
+    """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
+    on random play from the start, as many transitions as theta had."""
+    n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
+    key = runner.config_hash("contrast_theta0", args.model_filters, args.model_epochs, n_transitions,
+                             args.action_repeat, args.episode_len, args.demo_skip)
+    return runner.cached(cache / f"contrast_theta0_{key}.pt",
+                         lambda: train_theta0(args, cache, n_transitions))
+
+
+def train_theta0(args, cache, n_transitions):
+    key = runner.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
+                             args.demo_skip)
+    path = runner.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
+    frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
+    episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
+    return train_theta(args, episodes, "contrast theta_0")
+
+
+def random_play_frames(args, n_transitions, seed=54321):
     """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
-    into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions."""
+    into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions:
+    the arrays of a cache file, as the videos are cached."""
     env = make_env(args, stack=False)
     rng = np.random.default_rng(seed)
     episodes = []
@@ -401,38 +418,17 @@ def random_play_frames(args, n_transitions, seed):
         frames, _ = record(env, rng.integers(len(ACTIONS), size=args.episode_len))
         episodes.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in frames[::args.demo_skip]]))
     env.close()
-    return episodes
+    return dict(lengths=np.array([len(e) for e in episodes]), frames=common.pad_episodes(episodes))
 
 
-def train_reference(args, cache, demos):
-    """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
-    on random play from the start, as many transitions as theta had."""
-    n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
-    key = runner.config_hash("contrast_theta0", n_transitions, args.action_repeat, args.episode_len,
-                             args.demo_skip, args.model_filters, args.model_epochs)
-    path = cache / f"contrast_theta0_{key}.pt"
-    if not path.exists():
-        frames_path = cache / f"random_frames_{key}.npz"
-        if not frames_path.exists():  # cached like the videos: gray 42x42 frames
-            episodes = random_play_frames(args, n_transitions, seed=54321)
-            common.save_npz(frames_path, lengths=np.array([len(e) for e in episodes]),
-                            frames=common.pad_episodes(episodes))
-        frames, lengths = common.read_npz(frames_path, "frames")  # each array decompressed once
-        episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
-        fit_internal_model(args, episodes, path, "contrast theta_0")
-    return path
-
-
-def load_internal_model(path, filters):
-    model = InternalModel(filters)
+def load_internal_model(path):
     try:
-        model.load_state_dict(common.load_torch(path))
+        return common.load_model(path, InternalModel)
     except Exception as err:
         raise common.DemoError(
             f"internal model {path}: not a readable model file ({type(err).__name__}); delete it "
             "and it is trained again"
         ) from None
-    return model.eval()
 
 
 # ---------------------------------------------------------------------------
@@ -744,12 +740,10 @@ def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
         device = runner.pick_device(args.job.device)
         video_reward = None
-        if run.reward == "proposed":  # calibration: zeta
-            theta = load_internal_model(run.model, args.model_filters).to(device)
-            video_reward = VideoReward(run.reward, theta, **run.calibration, bfloat16=args.job.fast)
-        elif run.reward == "contrast":  # calibration: sigma^2
-            theta, reference = (load_internal_model(p, args.model_filters).to(device) for p in run.model)
-            video_reward = VideoReward(run.reward, theta, reference=reference, **run.calibration,
+        if run.model:  # proposed: zeta; contrast: theta_0 and sigma^2
+            theta = load_internal_model(run.model).to(device)
+            reference = load_internal_model(run.reference).to(device) if run.reference else None
+            video_reward = VideoReward(run.reward, theta, reference=reference, **run.constants(),
                                        bfloat16=args.job.fast)
         obs, info = env.reset()
         hc = None
@@ -951,14 +945,14 @@ def prepare_reward(args, cache, exp_dir):
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
     if results.get("models") != names or args.job.plot_reward:
         device = runner.pick_device(args.job.device)
-        model = load_internal_model(path, args.model_filters).to(device)
-        theta0 = load_internal_model(reference, args.model_filters).to(device) if reference else None
+        model = load_internal_model(path).to(device)
+        theta0 = load_internal_model(reference).to(device) if reference else None
         picture = exp_dir / "reward_series.png"
         results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
-    # curve -> (model file(s), the reward's constants)
-    models = {"proposed": (path, {"zeta": results["zeta"]}),
-              "contrast": ((path, reference), {"sigma2": results.get("sigma2")})}
+    models = {"proposed": dict(model=path, zeta=results["zeta"])}  # what each curve's reward reads
+    if reference:
+        models["contrast"] = dict(model=path, reference=reference, sigma2=results["sigma2"])
     return models, report
 
 

@@ -239,8 +239,8 @@ def small_analysis(tmp_path_factory):
                    random_episodes=2, episode_len=400)
     cache = tmp_path_factory.mktemp("cache")
     demos, key, _ = mario.expert_data(args, cache)
-    model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key), args.model_filters)
-    reference = mario.load_internal_model(mario.train_reference(args, cache, demos), args.model_filters)
+    model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key))
+    reference = mario.load_internal_model(mario.train_reference(args, cache, demos))
     analysis = mario.analyse_reward(args, model, demos, reference, picture=cache / "reward_series.png")
     return dict(analysis, picture=cache / "reward_series.png")
 

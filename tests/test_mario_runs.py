@@ -23,7 +23,7 @@ def test_a_failing_worker_stops_the_run_with_its_error(tmp_path):
     bad = tmp_path / "internal_model.pt"
     bad.write_bytes(b"not a model")
     args = replace(mario.Args(), job=runner.RunOptions(workers=2), total_timesteps=10 ** 6, rollout_len=5)
-    run = runner.Run("proposed", 1, str(tmp_path / "run"), bad, {"zeta": 0.02})
+    run = runner.Run("proposed", 1, str(tmp_path / "run"), bad, zeta=0.02)
     with pytest.raises(
         RuntimeError, match="(?s)proposed seed 1: worker .*internal_model.pt: not a readable model"
     ):
