@@ -963,18 +963,12 @@ def main(args):
     if finished is None:
         return  # submitted to SLURM
     text = runner.plot_and_summarise(
-        exp_dir,
-        finished,
-        LABELS,
-        reference_levels(args),
-        f"steps survived (of {args.episode_len})",
-        "Flappy Bird: performance of DQN with each reward",
-        lower_is_better=False,
+        exp_dir, finished, LABELS, reference_levels(args), f"steps survived (of {args.episode_len})",
+        "Flappy Bird: performance of DQN with each reward", lower_is_better=False,
         bounds=(0.0, args.episode_len),
         note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
-        f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also holds "
-        f"the pipes passed.",
-    )
+             f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also "
+             "holds the pipes passed.")
     # how fast each curve converges: the first evaluation surviving half the episode
     half = args.episode_len / 2
 

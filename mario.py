@@ -814,51 +814,82 @@ def greedy_episode(env, ac, stuck_limit=200, frames=None):
 
 
 def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, resumed):
-    """Evaluates a snapshot of the shared policy each time the workers pass eval-every steps; logs the
-    interval's mean reward and loss terms per agent step from the workers' `stats`, and checkpoints the
-    snapshot with Adam's state. `resumed`: (step, values) of the checkpoint the run resumes from, or None."""
+    """A3C's test(): each time the workers pass eval-every steps, a greedy episode of a snapshot of the
+    shared policy, its row in metrics.csv and a checkpoint (Evaluations). `resumed`: (step, values) of
+    the checkpoint the run resumes from, or None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         runner.init_worker()
         env = make_env(args)
         ac = ActorCritic(run.reward == "curiosity")
-        columns = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
-                   "entropy", "seconds", "sps"]
-        first_step, saved = resumed or (-1, {"seconds": 0.0})
-        log = runner.MetricsLog(run.out, columns, timing=("seconds", "sps"),
-                                resume_step=first_step if resumed else None)
-        start = time.time() - saved["seconds"]
-        last_step = counter.value
-        last_time = time.time()
-        for step in sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps}):
-            if step <= first_step:
-                continue
+        evaluations = Evaluations(args, run, counter, stats, resumed)
+        for step in evaluations.steps():
             while counter.value < step and not stop.is_set():
                 time.sleep(0.05)
             if counter.value < step:
                 return  # stopped: the rows so far stay in metrics.partial.csv, the last checkpoint too
-            snapshot = counter.value
-            now = time.time()
-            ac.load_state_dict(shared.state_dict())
-            adam = [{k: v.clone() for k, v in s.items()} for s in adam_state]
-            with stats.get_lock():
-                sums = dict(zip(STATS, stats[:]))
-                stats[:] = [0.0] * len(STATS)
-            steps = sums.pop("steps") or float("nan")
-            means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
+            evaluations.snapshot(ac, shared, adam_state)  # ac: the shared policy now
             x, flag = greedy_episode(env, ac)
-            log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot, **means,
-                    seconds=round(now - start, 1), sps=(snapshot - last_step) / max(now - last_time, 1e-9))
-            if step < args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
-                runner.save_checkpoint(run.out, step, {"model": ac}, {}, adam=adam, counter=snapshot,
-                                       seconds=now - start)
-            last_step = snapshot
-            last_time = now
-        log.finish()
+            evaluations.log(step, score=float(x), flag=int(flag))
+        evaluations.finish()
         env.close()
     except BaseException:
         errors.put(f"evaluator: {traceback.format_exc()}")
         stop.set()
+
+
+class Evaluations:
+    """The evaluator's files: a row of metrics.csv per evaluation, with the interval's mean reward and
+    loss terms per agent step from the workers' `stats`, and a checkpoint of each snapshot (the policy
+    and Adam's state) but the last."""
+
+    COLUMNS = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
+               "entropy", "seconds", "sps"]
+
+    def __init__(self, args, run, counter, stats, resumed):
+        self.args = args
+        self.out = run.out
+        self.counter = counter
+        self.stats = stats
+        self.first_step, saved = resumed or (-1, {"seconds": 0.0})
+        self.log_file = runner.MetricsLog(run.out, self.COLUMNS, timing=("seconds", "sps"),
+                                          resume_step=self.first_step if resumed else None)
+        self.start = time.time() - saved["seconds"]
+        self.last_step = counter.value
+        self.last_time = time.time()
+
+    def steps(self):
+        """The evaluation steps this run has not logged yet: every eval-every steps, and the last."""
+        args = self.args
+        every = sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps})
+        return [step for step in every if step > self.first_step]
+
+    def snapshot(self, ac, shared, adam_state):
+        """ac <- the shared model; Adam's state, the agent steps and the interval's sums at this moment."""
+        self.snapshot_step = self.counter.value
+        self.now = time.time()
+        ac.load_state_dict(shared.state_dict())
+        self.model = ac
+        self.adam = [{k: v.clone() for k, v in s.items()} for s in adam_state]
+        with self.stats.get_lock():
+            sums = dict(zip(STATS, self.stats[:]))
+            self.stats[:] = [0.0] * len(STATS)
+        steps = sums.pop("steps") or float("nan")
+        self.means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
+
+    def log(self, step, **scores):
+        seconds = self.now - self.start
+        sps = (self.snapshot_step - self.last_step) / max(self.now - self.last_time, 1e-9)
+        self.log_file.log(step=step, **scores, snapshot_step=self.snapshot_step, **self.means,
+                          seconds=round(seconds, 1), sps=sps)
+        if step < self.args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
+            runner.save_checkpoint(self.out, step, {"model": self.model}, {}, adam=self.adam,
+                                   counter=self.snapshot_step, seconds=seconds)
+        self.last_step = self.snapshot_step
+        self.last_time = self.now
+
+    def finish(self):
+        self.log_file.finish()
 
 
 def a3c_context():
@@ -975,18 +1006,12 @@ def main(args):
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
     levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
     text = runner.plot_and_summarise(
-        exp_dir,
-        finished,
-        LABELS,
-        levels,
-        "x position reached",
-        "Super Mario Bros. 1-1: performance of A3C with each reward",
-        lower_is_better=False,
+        exp_dir, finished, LABELS, levels, "x position reached",
+        "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
         bounds=(0.0, np.inf),
-        note=f"Score: the furthest x of one greedy episode (deterministic), after "
-        f"{args.total_timesteps} agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the "
-        "internal model's reward on expert and random play.",
-    )
+        note=f"Score: the furthest x of one greedy episode (deterministic), after {args.total_timesteps} "
+             f"agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the internal model's "
+             "reward on expert and random play.")
     rows = [f"| {LABELS[name]} | {scores.mean():.0f} | {scores[:, :len(steps) // 2 + 1].mean():.0f} |"
             for name, (steps, scores) in finished.items()]
     text += (

@@ -935,19 +935,11 @@ def main(args):
     if finished is None:
         return  # submitted to SLURM
     text = runner.plot_and_summarise(
-        exp_dir,
-        finished,
-        LABELS,
-        {"demonstrator": demonstrator_level(args)},
-        "success rate",
-        "Mover with obstacle: performance of RL with each reward",
-        lower_is_better=False,
-        bounds=(0.0, 1.0),
+        exp_dir, finished, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
+        "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
         note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
-             f"{args.episode_len} "
-        f"steps) that reach the target, after {args.total_timesteps} training steps; "
-        f"metrics.csv also holds steps_to_target and collisions.",
-    )
+             f"{args.episode_len} steps) that reach the target, after {args.total_timesteps} training steps; "
+             "metrics.csv also holds steps_to_target and collisions.")
     print(text)
     print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
