@@ -152,7 +152,7 @@ def load_demos(path, key="states", dim=None):
 def read_npz(path, key):
     """The array `key` and the optional `lengths` of an npz file (no pickle), or a DemoError."""
     if not path.is_file():
-        raise DemoError(f"{path}: no such file")
+        raise DemoError(f"{path}: {'a folder, not a file' if path.is_dir() else 'no such file'}")
     if not zipfile.is_zipfile(path):
         raise DemoError(f"{path}: not an .npz file (a zip of .npy arrays, as numpy.savez writes)")
     try:
@@ -161,6 +161,8 @@ def read_npz(path, key):
                 raise DemoError(f"{path}: no array named '{key}' (found: {', '.join(data.files) or 'none'})")
             arr = data[key]
             lengths = data["lengths"] if "lengths" in data.files else None
+            if not all(isinstance(a, np.ndarray) for a in (arr, lengths) if a is not None):
+                raise DemoError(f"{path}: '{key}' or 'lengths' is not a .npy array (as numpy.savez writes)")
     except DemoError:
         raise
     except ValueError as err:
@@ -181,7 +183,7 @@ def load_videos(path):
     imageio package. Raises DemoError with a one-line reason for anything else."""
     path = Path(path)
     if not path.is_file():
-        raise DemoError(f"{path}: no such file")
+        raise DemoError(f"{path}: {'a folder, not a file' if path.is_dir() else 'no such file'}")
     if path.suffix.lower() in (".gif", ".mp4", ".avi", ".mov", ".webm"):
         try:
             import imageio.v3 as iio
@@ -226,6 +228,8 @@ def pad_episodes(episodes, n=None):
 def split_episodes(path, arr, lengths, what):
     """A padded (E, T, ...) array and its optional `lengths` (E,) -> the list of E episodes (T_i, ...),
     with at least one transition among them; a DemoError says what is wrong."""
+    if len(arr) == 0:
+        raise DemoError(f"{path}: no {what}s in it (an array of 0)")
     if lengths is None:
         lengths = np.full(len(arr), arr.shape[1])
     if lengths.shape != (len(arr),) or lengths.dtype.kind not in "iu" or (lengths > arr.shape[1]).any():
@@ -311,6 +315,9 @@ def fit_model(name, model, init, x, y, epochs, **fit_args):
     """Train one model of step 1 of Algorithm 1 (fit), say so in a line; returns its file (model_file)."""
     start = time.time()
     losses = fit(model, x, y, epochs, desc=f"train {name}", **fit_args)
+    if not np.isfinite(losses[-1]):
+        raise DemoError(f"{name}: its training loss is {losses[-1]}, not a number: are the demonstrations' "
+                        "values of a sensible size?")
     print(f"{name}: trained on {len(x)} samples in {time.time() - start:.0f} s, final loss {losses[-1]:.5f}")
     return model_file(model, **init)
 

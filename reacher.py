@@ -108,6 +108,8 @@ class Args:
         for name in ("n_demos", "model_window", "model_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if not 0 < self.expert_gain <= 1:
+            raise ValueError("--expert-gain must be in (0, 1]: the fraction of the joint error closed per step")
 
 
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.

@@ -88,10 +88,23 @@ def run_main(cls, main, presets):
         main(args)
     except (common.DemoError, OSError) as err:  # a bad file, or a folder that cannot be written
         raise SystemExit(f"error: {err}") from None
+    except MemoryError as err:
+        raise SystemExit(f"error: out of memory ({err}): a smaller --buffer-size or fewer --workers?") from None
     except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback from the exit itself
         raise SystemExit(
             "interrupted: finished runs are kept; the same command resumes the others from their checkpoints"
         ) from None
+
+
+def _float_options(options, prefix=""):
+    """(flag, value) of every float option of an Args, its run options and their SLURM options."""
+    for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _float_options(value, prefix + ("" if f.name == "job" else f.name + "."))
+        elif isinstance(value, float):
+            yield prefix + f.name.replace("_", "-"), value
 
 
 def check_args(args, curves):
@@ -109,22 +122,34 @@ def check_args(args, curves):
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
     if args.job.workers < 1:
         raise ValueError("--workers must be at least 1")
+    for flag, value in _float_options(args):  # nan and inf pass every comparison check below: refused here
+        if not math.isfinite(value):
+            raise ValueError(f"--{flag} must be a finite number, got {value}")
     for name in ("learning_rate", "actor_lr", "critic_lr", "tau"):
         if not getattr(args, name, 1) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive")
+    if getattr(args, "tau", 1) > 1:
+        raise ValueError("--tau must be at most 1 (the fraction of the way to the network each update)")
+    for name in ("action_cost", "ou_theta", "ou_sigma"):
+        if getattr(args, name, 0) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 0")
     if args.eval_every > args.total_timesteps:
         raise ValueError(f"--eval-every ({args.eval_every}) must be at most --total-timesteps "
                          f"({args.total_timesteps}): a run is scored at each evaluation")
     if not 0 <= getattr(args, "gamma", 0) < 1:
         raise ValueError("--gamma must be in [0, 1)")
     if args.demos and not Path(args.demos).is_file():
-        raise ValueError(f"--demos {args.demos}: no such file")
+        what = "a folder: give one file in it" if Path(args.demos).is_dir() else "no such file"
+        raise ValueError(f"--demos {args.demos}: {what}")
+    if args.exp_name in ("", ".", "..", "cache") or Path(args.exp_name).name != args.exp_name:
+        raise ValueError(f"--exp-name {args.exp_name!r}: one folder name inside --run-dir (no '/', not '..' or "
+                         "'cache', where the demos and models are kept)")
     if args.job.device == "cuda" and not torch.cuda.is_available() and args.job.launcher == "local":
         raise ValueError("--device cuda: no CUDA device is available here (use --device cpu)")
     if args.job.wait and args.job.launcher != "slurm":
         raise ValueError("--wait waits for SLURM jobs: give it with --launcher slurm")
-    for name in ("time", "cpus", "parallel"):
-        if (getattr(args.job.slurm, name) or 1) < 1:
+    for name in ("time", "cpus", "parallel"):  # cpus may be None (one CPU), never 0
+        if getattr(args.job.slurm, name) is not None and getattr(args.job.slurm, name) < 1:
             raise ValueError(f"--slurm.{name} must be at least 1")
     if args.job.slurm.gpus < 0 or args.job.slurm.mem_gb <= 0:
         raise ValueError("--slurm.gpus must be at least 0 and --slurm.mem-gb positive")
@@ -239,22 +264,53 @@ class MetricsLog:
             if resume_step is not None and path.exists():  # a resumed run keeps the rows of its checkpoint
                 with open(path, newline="") as fh:
                     old = list(csv.reader(fh))
-                rows += [r for r in old[1:] if old[0] == cols and len(r) == len(cols) and
+                rows += [r for r in old[1:] if old[0] == cols and _number_row(r, cols) and
                          float(r[0]) <= resume_step]
             common.atomic_write(path, lambda tmp: _write_rows(tmp, rows))
+        self.folder = os.stat(self.dir).st_ino
 
     def log(self, **row):
         """One evaluation's row; a column the row leaves out is NaN (a BC run has no losses)."""
+        self._still_there()
         for name, cols in (("metrics", self.columns), ("timing", self.timing)):
             with open(self.dir / f"{name}.partial.csv", "a", newline="") as fh:
                 csv.writer(fh).writerow([_fmt(row.get(c, float("nan"))) for c in cols])
 
+    def _still_there(self):
+        """A run stops, in one line, when its folder or its rows were removed or replaced while it went (a
+        clean-up): it does not write on into a folder made anew, to a metrics.csv without its first rows."""
+        try:
+            there = os.stat(self.dir).st_ino == self.folder and (self.dir / "metrics.partial.csv").exists()
+        except FileNotFoundError:
+            there = False
+        if not there:
+            raise OSError(f"{self.dir}: its folder or metrics.partial.csv was removed while the run went; it "
+                          "stopped (the same command starts it again)")
+
     def finish(self):
+        self._still_there()
         os.replace(self.dir / "timing.partial.csv", self.dir / "timing.csv")
         os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
         if (self.dir / "config.partial.json").exists():
             os.replace(self.dir / "config.partial.json", self.dir / "config.json")
         remove_checkpoint(self.dir)  # a finished run does not resume
+
+
+def _number_row(row, columns):
+    """Whether a csv row is whole: one number per column (a kill may leave a last row half written)."""
+    try:
+        return len(row) == len(columns) and all(isinstance(float(v), float) for v in row)
+    except ValueError:
+        return False
+
+
+def _metrics_rows(out):
+    """The header and rows of a run's metrics.partial.csv: [] where there is none."""
+    try:
+        with open(Path(out) / "metrics.partial.csv", newline="") as fh:
+            return list(csv.reader(fh))
+    except FileNotFoundError:
+        return []
 
 
 def log_once(out, columns, **row):
@@ -287,18 +343,26 @@ def save_checkpoint(out, step, modules, rngs, replay=None, **values):
     torch's RNG, the new slots of `replay` (a buffer whose numpy arrays have one row per slot and
     that counts its slot writes in `writes`), and `values` (numbers, tensors, dicts of them)."""
     out = Path(out)
-    state = {"config": _config_text(out), "step": step, "values": values, "torch_rng": torch.get_rng_state(),
+    state = {"config": _config_text(out), "step": step, "rows": len(_metrics_rows(out)[1:]), "values": values,
+             "torch_rng": torch.get_rng_state(),
              "modules": {k: m.state_dict() for k, m in modules.items()},
              "rngs": {k: rng_state(g) for k, g in rngs.items()}}
     if replay is not None:
         saved = max([n for n in _replay_files(out) if n <= replay.writes], default=0)
         if replay.writes > saved:
-            n = min(replay.writes - saved, replay.size)
-            slots = np.arange(replay.writes - n, replay.writes) % replay.size
+            slots = _replay_slots(saved, replay.writes, replay.size)
             common.save_npz(out / "replay" / f"{replay.writes}.npz", slots=slots,
                      **{k: v[slots] for k, v in vars(replay).items() if isinstance(v, np.ndarray)})
         state["replay"] = {k: v for k, v in vars(replay).items() if not isinstance(v, np.ndarray)}
     common.save_torch(out / "checkpoint.pt", state)
+
+
+def _replay_slots(saved, writes, size):
+    """The slots of a replay file: those written since the checkpoint before (at `saved` writes), and the
+    last one before them, which a memory may still change (flappy's FrameReplay gives a slot its action
+    and reward when the next frame comes)."""
+    first = max(saved - 1, 0)
+    return np.arange(max(first, writes - size), writes) % size
 
 
 def load_checkpoint(out, modules, rngs, replay=None):
@@ -315,13 +379,26 @@ def load_checkpoint(out, modules, rngs, replay=None):
     if state is None or state["config"] != _config_text(out):
         remove_checkpoint(out)
         return None
+    header, *rows = _metrics_rows(out) or [[]]
+    rows = rows[:state.get("rows", 0)]
+    if len(rows) < state.get("rows", 0) or not all(_number_row(r, header) for r in rows):
+        print(f"{out}: its metrics.partial.csv lost rows of its checkpoint or holds a damaged one, the run "
+              "starts anew")
+        remove_checkpoint(out)
+        return None
     if replay is not None:
         writes = state["replay"]["writes"]
         for n in _replay_files(out):
             if n > writes:  # written after the checkpoint, by the run that was stopped
                 (out / "replay" / f"{n}.npz").unlink()
+        files = sorted(n for n in _replay_files(out) if n <= writes)
         try:  # read whole before anything is restored: a damaged file leaves the run to start anew
-            saved = [_read_replay(out / "replay" / f"{n}.npz", replay) for n in sorted(_replay_files(out))]
+            saved = [_read_replay(out / "replay" / f"{n}.npz", replay) for n in files]
+            chain = [_replay_slots(before, n, replay.size) for before, n in zip([0] + files, files)]
+            if files[-1:] != ([writes] if writes else []) or not all(
+                    np.array_equal(slots, want) for (slots, _), want in zip(saved, chain)):
+                raise ValueError(f"replay/ holds {len(files)} files, not the slots of {writes} writes: one is "
+                                 "missing")
         except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
             print(f"{out}: its replay memory cannot be read ({type(err).__name__}: {err}), the run starts "
                   "anew")
@@ -509,7 +586,7 @@ def settings(args):
     return values
 
 
-_locks = {}  # run folder -> its lock file, held (fcntl) by the process that planned it, until that one ends
+_locks = {}  # run folder -> its descriptor, locked (fcntl) by the process that planned it, until that ends
 
 
 def plan_runs(exp_dir, args, model_for):
@@ -569,16 +646,17 @@ def experiment_dir(args):
 
 
 def _lock(out):
-    """Hold the run folder's lock for the rest of this process; False if another process holds it."""
+    """Hold the run folder's lock for the rest of this process; False if another process holds it. The
+    lock is on the folder itself, not a file in it that a clean-up could remove while it is held."""
     if out.resolve() in _locks:
         return True
-    fh = open(out / ".lock", "w")
+    folder = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
     try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(folder, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        fh.close()
+        os.close(folder)
         return False
-    _locks[out.resolve()] = fh
+    _locks[out.resolve()] = folder
     return True
 
 
@@ -831,8 +909,8 @@ def run_on_cluster(args, runs, script, cpus):
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)}
     fields["job"] = dataclasses.replace(args.job, launcher="local", wait=False)
-    for lock in _locks.values():  # each job takes its run's lock
-        lock.close()
+    for folder in _locks.values():  # each job takes its run's lock
+        os.close(folder)
     _locks.clear()
     with executor.batch():
         jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]

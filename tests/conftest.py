@@ -66,11 +66,12 @@ def smoke_run(repo_root, tmp_path):
 def assert_resumes_identically(monkeypatch, capsys):
     """check(train_run, args, reward, tmp_path): a run stopped as a kill would at the worst moment (its
     second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first
-    checkpoint and ends with the metrics.csv of a run that was never stopped."""
+    checkpoint and ends with the metrics.csv of a run that was never stopped. stop_at=k: stopped at its
+    k-th checkpoint, it resumes from the one before."""
     import common
     import runner
 
-    def check(train_run, args, reward, tmp_path, seed=3):
+    def check(train_run, args, reward, tmp_path, seed=3, stop_at=2):
         whole = runner.Run(reward, seed, str(tmp_path / "whole"))
         stopped = runner.Run(reward, seed, str(tmp_path / "stopped"))
         train_run(args, whole)
@@ -80,7 +81,7 @@ def assert_resumes_identically(monkeypatch, capsys):
         def stop_at_second_checkpoint(path, obj):
             if Path(path).name == "checkpoint.pt":
                 checkpoints.append(obj["step"])
-                if len(checkpoints) == 2:
+                if len(checkpoints) == stop_at:
                     raise KeyboardInterrupt
             save_torch(path, obj)
 
@@ -91,10 +92,10 @@ def assert_resumes_identically(monkeypatch, capsys):
         out = Path(stopped.out)
         assert (out / "checkpoint.pt").exists() and not (out / "metrics.csv").exists()
         logged = (out / "metrics.partial.csv").read_text().splitlines()
-        assert int(float(logged[-1].split(",")[0])) > checkpoints[0]  # rows after the checkpoint: dropped
+        assert int(float(logged[-1].split(",")[0])) > checkpoints[-2]  # rows after the checkpoint: dropped
         capsys.readouterr()
         train_run(args, stopped)
-        assert f"resumed from step {checkpoints[0]}" in capsys.readouterr().out
+        assert f"resumed from step {checkpoints[-2]}" in capsys.readouterr().out
         assert (out / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
         assert not (out / "checkpoint.pt").exists() and not (out / "replay").exists()  # finished: removed
         return checkpoints

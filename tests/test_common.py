@@ -1,10 +1,13 @@
 import dataclasses
+import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import common
 import runner
@@ -122,12 +125,33 @@ def test_load_demos_ragged_with_lengths(tmp_path):
     (lambda p: np.savez(p, states=np.array([{"x": 1}], dtype=object)), "Python objects"),
     (lambda p: np.savez(p, states=np.zeros(7)), "shape"),
     (lambda p: np.savez(p, states=np.zeros((2, 5, 7)), lengths=np.array([9, 2])), "lengths"),
+    (lambda p: np.savez(p, states=np.zeros((0, 50, 7))), "no episodes in it"),
+    (lambda p: zip_member(p, "states.npy", b"\x80\x04garbage, or a raw pickle"), "not a .npy array"),
+    (lambda p: p.mkdir(), "a folder, not a file"),
 ])
 def test_bad_demo_files_are_refused(tmp_path, make, message):
     path = tmp_path / "bad.npz"
     make(path)
     with pytest.raises(common.DemoError, match=message):
         common.load_demos(path, dim=7)
+
+
+def zip_member(path, name, data):
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr(name, data)
+
+
+def test_zero_videos_are_refused_in_one_line(tmp_path):
+    np.savez(tmp_path / "videos.npz", frames=np.zeros((0, 10, 64, 64, 3), np.uint8))
+    with pytest.raises(common.DemoError, match="no videos in it"):
+        common.load_videos(tmp_path / "videos.npz")
+
+
+def test_a_model_whose_loss_is_not_finite_stops_in_one_line():
+    x = np.full((8, 1, 3), 3e38, np.float32)  # finite float32 states, too large for any arithmetic
+    model = torch.nn.Linear(3, 3)
+    with pytest.raises(common.DemoError, match="training loss is (nan|inf), not a number"):
+        common.fit_model("theta", model, {}, x[:, 0], x[:, 0], epochs=1)
 
 
 def test_atomic_write_leaves_no_partial_file(tmp_path):
@@ -220,7 +244,7 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     other = subprocess.run([sys.executable, "-c", PLAN_AGAIN, str(tmp_path / "exp")], capture_output=True,
                            text=True, cwd=Path(__file__).parent.parent, timeout=60)
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
-    runner._locks.pop(out.resolve()).close()  # the first command ends
+    os.close(runner._locks.pop(out.resolve()))  # the first command ends
     changed = _PlanArgs(learning_rate=0.2)
     (rerun,) = runner.plan_runs(tmp_path / "exp", changed, lambda name, seed: dict(model=model))
     runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
@@ -230,7 +254,7 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     wanted = runner.settings(changed)
     assert runner.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
     assert "made with other settings (learning_rate)" in capsys.readouterr().out
-    runner._locks.pop(out.resolve()).close()
+    os.close(runner._locks.pop(out.resolve()))
 
 
 PLAN_AGAIN = """
@@ -295,3 +319,38 @@ def test_a_finished_run_removes_its_checkpoint_with_what_a_kill_left_half_writte
     log.log(step=1, score=0.5)
     log.finish()
     assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "timing.csv"]
+
+
+@pytest.mark.parametrize("clean_up", ["folder removed", "folder made anew", "rows removed"])
+def test_a_run_whose_folder_is_removed_while_it_goes_stops_in_one_line(tmp_path, clean_up):
+    import shutil
+
+    out = tmp_path / "run"
+    log = runner.MetricsLog(out, ["step", "score"])
+    log.log(step=1, score=0.5)
+    if clean_up == "rows removed":
+        (out / "metrics.partial.csv").unlink()
+    else:
+        shutil.rmtree(out)
+        if clean_up == "folder made anew":
+            out.mkdir()
+    with pytest.raises(OSError, match="was removed while the run went"):
+        log.log(step=2, score=0.6)
+    with pytest.raises(OSError, match="was removed while the run went"):
+        log.finish()
+    assert not (out / "metrics.csv").exists()
+
+
+def test_the_lock_of_a_running_run_is_not_a_file_a_clean_up_can_remove(tmp_path):
+    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), lambda name, seed: {})
+    for path in Path(run.out).iterdir():  # a user cleaning up while the run goes
+        path.unlink()
+    code = f"""
+import sys; sys.path.insert(0, {str(Path(runner.__file__).parent)!r})
+import runner
+from test_common import _PlanArgs
+print(len(runner.plan_runs({str(tmp_path / "exp")!r}, _PlanArgs(), lambda name, seed: {{}})))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent)
+    assert out.stdout.split()[-1] == "0" and "another command is running it now" in out.stdout
+    os.close(runner._locks.pop(Path(run.out).resolve()))

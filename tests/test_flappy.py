@@ -369,6 +369,16 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
 
 
+@pytest.mark.slow
+def test_a_run_stopped_later_resumes_from_its_second_checkpoint_to_the_same_metrics(
+        tmp_path, assert_resumes_identically):
+    """Each checkpoint saves the replay slots written since the one before, and the slot whose transition
+    was still to come when the one before was saved (it differed here before that)."""
+    args = replace(flappy.Args(), total_timesteps=800, learning_starts=100, eval_every=200, eval_episodes=1,
+                   episode_len=100, buffer_size=300, batch_size=8)
+    assert_resumes_identically(flappy.train_run, args, "game", tmp_path, stop_at=3)
+
+
 def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
     exp, curves = smoke_run(flappy)
     for name, metrics in curves.items():

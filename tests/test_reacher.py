@@ -156,10 +156,18 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("damage", [b"", b"PK\x03\x04 not a zip", None])
-def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, capsys, damage):
-    """A replay file cut short, garbage, or holding arrays of another shape: the run says so in one line
-    and starts anew, to the metrics.csv of a run never stopped (no traceback on every rerun)."""
+@pytest.mark.parametrize("damage, message", [
+    (b"", "its replay memory cannot be read"),
+    (b"PK\x03\x04 not a zip", "its replay memory cannot be read"),
+    ("misfit", "its replay memory cannot be read"),
+    ("deleted", "one is missing"),
+    ("junk row", "holds a damaged one"),
+    ("lost row", "lost rows of its checkpoint"),
+])
+def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, capsys, damage, message):
+    """A replay file cut short, garbage, holding arrays of another shape or deleted, or metrics.partial.csv
+    with a row damaged or lost: the run says so in one line and starts anew, to the metrics.csv of a run
+    never stopped (no traceback on every rerun, no rows silently changed or missing)."""
     args = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
                    episode_len=120)
     whole = runner.Run("dense", 3, str(tmp_path / "whole"))
@@ -177,13 +185,19 @@ def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, 
         with pytest.raises(KeyboardInterrupt):
             reacher.train_run(args, stopped)
     (replay,) = (Path(stopped.out) / "replay").glob("*.npz")
-    if damage is None:  # a readable file whose arrays do not fit the memory
+    rows = Path(stopped.out) / "metrics.partial.csv"
+    if damage == "misfit":  # a readable file whose arrays do not fit the memory
         common.save_npz(replay, slots=np.arange(3), obs=np.zeros((3, 2), np.float32))
+    elif damage == "deleted":
+        replay.unlink()
+    elif damage in ("junk row", "lost row"):
+        header = rows.read_text().splitlines()[0]  # the checkpoint's one row: damaged, or lost
+        rows.write_text(header + ("\nstep,junk\n" if damage == "junk row" else "\n"))
     else:
         replay.write_bytes(damage)
     capsys.readouterr()
     reacher.train_run(args, stopped)
-    assert "its replay memory cannot be read" in capsys.readouterr().out
+    assert message in capsys.readouterr().out
     assert (Path(stopped.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
 
 
@@ -206,6 +220,21 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
     (dict(seeds=(-1,)), "--seeds must be integers"),
     (dict(actor_lr=-1e-4), "--actor-lr must be positive"),
     (dict(tau=0.0), "--tau must be positive"),
+    (dict(critic_lr=float("inf")), "--critic-lr must be a finite number, got inf"),
+    (dict(ou_sigma=float("nan")), "--ou-sigma must be a finite number, got nan"),
+    (dict(action_cost=float("nan")), "--action-cost must be a finite number"),
+    (dict(expert_gain=float("nan")), "--expert-gain must be a finite number"),
+    (dict(expert_gain=2.0), "--expert-gain must be in"),
+    (dict(ou_sigma=-0.2), "--ou-sigma must be at least 0"),
+    (dict(tau=5.0), "--tau must be at most 1"),
+    (dict(job=runner.RunOptions(slurm=runner.Slurm(time=0))), "--slurm.time must be at least 1"),
+    (dict(job=runner.RunOptions(slurm=runner.Slurm(parallel=0))), "--slurm.parallel must be at least 1"),
+    (dict(job=runner.RunOptions(slurm=runner.Slurm(mem_gb=float("inf")))), "--slurm.mem-gb must be a finite"),
+    (dict(exp_name="../escaped"), "--exp-name '../escaped': one folder name inside --run-dir"),
+    (dict(exp_name="/tmp/elsewhere"), "one folder name"),
+    (dict(exp_name=""), "one folder name"),
+    (dict(exp_name="cache"), "one folder name"),
+    (dict(demos=str(Path(__file__).parent)), "a folder: give one file in it"),
     (dict(job=runner.RunOptions(run_dir=__file__)), "a file, not a folder"),
     (dict(job=runner.RunOptions(run_dir=f"{__file__}/runs")), "is not a folder that can be written to"),
 ])
@@ -223,6 +252,15 @@ def test_device_cuda_without_a_gpu_is_refused_at_once():
 def test_repeated_curves_and_seeds_count_once():
     args = reacher.Args(rewards=("dense", "dense", "sparse"), seeds=(3, 1, 3))
     assert args.rewards == ("dense", "sparse") and args.seeds == (3, 1)
+
+
+@pytest.mark.slow
+def test_a_replay_memory_larger_than_memory_gives_one_line(repo_root, tmp_path):
+    out = run_cli("--rewards", "dense", "--total-timesteps", str(10 ** 12), "--buffer-size", str(10 ** 12),
+                  "--n-demos", "2", "--episode-len", "10", "--workers", "1", "--run-dir", str(tmp_path),
+                  cwd=repo_root)
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith("error: out of memory")
 
 
 def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
