@@ -84,7 +84,13 @@ def atomic_write(path, write):
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
     os.close(fd)
     try:
-        write(tmp)
+        try:
+            write(tmp)
+        except (OSError, RuntimeError) as err:
+            if isinstance(err, RuntimeError) and "inline_container" not in str(err):
+                raise  # only torch.save's write failure (a full disk) is a RuntimeError that names no file
+            raise OSError(f"{path}: could not be written ({type(err).__name__}: {err}); is the disk "
+                          "full?") from None
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; give them the usual mode

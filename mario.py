@@ -9,6 +9,7 @@ comes from gym-super-mario-bros (Python 3.13 or newer). docs/mario.md explains t
 """
 
 import json
+import os
 import signal
 import sys
 import time
@@ -20,6 +21,9 @@ from typing import Literal, get_args
 
 import gymnasium as gym
 import numpy as np
+# torch's OpenMP threads sleep while they wait, not spin: beside other work the model fits stay fast,
+# and no number changes (benchmarks/README.md, "Threads"). Read when torch loads: set first.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -310,25 +314,26 @@ def expert_data(args, cache):
         key = "file-" + runner.file_hash(args.demos)
         report = []
     else:
-        key = runner.config_hash(
-            "videos", args.n_videos, args.search_budget, args.action_repeat, args.episode_len
-        )
-        path = cache / f"expert_videos_{key}.npz"
-        if not path.exists():
-            videos, report = generate_videos(args)
-            lengths = np.array([len(v) for v in videos])  # padded to the longest: frames (videos, T, H, W, 3)
-            common.save_npz(path, frames=common.pad_episodes(videos), lengths=lengths)
-            common.atomic_write(
-                path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(report))
-            )
+        key = runner.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
+                                 args.episode_len, "with report")
+        path = runner.cached(cache / f"expert_videos_{key}.npz", lambda: expert_videos(args))
         videos = common.load_videos(path)
-        report = json.loads(path.with_suffix(".json").read_text())
+        with np.load(path, allow_pickle=False) as data:
+            report = json.loads(str(data["report"]))
     demos = [np.stack([common.gray_resize(f, OBS_SIZE) for f in v[::args.demo_skip]]) for v in videos]
     if sum(max(len(d) - 1, 0) for d in demos) < 1:
         raise common.DemoError(
             f"{args.demos or 'videos'}: too few frames for one transition at --demo-skip {args.demo_skip}"
         )
     return demos, key, report
+
+
+def expert_videos(args):
+    """The players' videos as a cache file: frames padded to the longest (videos, T, H, W, 3), their
+    lengths, and what each player reached (the report, as JSON)."""
+    videos, report = generate_videos(args)
+    return dict(frames=common.pad_episodes(videos), lengths=np.array([len(v) for v in videos]),
+                report=np.array(json.dumps(report)))
 
 
 def stack(frames):

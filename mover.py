@@ -8,7 +8,7 @@ records your own demonstrations with the mouse. docs/mover.md explains the curve
 """
 
 import copy
-import time
+import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +17,9 @@ from typing import Literal, get_args
 import gymnasium as gym
 import numpy as np
 import pymunk
+# torch's OpenMP threads sleep while they wait, not spin: beside other work the model fits stay fast,
+# and no number changes (benchmarks/README.md, "Threads"). Read when torch loads: set first.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 import torch.nn as nn
 import torch.nn.functional as F

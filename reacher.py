@@ -7,7 +7,7 @@ runs/reacher/figure.png and runs/reacher/summary.md; docs/reacher.md explains th
 """
 
 import copy
-import time
+import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +15,9 @@ from typing import Literal, get_args
 
 import gymnasium as gym
 import numpy as np
+# torch's OpenMP threads sleep while they wait, not spin: beside other work the model fits stay fast,
+# and no number changes (benchmarks/README.md, "Threads"). Read when torch loads: set first.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -854,7 +857,9 @@ def main(args):
     exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
     models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
     if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
+        # one thread: the small LSTMs fit as fast as on two idle, far faster beside other work, and to the
+        # same bytes (benchmarks/README.md, "Threads")
+        torch.set_num_threads(1)
         paths = train_models(args, Path(args.job.run_dir) / "cache" / "reacher", set(args.rewards))
         models = calibrated(args, paths)
         analyse_rewards(args, models, exp_dir)

@@ -23,6 +23,7 @@ import shutil
 import signal
 import sys
 import time
+import warnings
 import zipfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -182,10 +183,29 @@ class Run:
         return {k: getattr(self, k) for k in ("c", "sigma", "sigma2", "zeta") if getattr(self, k) is not None}
 
 
+def _readable(path):
+    """Whether a cache file reads whole: every array of an .npz (no pickle), or a model file's init and
+    weights."""
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as data:
+                return all(isinstance(data[name], np.ndarray) for name in data.files)
+        with warnings.catch_warnings():  # garbage read as a pickle makes torch warn about its protocol
+            warnings.simplefilter("ignore")
+            saved = common.load_torch(path)
+        return isinstance(saved, dict) and {"init", "state"} <= saved.keys()
+    except Exception:  # cut short, garbage, another format: torch and numpy raise many kinds
+        return False
+
+
 def cached(path, build):
     """path, once build() has made what it holds: a model file (common.model_file) for a .pt, a dict of
-    arrays for an .npz. A file already there is kept (the cache: its name carries its settings' hash)."""
+    arrays for an .npz. A file already there is kept (the cache: its name carries its settings' hash),
+    unless it does not read: then it is made again, in a line."""
     path = Path(path)
+    if path.exists() and not _readable(path):
+        print(f"{path}: a damaged cache file (it does not read), made again")
+        path.unlink()
     if not path.exists():
         if path.suffix == ".npz":
             common.save_npz(path, **build())

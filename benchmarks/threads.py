@@ -8,9 +8,10 @@ on every core, with 1 thread and with one a CPU (torch's default wait policy, an
 Each measurement is a fresh process (OpenMP reads its wait policy when torch is loaded). A fit is timed
 from its first epoch to its last (its data made and cached first, untimed); "weights" is a digest of the
 trained model, to see whether the thread count changes the rounding. An RL interval is train_run of the
-hand-crafted curve for one evaluation interval in one thread, as every run has (runner.init_worker). The
-busy machine: one Python busy loop per CPU of this process (runner.cpus()), started before the step and
-stopped after it: two processes per core.
+hand-crafted curve for one evaluation interval in one thread, as every run has (runner.init_worker, and
+one BLAS thread for numpy: runner.one_blas_thread_per_child). The busy machine: one Python busy loop per
+CPU of this process (runner.cpus()), started before the step and stopped after it: two processes per
+core. A script's own runs sleep while they wait (the OMP_WAIT_POLICY it sets); "default" is torch's.
 """
 
 import hashlib
@@ -114,6 +115,8 @@ def measure(task, threads, policy, busy):
     env.pop("OMP_WAIT_POLICY", None)
     if policy:
         env["OMP_WAIT_POLICY"] = policy
+    if task in RL:  # as every run's worker has them (runner.one_blas_thread_per_child): numpy's BLAS too
+        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     hogs = [mp.Process(target=busy_loop, daemon=True) for _ in range(cpus() if busy else 0)]
     for hog in hogs:
         hog.start()

@@ -354,3 +354,59 @@ print(len(runner.plan_runs({str(tmp_path / "exp")!r}, _PlanArgs(), lambda name, 
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent)
     assert out.stdout.split()[-1] == "0" and "another command is running it now" in out.stdout
     os.close(runner._locks.pop(Path(run.out).resolve()))
+
+
+@pytest.mark.parametrize("suffix", [".pt", ".npz"])
+@pytest.mark.parametrize("damage", [b"", b"\x80\x04 garbage", "cut short"])
+def test_a_damaged_cache_file_is_made_again_in_one_line(tmp_path, capsys, suffix, damage):
+    builds = []
+
+    def build():
+        builds.append(1)
+        if suffix == ".npz":
+            return dict(states=np.arange(10_000.0))
+        return common.model_file(torch.nn.Linear(30, 30), in_dim=30)
+
+    path = runner.cached(tmp_path / f"model{suffix}", build)
+    whole = path.read_bytes()
+    path.write_bytes(whole[:len(whole) // 2] if damage == "cut short" else damage)
+    assert runner.cached(path, build) == path and len(builds) == 2
+    assert capsys.readouterr().out.strip().endswith("a damaged cache file (it does not read), made again")
+    assert path.read_bytes() == whole or suffix == ".pt"  # torch.save's zip records differ by nothing else
+    assert runner.cached(path, build) == path and len(builds) == 2  # whole now: kept
+
+
+def test_a_full_disk_names_the_file_in_one_line(tmp_path, monkeypatch):
+    def full(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(torch, "save", full)
+    with pytest.raises(OSError, match=r"checkpoint.pt: could not be written \(RuntimeError: .*is the disk full"):
+        common.save_torch(tmp_path / "checkpoint.pt", {"step": 1})
+    assert list(tmp_path.iterdir()) == []  # no half file, no temporary one
+
+    def no_space(tmp):
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="metrics.csv: could not be written .*No space left on device"):
+        common.atomic_write(tmp_path / "metrics.csv", no_space)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this system")
+def test_the_cpu_count_is_the_cpus_this_process_may_use(repo_root):
+    """Pinned to one CPU (a container, taskset, a cluster job), a script counts one: its default --workers
+    and its model fits' threads; SLURM's --cpus-per-task counts too."""
+    code = """
+import os, sys
+os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+sys.path.insert(0, ".")
+import torch, mover, runner
+torch.set_num_threads(runner.cpus())  # as mover's main
+print(runner.cpus(), mover.Args().job.workers, torch.get_num_threads())
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=repo_root, capture_output=True, text=True)
+    assert out.stdout.split() == ["1", "1", "1"], out.stderr[-1000:]
+    env = dict(os.environ, SLURM_CPUS_PER_TASK="1")
+    out = subprocess.run([sys.executable, "-c", "import runner; print(runner.cpus())"], cwd=repo_root, env=env,
+                         capture_output=True, text=True)
+    assert out.stdout.split() == ["1"], out.stderr[-1000:]
