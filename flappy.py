@@ -377,6 +377,10 @@ def process_videos(episodes, actions=None, source="demos"):
                 f"{max(MAX_FALL, -FLAP_SPEED)}): is it a Flappy Bird video?")
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
+        moving = (np.diff(y) != 0).mean()  # a bird in flight moves in nearly every frame (95 % here)
+        if moving < 0.5:
+            raise common.DemoError(f"{source}: video {k}: the yellow found moves in {moving:.0%} of the frames "
+                                   "(a flying bird in nearly all): is it a Flappy Bird video?")
         gray.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in video]))
         heights.append(y.astype(np.float32))
     if actions is not None:
@@ -523,6 +527,7 @@ def train_theta(args, frames, heights, name="internal model", stats=None):
 
 
 def load_internal_model(path):
+    """theta' (or theta_0) from its file (common.model_file)."""
     return common.load_model(path, InternalModel)
 
 
@@ -551,6 +556,7 @@ def train_reference(args, cache, demos, theta_path):
 
 
 def train_theta0(args, cache, n_transitions, theta):
+    """theta_0 on videos of random flapping (random_videos), with theta's statistics."""
     random_key = runner.config_hash("random", n_transitions, args.episode_len)
     path = runner.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
     random_play = read_cached_videos(path)

@@ -311,6 +311,10 @@ def expert_data(args, cache):
     """Demonstration frames (gray 42x42) per video, every demo-skip-th frame; videos only."""
     if args.demos:
         videos = common.load_videos(args.demos)
+        for k, video in enumerate(videos):
+            if (video == video[:1]).all():  # an all-black video, a still picture
+                raise common.DemoError(f"{args.demos}: video {k}: its frames are all the same: is it a Super "
+                                       "Mario Bros. video?")
         key = "file-" + runner.file_hash(args.demos)
         report = []
     else:
@@ -404,6 +408,7 @@ def train_reference(args, cache, demos):
 
 
 def train_theta0(args, cache, n_transitions):
+    """theta_0 on frames of random play (random_play_frames, cached like the videos)."""
     key = runner.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
                              args.demo_skip)
     path = runner.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
@@ -427,6 +432,7 @@ def random_play_frames(args, n_transitions, seed=54321):
 
 
 def load_internal_model(path):
+    """theta' (or theta_0) from its file (common.model_file); one line if it does not read."""
     try:
         return common.load_model(path, InternalModel)
     except Exception as err:
@@ -941,9 +947,11 @@ def train_run(args, run, bar=None):
                 seen = min(counter.value, args.total_timesteps)
             if not errors.empty():
                 raise RuntimeError(f"{run.reward} seed {run.seed}: {errors.get()}")
-        failed = [p.exitcode for p in procs if p.exitcode != 0]
-        if failed:
-            raise RuntimeError(f"{run.reward} seed {run.seed}: a process died (exit codes {failed})")
+            died = [p.exitcode for p in procs if p.exitcode not in (None, 0)]  # killed: it said nothing
+            if died:  # the others would wait for it for good (the evaluator, for steps that never come)
+                raise SystemExit(f"error: {run.reward} seed {run.seed}: an A3C process died (exit code "
+                                 f"{died[0]}: killed, or out of memory?); finished runs are kept, the same "
+                                 "command resumes this one from its last checkpoint")
     finally:
         stop.set()
         for p in procs:

@@ -447,6 +447,7 @@ def model_windows(args, episodes):
 
 
 def expert_data(args, cache):
+    """Generated (or --demos) expert states, and their cache key."""
     if args.demos:
         return common.load_demos(args.demos, "states", dim=12), "file-" + runner.file_hash(args.demos)
     key = runner.config_hash("demos", args.n_demos, args.episode_len)
@@ -455,6 +456,7 @@ def expert_data(args, cache):
 
 
 def expert_demos(args):
+    """The demonstrator's episodes, padded to the longest, with their lengths: a cache file."""
     (states, lengths), outcomes = generate_demos(args)
     print(f"demonstrator: {args.n_demos} episodes, {outcomes.mean():.1%} reach the target, "
           f"median {np.median(lengths) - 1:.0f} steps")

@@ -112,7 +112,7 @@ class Args:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
         if not 0 < self.expert_gain <= 1:
-            raise ValueError("--expert-gain must be in (0, 1]: the fraction of the joint error closed per step")
+            raise ValueError("--expert-gain must be in (0, 1]: the fraction of the joint error closed a step")
 
 
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
@@ -350,6 +350,7 @@ def expert_data(args, cache):
 
 
 def expert_demos(args):
+    """The analytic expert's episodes (states, and the actions that only PM and BC read): a cache file."""
     states, actions, final = generate_demos(args)
     print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
           f"{(final < 0.01).mean():.1%} within 0.01")

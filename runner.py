@@ -90,9 +90,14 @@ def run_main(cls, main, presets):
     except (common.DemoError, OSError) as err:  # a bad file, or a folder that cannot be written
         raise SystemExit(f"error: {err}") from None
     except MemoryError as err:
-        raise SystemExit(f"error: out of memory ({err}): a smaller --buffer-size or fewer --workers?") from None
+        message = f"out of memory ({err}): a smaller --buffer-size, or fewer --workers?"
+        raise SystemExit(f"error: {message}") from None
     except KeyboardInterrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback from the exit itself
+        if args.job.force:  # --force starts every run anew: given again, it would not resume them
+            raise SystemExit("interrupted: finished runs are kept; given again without --force, the command "
+                             "resumes the others from their checkpoints (a run that had finished before "
+                             "keeps that result), with --force it starts them anew") from None
         raise SystemExit(
             "interrupted: finished runs are kept; the same command resumes the others from their checkpoints"
         ) from None
@@ -143,8 +148,8 @@ def check_args(args, curves):
         what = "a folder: give one file in it" if Path(args.demos).is_dir() else "no such file"
         raise ValueError(f"--demos {args.demos}: {what}")
     if args.exp_name in ("", ".", "..", "cache") or Path(args.exp_name).name != args.exp_name:
-        raise ValueError(f"--exp-name {args.exp_name!r}: one folder name inside --run-dir (no '/', not '..' or "
-                         "'cache', where the demos and models are kept)")
+        raise ValueError(f"--exp-name {args.exp_name!r}: one folder name inside --run-dir (no '/', not "
+                         "'..' or 'cache', where the demos and models are kept)")
     if args.job.device == "cuda" and not torch.cuda.is_available() and args.job.launcher == "local":
         raise ValueError("--device cuda: no CUDA device is available here (use --device cpu)")
     if args.job.wait and args.job.launcher != "slurm":
@@ -417,8 +422,8 @@ def load_checkpoint(out, modules, rngs, replay=None):
             chain = [_replay_slots(before, n, replay.size) for before, n in zip([0] + files, files)]
             if files[-1:] != ([writes] if writes else []) or not all(
                     np.array_equal(slots, want) for (slots, _), want in zip(saved, chain)):
-                raise ValueError(f"replay/ holds {len(files)} files, not the slots of {writes} writes: one is "
-                                 "missing")
+                raise ValueError(f"replay/ holds {len(files)} files, not the slots of {writes} writes: "
+                                 "one is missing")
         except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
             print(f"{out}: its replay memory cannot be read ({type(err).__name__}: {err}), the run starts "
                   "anew")
@@ -633,6 +638,9 @@ def plan_runs(exp_dir, args, model_for):
             finished = (out / "metrics.csv").exists() and _same_config(cfg_path, cfg)
             if finished and not args.job.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
+                remove_checkpoint(out)  # what a rerun with --force, stopped, left beside it
+                for leftover in ("metrics.partial.csv", "timing.partial.csv", "config.partial.json"):
+                    (out / leftover).unlink(missing_ok=True)
                 continue
             if args.job.force:
                 remove_checkpoint(out)

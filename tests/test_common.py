@@ -410,3 +410,38 @@ print(runner.cpus(), mover.Args().job.workers, torch.get_num_threads())
     out = subprocess.run([sys.executable, "-c", "import runner; print(runner.cpus())"], cwd=repo_root, env=env,
                          capture_output=True, text=True)
     assert out.stdout.split() == ["1"], out.stderr[-1000:]
+
+
+def test_a_finished_run_reused_drops_what_a_stopped_rerun_with_force_left(tmp_path):
+    """--force reruns a finished run; stopped, it leaves a checkpoint and partial rows; the command
+    without --force keeps the finished result, and those files go (they stayed for good before)."""
+    def plan(force=False):
+        args = _PlanArgs(job=runner.RunOptions(force=force))
+        return runner.plan_runs(tmp_path / "exp", args, lambda name, seed: {})
+
+    (run,) = plan()
+    finish(run)
+    (rerun,) = plan(force=True)
+    out = Path(rerun.out)
+    runner.MetricsLog(out, ["step", "score"]).log(step=0, score=2.0)
+    runner.save_checkpoint(out, 0, {"net": torch.nn.Linear(2, 2)}, {})
+    assert (out / "checkpoint.pt").exists() and (out / "config.partial.json").exists()
+    assert plan() == []  # reused
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.csv", "timing.csv"]
+    assert runner.read_metrics(out / "metrics.csv")["score"].tolist() == [1.0]
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_ctrl_c_says_how_the_runs_resume(monkeypatch, force):
+    import reacher
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sys, "argv", ["reacher.py", "--rewards", "dense"] + (["--force"] if force else []))
+    monkeypatch.setattr(runner.signal, "signal", lambda *a: None)  # pytest's own SIGINT handler stays
+    with pytest.raises(SystemExit) as stop:
+        runner.run_main(reacher.Args, interrupted, reacher.PRESETS)
+    message = str(stop.value.code)
+    assert message.startswith("interrupted: finished runs are kept")
+    assert ("without --force" in message) == force

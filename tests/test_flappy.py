@@ -262,6 +262,10 @@ def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_p
     noise = np.random.default_rng(0).integers(0, 256, (20, flappy.HEIGHT, flappy.WIDTH, 3), dtype=np.uint8)
     with pytest.raises(common.DemoError, match="not one bird in 100% of the frames"):
         flappy.process_videos([noise], source="noise.npz")
+    still = np.zeros((20, flappy.HEIGHT, flappy.WIDTH, 3), np.uint8)
+    still[:, 250:274, flappy.BIRD_X:flappy.BIRD_X + flappy.BIRD_W] = flappy.BIRD_RGB  # a yellow rectangle
+    with pytest.raises(common.DemoError, match="the yellow found moves in 0% of the frames"):
+        flappy.process_videos([still], source="still.npz")
     np.savez(tmp_path / "video.npz", frames=never_flap_video(0), actions=np.array([None] * 5, dtype=object))
     args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="holds Python objects"):

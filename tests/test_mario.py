@@ -114,6 +114,9 @@ def test_videos_of_another_size_are_usable_and_bad_ones_refused(tmp_path):
     common.save_npz(tmp_path / "short.npz", frames=frames[:2])
     with pytest.raises(common.DemoError, match="too few frames"):
         mario.expert_data(replace(args, demos=str(tmp_path / "short.npz"), demo_skip=2), tmp_path)
+    common.save_npz(tmp_path / "black.npz", frames=np.zeros_like(frames))
+    with pytest.raises(common.DemoError, match="video 0: its frames are all the same"):
+        mario.expert_data(replace(args, demos=str(tmp_path / "black.npz")), tmp_path)
 
 
 @pytest.mark.slow

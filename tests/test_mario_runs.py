@@ -1,6 +1,7 @@
 """Mario's command line end to end: tiny multi-worker runs, through submitit, stopped and resumed (a file
 of its own so that pytest-xdist can give these slow tests and test_mario.py's to different cores)."""
 
+import os
 import signal
 import subprocess
 import sys
@@ -141,6 +142,36 @@ def test_a_hard_kill_of_the_script_leaves_no_process_behind(repo_root, tiny_dir)
     while _group(proc.pid) and time.time() < deadline:
         time.sleep(0.2)
     assert not _group(proc.pid), [Path(f"/proc/{pid}/cmdline").read_bytes()[:200] for pid in _group(proc.pid)]
+
+
+@needs_game
+def test_a_killed_worker_of_a_one_worker_run_stops_the_script_in_one_line(repo_root, tiny_dir):
+    """kill -9 of the only A3C worker: the evaluator would wait for its steps for good; the script says a
+    process died and exits, as the other scripts do when a worker dies."""
+    argv = [sys.executable, "mario.py", *TINY, "--workers", "1", "--run-dir", str(tiny_dir), "--exp-name",
+            "worker_killed", "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
+    partial = tiny_dir / "worker_killed" / "position" / "seed1" / "metrics.partial.csv"
+    proc = subprocess.Popen(argv, cwd=repo_root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) < 3):
+            time.sleep(0.5)
+        server = [pid for pid in _group(proc.pid) if _parent(pid) == proc.pid]
+        a3c = sorted(pid for pid in _group(proc.pid) if _parent(pid) in server)  # the worker first, then
+        os.kill(a3c[0], signal.SIGKILL)  # the evaluator
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1 and "Traceback" not in stderr
+    assert "an A3C process died (exit code -9" in stderr.strip().splitlines()[-1]
+
+
+def _parent(pid):
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _group(pgid):
