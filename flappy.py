@@ -379,8 +379,9 @@ def process_videos(episodes, actions=None, source="demos"):
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         moving = (np.diff(y) != 0).mean()  # a bird in flight moves in nearly every frame (95 % here)
         if moving < 0.5:
-            raise common.DemoError(f"{source}: video {k}: the yellow found moves in {moving:.0%} of the frames "
-                                   "(a flying bird in nearly all): is it a Flappy Bird video?")
+            raise common.DemoError(
+                f"{source}: video {k}: the yellow found moves in {moving:.0%} of the frames "
+                "(a flying bird in nearly all): is it a Flappy Bird video?")
         gray.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in video]))
         heights.append(y.astype(np.float32))
     if actions is not None:

@@ -306,10 +306,11 @@ def session_alive(sid):
 
 @pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
-def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig):
-    """Ctrl-C (the whole group), kill, and kill -9 of the main process only (what the OOM killer does):
-    no process of the run survives it, and no unfinished run looks finished."""
+@pytest.mark.parametrize("sig, presses", [(signal.SIGINT, 1), (signal.SIGINT, 2), (signal.SIGTERM, 1),
+                                          (signal.SIGKILL, 1)])
+def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig, presses):
+    """Ctrl-C (the whole group; once, or twice quickly), kill, and kill -9 of the main process only (what
+    the OOM killer does): no process of the run survives it, and no unfinished run looks finished."""
     argv = ["--run-dir", str(tmp_path), "--rewards", "dense", "sparse", "--total-timesteps", "50000",
             "--eval-every", "200", "--eval-episodes", "1", "--episode-len", "100", "--n-demos", "5",
             "--workers", "2"]
@@ -320,7 +321,9 @@ def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tm
         time.sleep(0.2)
     time.sleep(1.0)
     if sig == signal.SIGINT:
-        os.killpg(proc.pid, sig)  # Ctrl-C hits the whole group
+        for press in range(presses):
+            os.killpg(proc.pid, sig)  # Ctrl-C hits the whole group
+            time.sleep(0.2)
     else:
         proc.send_signal(sig)  # the main process only
     _, err = proc.communicate(timeout=60)
