@@ -940,7 +940,8 @@ def train_run(args, run, bar=None):
         p.start()
     seen = 0
     try:
-        while any(p.is_alive() for p in procs) or not errors.empty():
+        while True:
+            running = any(p.is_alive() for p in procs)  # then one more look at their errors and exit codes
             time.sleep(0.2)
             if bar is not None:
                 bar.update(min(counter.value, args.total_timesteps) - seen)
@@ -952,6 +953,8 @@ def train_run(args, run, bar=None):
                 raise SystemExit(f"error: {run.reward} seed {run.seed}: an A3C process died (exit code "
                                  f"{died[0]}: killed, or out of memory?); finished runs are kept, the same "
                                  "command resumes this one from its last checkpoint")
+            if not running and errors.empty():
+                break
     finally:
         stop.set()
         for p in procs:
