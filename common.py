@@ -155,10 +155,15 @@ def load_demos(path, key="states", dim=None):
     return [ep.astype(np.float32) for ep in episodes]
 
 
-def read_npz(path, key):
-    """The array `key` and the optional `lengths` of an npz file (no pickle), or a DemoError."""
+def _require_file(path):
+    """A DemoError unless path is a file: "no such file", or "a folder, not a file"."""
     if not path.is_file():
         raise DemoError(f"{path}: {'a folder, not a file' if path.is_dir() else 'no such file'}")
+
+
+def read_npz(path, key):
+    """The array `key` and the optional `lengths` of an npz file (no pickle), or a DemoError."""
+    _require_file(path)
     if not zipfile.is_zipfile(path):
         raise DemoError(f"{path}: not an .npz file (a zip of .npy arrays, as numpy.savez writes)")
     try:
@@ -188,8 +193,7 @@ def load_videos(path):
     uint8, with optional 'lengths' (E,); a .gif or .mp4 (one episode) needs the optional
     imageio package. Raises DemoError with a one-line reason for anything else."""
     path = Path(path)
-    if not path.is_file():
-        raise DemoError(f"{path}: {'a folder, not a file' if path.is_dir() else 'no such file'}")
+    _require_file(path)
     if path.suffix.lower() in (".gif", ".mp4", ".avi", ".mov", ".webm"):
         try:
             import imageio.v3 as iio

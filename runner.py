@@ -189,18 +189,28 @@ class Run:
 
 
 def _readable(path):
-    """Whether a cache file reads whole: every array of an .npz (no pickle), or a model file's init and
-    weights."""
+    """Whether a cache file reads whole: an .npz's members, each a .npy array of numbers (no pickle) whose
+    checksum holds, streamed (no array is loaded: Mario's videos are gigabytes), or a model file's init
+    and weights."""
     try:
         if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as data:
-                return all(isinstance(data[name], np.ndarray) for name in data.files)
+            with zipfile.ZipFile(path) as archive:
+                return archive.testzip() is None and all(_numeric_npy(archive, n) for n in archive.namelist())
         with warnings.catch_warnings():  # garbage read as a pickle makes torch warn about its protocol
             warnings.simplefilter("ignore")
             saved = common.load_torch(path)
         return isinstance(saved, dict) and {"init", "state"} <= saved.keys()
     except Exception:  # cut short, garbage, another format: torch and numpy raise many kinds
         return False
+
+
+def _numeric_npy(archive, name):
+    """Whether a zip member is a .npy array of numbers, from its header (an object array is a pickle)."""
+    npy = np.lib.format
+    with archive.open(name) as fh:
+        version = npy.read_magic(fh)
+        header = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+        return not header(fh)[2].hasobject
 
 
 def cached(path, build):

@@ -376,6 +376,29 @@ def test_a_damaged_cache_file_is_made_again_in_one_line(tmp_path, capsys, suffix
     assert runner.cached(path, build) == path and len(builds) == 2  # whole now: kept
 
 
+@pytest.mark.parametrize("damage", ["object array", "a byte changed"])
+def test_a_cached_npz_that_reads_but_is_not_whole_is_made_again(tmp_path, capsys, damage):
+    """Its zip directory reads, but a member is a pickle, or its data no longer matches its checksum."""
+    builds = []
+
+    def build():
+        builds.append(1)
+        return dict(states=np.arange(10_000.0))
+
+    path = tmp_path / "demos.npz"
+    if damage == "object array":
+        np.savez(path, states=np.array([{"a": 1}], dtype=object))
+    else:
+        whole = bytearray(runner.cached(path, build).read_bytes())
+        whole[len(whole) // 2] ^= 0xFF  # in the compressed array, far from the zip's directory at the end
+        path.write_bytes(bytes(whole))
+    runner.cached(path, build)
+    assert "a damaged cache file (it does not read), made again" in capsys.readouterr().out
+    assert len(builds) == (1 if damage == "object array" else 2)
+    with np.load(path, allow_pickle=False) as data:
+        assert np.array_equal(data["states"], np.arange(10_000.0))
+
+
 def test_a_full_disk_names_the_file_in_one_line(tmp_path, monkeypatch):
     def full(*args, **kwargs):
         raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
