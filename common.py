@@ -2,8 +2,9 @@
 
 In the order a reader of a script meets them: seeding; the reward r_t = -psi(||s_{t+1} - theta(s_t)||)
 of the paper and ours, the contrast; demonstration files (npz, no pickle, validated) and atomic writes;
-the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms). How the
-runs of a figure are planned, run, resumed and plotted is runner.py's.
+the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms); the loss of
+GAIfO's discriminator, the state-only peer. How the runs of a figure are planned, run, resumed and plotted
+is runner.py's.
 """
 
 import functools
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 
@@ -369,3 +371,55 @@ def contrast_analysis_rows(e, e0, sigma2):
             "theta alone: k(e) = exp(-e^2 / 2 sigma^2)": [np.exp(-np.square(a) / (2 * sigma2)) for a in e],
             "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2": llr,
             "tanh of the log-likelihood ratio": [np.tanh(v) for v in llr]}
+
+
+# ---------------------------------------------------------------------------
+# GAIfO (Torabi, Warnell, Stone 2018), the state-only peer: a discriminator D of transitions (s_t, s_{t+1})
+# ---------------------------------------------------------------------------
+def discriminator_loss(d, expert, agent, mix, gp_weight=10.0):
+    """GAIfO's loss of D, whose output is the logit of "an expert transition": the cross-entropy of expert
+    transitions (label 1) and the agent's own (label 0), plus the gradient penalty of WGAN-GP, weight 10
+    (DAC: Kostrikov et al. 2019), at the points mix * expert + (1 - mix) * agent. expert, agent: tuples of
+    the tensors D reads, one row per transition; mix: (rows,) numbers in [0, 1] from the run's RNG."""
+    expert_logit = d(*expert)
+    agent_logit = d(*agent)
+    loss = (F.binary_cross_entropy_with_logits(expert_logit, torch.ones_like(expert_logit))
+            + F.binary_cross_entropy_with_logits(agent_logit, torch.zeros_like(agent_logit)))
+    mixed = []
+    for e, a in zip(expert, agent):
+        w = torch.as_tensor(mix, dtype=torch.float32, device=e.device).view(-1, *[1] * (e.dim() - 1))
+        mixed.append((w * e.float() + (1 - w) * a.float()).requires_grad_(True))
+    grads = torch.autograd.grad(d(*mixed).sum(), mixed, create_graph=True)
+    norm = torch.cat([g.flatten(1) for g in grads], 1).norm(dim=1)
+    return loss + gp_weight * ((norm - 1) ** 2).mean()
+
+
+class GAIfO:
+    """GAIfO's discriminator D (a network of the script's, its output a logit) with its Adam and its expert
+    transitions (a tuple of tensors, one row each, on D's device). reward(): the current D's log D -
+    log(1 - D), i.e. its logit; update(): one step of D on a batch of the agent's own transitions against as
+    many expert ones. An off-policy learner asks the reward of each replayed batch (Discriminator-Actor-
+    Critic), an on-policy one that of each rollout."""
+
+    def __init__(self, d, expert, gp_weight=10.0, lr=1e-3):
+        self.d = d
+        self.expert = expert
+        self.gp_weight = gp_weight
+        self.opt = torch.optim.Adam(d.parameters(), lr=lr)
+        self.device = expert[0].device
+
+    def reward(self, *transition):
+        """D's logit of each transition (numpy arrays or tensors), without gradient."""
+        with torch.no_grad():
+            return self.d(*(torch.as_tensor(v, device=self.device) for v in transition))
+
+    def update(self, agent, rng):
+        """One Adam step of D: `agent` the batch of the agent's transitions, rng the run's numpy Generator
+        (which expert transitions, where the penalty's points lie)."""
+        idx = torch.as_tensor(rng.integers(0, len(self.expert[0]), len(agent[0])), device=self.device)
+        expert = tuple(v[idx] for v in self.expert)
+        loss = discriminator_loss(self.d, expert, agent, rng.random(len(agent[0])), self.gp_weight)
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+        return loss.detach()

@@ -27,10 +27,12 @@ import torch.nn.functional as F
 import common
 import runner
 
-Curve = Literal["bc", "game", "proposed", "contrast"]
+Curve = Literal["bc", "game", "proposed", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
 LABELS = {"game": "game reward (12)", "proposed": "proposed, next bird position (13)",
-          "bc": "behaviour cloning, 10 demos", "contrast": "contrast: theta vs random-play theta_0"}
+          "bc": "behaviour cloning, 10 demos", "contrast": "contrast: theta vs random-play theta_0",
+          "gaifo": "GAIfO, state-only peer", "bco": "BCO, state-only peer"}
+STATE_ONLY = ("proposed", "contrast", "gaifo", "bco")  # the methods that learn from expert frames alone
 
 
 # ---------------------------------------------------------------------------
@@ -67,6 +69,9 @@ class Args:
     # behaviour cloning
     bc_epochs: int = 10
     """training epochs of behaviour cloning"""
+    # state-only peers
+    gaifo_gp: float = 10.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
     # DQN
     gamma: float = 0.99
     """discount factor (Keras-FlappyBird: 0.99)"""
@@ -498,7 +503,8 @@ def train_models(args, cache, demos, demo_key, needed):
     theta' on all demo videos but the last, which measures its error. Returns {curve: what its reward
     reads, as runner.Run's fields}; behaviour cloning's is the demos' cache file (each of its runs trains
     its policy: train_bc)."""
-    models = {"bc": dict(model=cache / f"demos80_{demo_key}.npz")}
+    demo_file = cache / f"demos80_{demo_key}.npz"  # BC and the state-only peers read the demos themselves
+    models = {name: dict(model=demo_file) for name in ("bc", "gaifo", "bco")}
     held_out = 1 if len(demos["frames"]) > 1 else 0
     train = slice(0, len(demos["frames"]) - held_out)
     test = slice(-1, None) if held_out else train
@@ -624,7 +630,9 @@ class ShapedReward(gym.Wrapper):
 
     def step(self, action):
         next_obs, reward, terminated, truncated, info = self.env.step(action)
-        if self.name != "game":
+        if self.name == "gaifo":  # GAIfO: r = log D - log(1 - D) of the current D, from the frames
+            reward = float(self.model.reward(transition(self.obs[None], next_obs[None]))[0])
+        elif self.name != "game":
             reward = self.model_reward(self.obs, self.env.render())
         self.obs = next_obs
         return next_obs, reward, terminated, truncated, info
@@ -642,13 +650,15 @@ class ShapedReward(gym.Wrapper):
         return float(common.gaussian_reward(e ** 2 if self.args.squared_error else e, self.args.sigma))
 
 
-def make_env(args, run=None):
-    """The game; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded) and
-    the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+def make_env(args, run=None, gaifo=None):
+    """The game; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded, or
+    GAIfO's D) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
     env = gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
     if run is None:
         return env
-    model = load_internal_model(run.model) if run.model else None
+    model = gaifo  # GAIfO's D, trained during the run; the other curves' models are fixed
+    if run.model and gaifo is None:
+        model = load_internal_model(run.model)
     reference = load_internal_model(run.reference) if run.reference else None
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
@@ -808,6 +818,87 @@ class FrameReplay:
         ]
 
 
+# ---------------------------------------------------------------------------
+# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with DQN, and BCO
+# ---------------------------------------------------------------------------
+def transition(obs, next_obs):
+    """(N, 5, 80, 80) uint8: the 4 frames of s_t and the newest frame of s_{t+1}, what D and M read."""
+    return torch.cat([torch.as_tensor(obs), torch.as_tensor(next_obs)[:, -1:]], 1)
+
+
+class TransitionNet(nn.Module):
+    """The FrameEncoder's conv layers over a transition's 5 frames as channels, then 128 ReLU units:
+    GAIfO's D (one output, the logit of "an expert transition") or BCO's inverse model M (two, the
+    logits of no flap and flap)."""
+
+    def __init__(self, outputs):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(STACK + 1, 16, 8, 4), nn.ReLU(), nn.Conv2d(16, 32, 4, 2),
+                                 nn.ReLU(), nn.Flatten(), nn.Linear(32 * 8 * 8, 128), nn.ReLU(),
+                                 nn.Linear(128, outputs))
+
+    def forward(self, frames):  # (N, 5, 80, 80), uint8 or (the gradient penalty's mixes) float
+        out = self.net(frames.float() / 255.0)
+        return out[:, 0] if out.shape[1] == 1 else out
+
+
+def expert_transitions(demos):
+    """Every transition of the demo videos, as D and M read them (transition)."""
+    return torch.cat([transition(stack(f)[:-1], stack(f)[1:]) for f in demos["frames"]])
+
+
+def gaifo_for(demos, device, gp_weight):
+    """GAIfO (common.GAIfO) with this D and the demos' transitions."""
+    return common.GAIfO(TransitionNet(1).to(device), (expert_transitions(demos).to(device),), gp_weight)
+
+
+BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 32 kB each) for M
+
+
+def train_bco(args, run, device):
+    """BCO(alpha): eval_every steps of uniformly random flapping, then at each evaluation M is fitted on the
+    agent's own recent transitions, labels the expert's transitions with its likelier action, and the
+    policy (the BC classifier) is cloned from them and evaluated; the next eval_every steps are its own
+    play, its action drawn from its softmax. The networks go on from their last fit: bc_epochs epochs the
+    first time, 2 after. total_timesteps counts the steps played."""
+    expert = expert_transitions(read_cached_videos(run.model))
+    inverse = TransitionNet(2)
+    policy = QNetwork()
+    env = make_env(args)
+    obs, _ = env.reset(seed=run.seed)
+    own = deque(maxlen=BCO_MEMORY)  # (transition, action)
+    rng = np.random.default_rng(run.seed)
+    log = runner.MetricsLog(run.out, METRICS)
+    for step in range(args.total_timesteps):
+        if step < args.eval_every:  # before the first fit: uniformly random flapping
+            action = int(rng.integers(2))
+        else:
+            with torch.no_grad():
+                p_flap = float(F.softmax(policy(torch.as_tensor(obs)[None]), 1)[0, 1])
+            action = int(rng.random() < p_flap)
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        own.append((transition(obs[None], next_obs[None])[0], action))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        if (step + 1) % args.eval_every == 0:
+            epochs = args.bc_epochs if step < args.eval_every else 2
+            x = torch.stack([t for t, _ in own])
+            y = torch.as_tensor([a for _, a in own])
+            common.fit(inverse, x, y, epochs, batch_size=64, lr=args.learning_rate, seed=step,
+                       desc="BCO inverse model", loss_fn=F.cross_entropy)
+            with torch.no_grad():
+                batches = range(0, len(expert), 512)
+                labels = torch.cat([inverse(expert[i:i + 512]).argmax(1) for i in batches])
+            common.fit(policy, expert[:, :STACK], labels, epochs, batch_size=64, lr=args.learning_rate,
+                       seed=step, desc="BCO policy", loss_fn=F.cross_entropy)
+            score, pipes = evaluate(policy.to(device), args, device)
+            policy.cpu()
+            log.log(step=step + 1, score=score, pipes=pipes)
+            runner.report_progress(args.eval_every)
+    if args.job.gif:
+        save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
+    log.finish()
+
+
 def epsilon(args, step):
     span = args.exploration_fraction * args.total_timesteps
     return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
@@ -841,14 +932,20 @@ def train_run(args, run):
         policy = train_bc(read_cached_videos(run.model), args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
         return runner.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
+    if run.reward == "bco":  # BCO learns by cloning, not by RL
+        return train_bco(args, run, device)
 
-    env = make_env(args, run)
+    gaifo = None
+    if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
+        gaifo = gaifo_for(read_cached_videos(run.model), device, args.gaifo_gp)
+    env = make_env(args, run, gaifo)
     env.action_space.seed(run.seed)
     q_network, target_network, optimizer = q_networks(args, device)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
     stats = runner.LoopStats(run.out, METRICS, ["td_loss", "q_mean"], args.eval_every)
+    peer = dict(d=gaifo.d, d_opt=gaifo.opt) if gaifo else {}  # GAIfO's D resumes with the rest
     checkpoint = runner.Checkpointer(stats, env, rb, q_network=q_network,
-                                     target_network=target_network, optimizer=optimizer, rng=rng)
+                                     target_network=target_network, optimizer=optimizer, rng=rng, **peer)
 
     obs, _ = env.reset(seed=run.seed)
     rb.start(obs)
@@ -870,6 +967,9 @@ def train_run(args, run):
 
         if global_step >= max(args.learning_starts, 4 * STACK) and global_step % args.train_frequency == 0:
             b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            if gaifo:  # the batch's reward from the current D; then D's own step
+                b_rew = gaifo.reward(transition(b_obs, b_next))
+                gaifo.update((transition(b_obs, b_next),), rng)
             with torch.no_grad():
                 target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).max(1).values
             q = q_network(b_obs).gather(1, b_act[:, None])[:, 0]
@@ -972,10 +1072,11 @@ def main(args):
     finished = runner.run_curves(exp_dir, args, models, train_run)
     if finished is None:
         return  # submitted to SLURM
+    levels = reference_levels(args)
     text = runner.plot_and_summarise(
-        exp_dir, finished, LABELS, reference_levels(args), f"steps survived (of {args.episode_len})",
+        exp_dir, finished, LABELS, levels, f"steps survived (of {args.episode_len})",
         "Flappy Bird: performance of DQN with each reward", lower_is_better=False,
-        bounds=(0.0, args.episode_len),
+        bounds=(0.0, args.episode_len), compare=("game", STATE_ONLY, levels["never flap"]),
         note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
              f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also "
              "holds the pipes passed.")

@@ -27,14 +27,17 @@ import torch.nn.functional as F
 import common
 import runner
 
-Curve = Literal["dense", "proposed", "proposed_pos", "contrast"]
+Curve = Literal["dense", "proposed", "proposed_pos", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
 LABELS = {
     "dense": "dense (9)",
     "proposed": "proposed, next state (10)",
     "proposed_pos": "proposed, next position (11)",
     "contrast": "contrast: theta vs random-play theta_0",
+    "gaifo": "GAIfO, state-only peer",
+    "bco": "BCO, state-only peer",
 }
+STATE_ONLY = ("proposed", "proposed_pos", "contrast", "gaifo", "bco")  # learn from expert states alone
 
 
 # ---------------------------------------------------------------------------
@@ -73,6 +76,9 @@ class Args:
     # rewards
     sigma_quantile: float = 0.5
     """sigma of the Gaussian reward: the held-out expert error at this quantile is paid 0.5 (paper: fixed)"""
+    # state-only peers
+    gaifo_gp: float = 10.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
     # DDPG
     gamma: float = 0.9
     """discount factor (not stated in the paper)"""
@@ -447,12 +453,13 @@ def model_windows(args, episodes):
 
 
 def expert_data(args, cache):
-    """Generated (or --demos) expert states, and their cache key."""
+    """Generated (or --demos) expert states, their cache key and their file."""
     if args.demos:
-        return common.load_demos(args.demos, "states", dim=12), "file-" + runner.file_hash(args.demos)
+        states = common.load_demos(args.demos, "states", dim=12)
+        return states, "file-" + runner.file_hash(args.demos), args.demos
     key = runner.config_hash("demos", args.n_demos, args.episode_len)
     path = runner.cached(cache / f"demos_{key}.npz", lambda: expert_demos(args))
-    return common.load_demos(path, "states", dim=12), key
+    return common.load_demos(path, "states", dim=12), key, str(path)
 
 
 def expert_demos(args):
@@ -467,7 +474,7 @@ def train_models(args, cache, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
     Returns {curve: what its reward reads, as runner.Run's fields}: theta's (theta''s) file and sigma of
     the Gaussian, from held-out expert errors; the contrast curve's theta, theta_0 and sigma^2."""
-    episodes, demo_key = expert_data(args, cache)
+    episodes, demo_key, demo_file = expert_data(args, cache)
     held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
     train = episodes[:-held_out] or episodes
     test = episodes[-held_out:]
@@ -479,6 +486,9 @@ def train_models(args, cache, needed):
         models[name] = dict(model=file, sigma=held_out_sigma(args, load_model(file), test, name))
     if "contrast" in needed:
         models["contrast"] = train_reference(args, cache, models["proposed"]["model"], train, test)
+    for name in ("gaifo", "bco"):  # the state-only peers learn from the expert states during RL
+        if name in needed:
+            models[name] = dict(model=demo_file)
     return models
 
 
@@ -588,6 +598,8 @@ class ShapedReward(gym.Wrapper):
         next_obs, reward, terminated, truncated, info = self.env.step(action)
         if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2)
             reward = float(common.contrast_reward(*self.error(self.obs, next_obs), self.sigma2))
+        elif self.name == "gaifo":  # GAIfO: r = log D - log(1 - D) of the current D
+            reward = float(self.model.reward(self.obs[None], next_obs[None])[0])
         elif self.name != "dense":  # (10), (11): r = exp(-e / 2 sigma^2)
             reward = float(common.gaussian_reward(self.error(self.obs, next_obs), self.sigma))
         self.obs = next_obs
@@ -612,13 +624,15 @@ class ShapedReward(gym.Wrapper):
         return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
 
 
-def make_env(args, run=None):
-    """The arena; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded) and
-    the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+def make_env(args, run=None, gaifo=None):
+    """The arena; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded, or
+    GAIfO's D) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
     env = gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    model = load_model(run.model, args.job.fast) if run.model else None
+    model = gaifo  # GAIfO's D, trained during the run; the other curves' models are fixed
+    if run.model and gaifo is None:
+        model = load_model(run.model, args.job.fast)
     reference = load_model(run.reference, args.job.fast) if run.reference else None
     env = ShapedReward(env, run.reward, args, model, reference=reference, **run.constants())
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
@@ -781,6 +795,94 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
+# ---------------------------------------------------------------------------
+# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with DDPG, and BCO
+# ---------------------------------------------------------------------------
+class Discriminator(nn.Module):
+    """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition", from both states in expert-std units;
+    two 100-unit tanh layers (DAC's)."""
+
+    def __init__(self, mean, std):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(24, 100), nn.Tanh(), nn.Linear(100, 100), nn.Tanh(),
+                                 nn.Linear(100, 1))
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, obs, next_obs):
+        pair = torch.cat([(obs - self.mean) / self.std, (next_obs - self.mean) / self.std], -1)
+        return self.net(pair)[..., 0]
+
+
+def gaifo_for(expert_states, device, gp_weight):
+    """GAIfO (common.GAIfO) with this D and the expert's transitions (s_t, s_{t+1})."""
+    obs = np.concatenate([s[:-1] for s in expert_states])
+    next_obs = np.concatenate([s[1:] for s in expert_states])
+    d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
+    expert = (torch.as_tensor(obs, device=device), torch.as_tensor(next_obs, device=device))
+    return common.GAIfO(d, expert, gp_weight)
+
+
+class InverseModel(nn.Module):
+    """BCO's M(s_t, s_{t+1}) -> a_t, the position command, learned from the agent's own transitions: the
+    actor's network on both states in expert-std units. Where the agent runs at its top speed, the command
+    shows only in its direction: M learns the mean command of such moves."""
+
+    def __init__(self, mean, std):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(np.tile(mean, 2), dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(np.tile(std, 2), dtype=torch.float32))
+        self.actor = Actor(24, 2)
+
+    def forward(self, pair):  # pair: (N, 24), s_t and s_{t+1} side by side
+        return self.actor((pair - self.mean) / self.std)
+
+
+BCO_NOISE = 0.1  # std of the Gaussian noise on the cloned policy's commands in its own play
+
+
+def train_bco(args, run):
+    """BCO(alpha): eval_every steps of uniformly random commands, then at each evaluation M is fitted on all
+    the agent's own transitions so far, labels the expert's transitions with commands, and the policy (the
+    actor's network) is cloned from them and evaluated; the next eval_every steps are its own play. Both
+    networks go on from their last fit, model_epochs epochs each. total_timesteps counts the steps played."""
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    expert = common.load_demos(run.model, "states", dim=12)
+    expert_obs = np.concatenate([s[:-1] for s in expert])
+    expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
+    inverse = InverseModel(expert_obs.mean(0), expert_obs.std(0) + 1e-6)
+    policy = Actor(12, 2)
+    env = make_env(args)
+    obs, _ = env.reset(seed=run.seed)
+    pairs = []
+    actions = []
+    log = runner.MetricsLog(run.out, METRICS)
+    for step in range(args.total_timesteps):
+        if step < args.eval_every:  # before the first fit: uniformly random commands
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+        else:
+            with torch.no_grad():
+                action = policy(torch.as_tensor(obs)[None])[0].numpy()
+            action = np.clip(action + BCO_NOISE * rng.standard_normal(2), -1, 1).astype(np.float32)
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        pairs.append(np.concatenate([obs, next_obs]))
+        actions.append(action)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        if (step + 1) % args.eval_every == 0:
+            common.fit(inverse, np.stack(pairs), np.stack(actions), args.model_epochs, seed=step,
+                       desc="BCO inverse model")
+            with torch.no_grad():
+                labels = inverse(torch.as_tensor(expert_pairs)).numpy()
+            common.fit(policy, expert_obs, labels, args.model_epochs, seed=step, desc="BCO policy")
+            score, steps, collisions = evaluate(policy, args, "cpu")
+            log.log(step=step + 1, score=score, steps_to_target=steps, collisions=collisions)
+            runner.report_progress(args.eval_every)
+    if args.job.gif:
+        save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
+    log.finish()
+
+
 METRICS = ["step", "score", "steps_to_target", "collisions", "train_return", "reward_mean", "critic_loss",
            "actor_loss", "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
 
@@ -790,7 +892,12 @@ def train_run(args, run):
     device = runner.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    env = make_env(args, run)
+    if run.reward == "bco":  # BCO learns by cloning, not by RL
+        return train_bco(args, run)
+    gaifo = None
+    if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
+        gaifo = gaifo_for(common.load_demos(run.model, "states", dim=12), device, args.gaifo_gp)
+    env = make_env(args, run, gaifo)
     env.action_space.seed(run.seed)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
@@ -806,9 +913,10 @@ def train_run(args, run):
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     stats = runner.LoopStats(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every)
+    peer = dict(d=gaifo.d, d_opt=gaifo.opt) if gaifo else {}  # GAIfO's D resumes with the rest
     checkpoint = runner.Checkpointer(stats, env, rb, actor=actor, critic=critic, actor_opt=actor_opt,
                                      critic_opt=critic_opt, actor_target=actor_target,
-                                     critic_target=critic_target, rng=rng)
+                                     critic_target=critic_target, rng=rng, **peer)
 
     obs, _ = env.reset(seed=run.seed)
     obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint
@@ -830,6 +938,9 @@ def train_run(args, run):
 
         if global_step >= args.learning_starts:
             b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            if gaifo:  # the batch's reward from the current D; then D's own step
+                b_rew = gaifo.reward(b_obs, b_next)
+                gaifo.update((b_obs, b_next), rng)
             with torch.no_grad():
                 next_q = critic_target(b_next, actor_target(b_next)).view(-1)
                 target_q = b_rew + args.gamma * (1 - b_done) * next_q
@@ -942,6 +1053,7 @@ def main(args):
     text = runner.plot_and_summarise(
         exp_dir, finished, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
         "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
+        compare=("dense", STATE_ONLY, 0.0),  # doing nothing never reaches the target
         note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
              f"{args.episode_len} steps) that reach the target, after {args.total_timesteps} training steps; "
              "metrics.csv also holds steps_to_target and collisions.")

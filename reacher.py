@@ -25,7 +25,7 @@ import torch.nn.functional as F
 import common
 import runner
 
-Curve = Literal["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc"]
+Curve = Literal["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc", "gaifo", "bco"]
 CURVES = get_args(Curve)
 LABELS = {
     "dense": "dense (4)",
@@ -35,8 +35,11 @@ LABELS = {
     "proposed": "proposed (8)",
     "contrast": "contrast: theta vs random-play theta_0",
     "bc": "behaviour cloning",
+    "gaifo": "GAIfO, state-only peer",
+    "bco": "BCO, state-only peer",
 }
 NEEDS_ACTIONS = {"pm", "bc"}  # the only curves that read the expert's actions
+STATE_ONLY = ("proposed", "contrast", "gaifo", "bco")  # the methods that learn from expert states alone
 
 
 # ---------------------------------------------------------------------------
@@ -79,6 +82,9 @@ class Args:
     """weight w of r_env = -w ||a||_2 (paper: 1)"""
     calibrate: bool = True
     """model-based rewards use tanh(e / c), c = median error of random actions (paper: c = 1)"""
+    # state-only peers
+    gaifo_gp: float = 10.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
     # DDPG
     gamma: float = 0.5
     """discount factor (not stated in the paper)"""
@@ -337,16 +343,16 @@ class Critic(nn.Module):
 
 
 def expert_data(args, cache):
-    """Generated (or --demos) expert states, and the actions where there are any."""
+    """Generated (or --demos) expert states, the actions where there are any, the data's key and its file."""
     if args.demos:
         states = common.load_demos(args.demos, "states", dim=7)  # raises first on a file it cannot read
         with np.load(args.demos, allow_pickle=False) as data:
             has_actions = "actions" in data.files
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
-        return states, actions, "file-" + runner.file_hash(args.demos)
+        return states, actions, "file-" + runner.file_hash(args.demos), args.demos
     key = runner.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
     path = runner.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
-    return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key
+    return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key, str(path)
 
 
 def expert_demos(args):
@@ -360,7 +366,7 @@ def expert_demos(args):
 def train_models(args, cache, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
     Returns {curve, or ("bc", seed): what its reward reads, as runner.Run's fields (model, ...)}."""
-    states, actions, demo_key = expert_data(args, cache)
+    states, actions, demo_key, demo_file = expert_data(args, cache)
     if actions is not None and [len(a) for a in actions] != [len(s) - 1 for s in states]:
         raise common.DemoError("expert actions do not match the states (need one action per transition)")
     if needed & NEEDS_ACTIONS and actions is None:
@@ -388,6 +394,9 @@ def train_models(args, cache, needed):
         models["bc", seed] = dict(model=runner.cached(file, lambda: train_bc(args, states, actions, seed)))
     if "contrast" in needed:
         models["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
+    for name in ("gaifo", "bco"):  # the state-only peers learn from the expert states during RL
+        if name in needed:
+            models[name] = dict(model=demo_file)
     return models
 
 
@@ -512,6 +521,8 @@ class ShapedReward(gym.Wrapper):
             reward = -info["distance"] + r_env
         elif self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
             reward = float(common.tanh_reward(info["distance"], 100.0)) + r_env
+        elif self.name == "gaifo":  # GAIfO: r = log D - log(1 - D) of the current D + r_env
+            reward = float(self.model.reward(self.obs[None], next_obs[None])[0]) + r_env
         else:
             e = self.error(self.obs, action, next_obs)
             info["model_error"] = e
@@ -553,13 +564,15 @@ class ShapedReward(gym.Wrapper):
         return e, e0
 
 
-def make_env(args, run=None):
+def make_env(args, run=None, gaifo=None):
     """The arm; for a training run, with the run's reward r_t in place of the env's (ShapedReward, its
-    model(s) loaded) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+    model(s) loaded, or GAIfO's D) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
     env = gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    model = load_model(run.reward, run.model, args.job.fast) if run.model else None
+    model = gaifo  # GAIfO's D, trained during the run; the other curves' models are fixed
+    if run.model and gaifo is None:
+        model = load_model(run.reward, run.model, args.job.fast)
     reference = load_model(run.reward, run.reference, args.job.fast) if run.reference else None
     env = ShapedReward(env, run.reward, args, model, reference=reference, **run.constants())
     return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
@@ -723,6 +736,94 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
+# ---------------------------------------------------------------------------
+# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with DDPG, and BCO
+# ---------------------------------------------------------------------------
+class Discriminator(nn.Module):
+    """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition", from both states in expert-std units;
+    two 100-unit tanh layers (DAC's)."""
+
+    def __init__(self, mean, std):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(14, 100), nn.Tanh(), nn.Linear(100, 100), nn.Tanh(),
+                                 nn.Linear(100, 1))
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, obs, next_obs):
+        pair = torch.cat([(obs - self.mean) / self.std, (next_obs - self.mean) / self.std], -1)
+        return self.net(pair)[..., 0]
+
+
+def gaifo_for(expert_states, device, gp_weight):
+    """GAIfO (common.GAIfO) with this D and the expert's transitions (s_t, s_{t+1})."""
+    obs = np.concatenate([s[:-1] for s in expert_states])
+    next_obs = np.concatenate([s[1:] for s in expert_states])
+    d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
+    expert = (torch.as_tensor(obs, device=device), torch.as_tensor(next_obs, device=device))
+    return common.GAIfO(d, expert, gp_weight)
+
+
+class InverseModel(nn.Module):
+    """BCO's M(s_t, s_{t+1}) -> a_t, learned from the agent's own transitions: the actor's network (tanh
+    output: actions in [-1, 1]) on both states in expert-std units."""
+
+    def __init__(self, mean, std):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(np.tile(mean, 2), dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(np.tile(std, 2), dtype=torch.float32))
+        self.actor = Actor(14, JOINTS)
+
+    def forward(self, pair):  # pair: (N, 14), s_t and s_{t+1} side by side
+        return self.actor((pair - self.mean) / self.std)
+
+
+BCO_NOISE = 0.1  # std of the Gaussian noise on the cloned policy's actions in its own play
+
+
+def train_bco(args, run):
+    """BCO(alpha): eval_every steps of uniformly random play, then at each evaluation M is fitted on all the
+    agent's own transitions so far, labels the expert's transitions with actions, and the policy (the BC
+    curve's network) is cloned from them and evaluated; the next eval_every steps are its own play. Both
+    networks go on from their last fit, model_epochs epochs each (as BC's). total_timesteps counts the steps
+    played."""
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    expert = common.load_demos(run.model, "states", dim=7)
+    expert_obs = np.concatenate([s[:-1] for s in expert])
+    expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
+    inverse = InverseModel(expert_obs.mean(0), expert_obs.std(0) + 1e-6)
+    policy = BCPolicy(POSITION if args.model_input == "position" else list(range(7)))
+    env = ReacherEnv()
+    obs, _ = env.reset(seed=run.seed)
+    pairs = []
+    actions = []
+    log = runner.MetricsLog(run.out, METRICS)
+    for step in range(args.total_timesteps):
+        if step < args.eval_every:  # before the first fit: uniformly random actions
+            action = rng.uniform(-1, 1, JOINTS).astype(np.float32)
+        else:
+            with torch.no_grad():
+                action = policy(torch.as_tensor(obs)[None])[0].numpy()
+            action = np.clip(action + BCO_NOISE * rng.standard_normal(JOINTS), -1, 1).astype(np.float32)
+        next_obs, *_ = env.step(action)
+        pairs.append(np.concatenate([obs, next_obs]))
+        actions.append(action)
+        obs = next_obs if (step + 1) % args.episode_len else env.reset()[0]
+        if (step + 1) % args.eval_every == 0:
+            common.fit(inverse, np.stack(pairs), np.stack(actions), args.model_epochs, seed=step,
+                       desc="BCO inverse model")
+            with torch.no_grad():
+                labels = inverse(torch.as_tensor(expert_pairs)).numpy()
+            common.fit(policy, expert_obs, labels, args.model_epochs, seed=step, desc="BCO policy")
+            score, dense_return = evaluate(policy, args, "cpu")
+            log.log(step=step + 1, score=score, dense_return=dense_return)
+            runner.report_progress(args.eval_every)
+    if args.job.gif:
+        save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
+    log.finish()
+
+
 METRICS = ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
            "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
 
@@ -735,8 +836,13 @@ def train_run(args, run):
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
         score, dense_return = evaluate(load_model("bc", run.model), args, device)
         return runner.log_once(run.out, METRICS, step=0, score=score, dense_return=dense_return)
+    if run.reward == "bco":  # BCO learns by cloning, not by RL
+        return train_bco(args, run)
 
-    env = make_env(args, run)
+    gaifo = None
+    if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
+        gaifo = gaifo_for(common.load_demos(run.model, "states", dim=7), device, args.gaifo_gp)
+    env = make_env(args, run, gaifo)
     env.action_space.seed(run.seed)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
@@ -752,9 +858,10 @@ def train_run(args, run):
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     stats = runner.LoopStats(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every)
+    peer = dict(d=gaifo.d, d_opt=gaifo.opt) if gaifo else {}  # GAIfO's D resumes with the rest
     checkpoint = runner.Checkpointer(stats, env, rb, actor=actor, critic=critic, actor_opt=actor_opt,
                                      critic_opt=critic_opt, actor_target=actor_target,
-                                     critic_target=critic_target, rng=rng)
+                                     critic_target=critic_target, rng=rng, **peer)
 
     obs, _ = env.reset(seed=run.seed)
     obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint
@@ -776,6 +883,9 @@ def train_run(args, run):
 
         if global_step >= args.learning_starts:
             b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            if gaifo:  # the batch's reward from the current D, + r_env; then D's own step
+                b_rew = gaifo.reward(b_obs, b_next) - args.action_cost * b_act.norm(dim=1)
+                gaifo.update((b_obs, b_next), rng)
             with torch.no_grad():
                 next_q = critic_target(b_next, actor_target(b_next)).view(-1)
                 target_q = b_rew + args.gamma * (1 - b_done) * next_q
@@ -871,9 +981,11 @@ def main(args):
     finished = runner.run_curves(exp_dir, args, models, train_run)
     if finished is None:
         return  # submitted to SLURM
+    levels = reference_levels(args)
     text = runner.plot_and_summarise(
-        exp_dir, finished, LABELS, reference_levels(args), "final distance to target",
+        exp_dir, finished, LABELS, levels, "final distance to target",
         "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
+        compare=("dense", STATE_ONLY, levels["no action"]),
         note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
              f"evaluation episodes of {args.episode_len} steps, after {args.total_timesteps} training steps.")
     print(text)

@@ -1045,11 +1045,41 @@ def gather_runs(exp_dir, names, wanted=None, column="score"):
     return out
 
 
+def state_only_table(runs, labels, reference, methods, start, lower_is_better, fraction=0.9):
+    """Markdown: each state-only method's final score and the first evaluation step at which it gets
+    `fraction` of the way from `start` (doing nothing's score) to the `reference` curve's final mean
+    score (the hand-crafted reward's), each seed's and their mean +- 95 % CI where every seed gets there."""
+    steps, scores = runs[reference]
+    goal = start + fraction * (scores[:, -1].mean() - start)
+    rows = [f"Goal: {goal:.4g}, {fraction * 100:.0f} % of the way from doing nothing ({start:.4g}) to the "
+            f"final mean score of {labels.get(reference, reference)} ({scores[:, -1].mean():.4g}).", "",
+            "| state-only method | final score (mean ± 95 % CI) | first step at the goal, per seed | "
+            "mean ± 95 % CI |", "|---|---|---|---|"]
+    for name in [m for m in methods if m in runs]:
+        steps, scores = runs[name]
+        reached = scores <= goal if lower_is_better else scores >= goal
+        first = [int(steps[row.argmax()]) if row.any() else None for row in reached]
+        mean, ci = mean_ci(scores[:, -1])
+        final = f"{mean:.4f} ± {ci:.4f}" if len(scores) > 1 else f"{mean:.4f}"
+        if None in first:
+            at_goal = f"{len(first) - first.count(None)} of {len(first)} seeds get there"
+        elif len(first) == 1:
+            at_goal = "—"  # one seed has no interval
+        else:
+            step_mean, step_ci = mean_ci(first)
+            at_goal = f"{step_mean:.0f} ± {step_ci:.0f}"
+        per_seed = ", ".join("never" if f is None else str(f) for f in first)
+        rows.append(f"| {labels.get(name, name)} | {final} | {per_seed} | {at_goal} |")
+    return "\n".join(rows)
+
+
 def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
-                       bounds=(-np.inf, np.inf)):
+                       bounds=(-np.inf, np.inf), compare=None):
     """figure.png: mean learning curve and 95 % band per reward (with fewer than 3 seeds, where a
     t-interval means nothing, each seed's curve thinly instead), dashed levels; summary.md: final
-    score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`."""
+    score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`.
+    compare: (reference curve, state-only curves, doing nothing's score) for summary.md's
+    state_only_table, where the reference curve was run."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -1094,5 +1124,9 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
         + ("\n\nReference levels:" + levels_md if levels else "")
         + "\n"
     )
+    if compare and compare[0] in runs:
+        reference, methods, start = compare
+        text += ("\n## The state-only methods against the hand-crafted reward\n\n"
+                 + state_only_table(runs, labels, reference, methods, start, lower_is_better) + "\n")
     common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
     return text

@@ -67,13 +67,13 @@ def assert_resumes_identically(monkeypatch, capsys):
     """check(train_run, args, reward, tmp_path): a run stopped as a kill would at the worst moment (its
     second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first
     checkpoint and ends with the metrics.csv of a run that was never stopped. stop_at=k: stopped at its
-    k-th checkpoint, it resumes from the one before."""
+    k-th checkpoint, it resumes from the one before. model: the Run's model file, where the curve reads one."""
     import common
     import runner
 
-    def check(train_run, args, reward, tmp_path, seed=3, stop_at=2):
-        whole = runner.Run(reward, seed, str(tmp_path / "whole"))
-        stopped = runner.Run(reward, seed, str(tmp_path / "stopped"))
+    def check(train_run, args, reward, tmp_path, seed=3, stop_at=2, model=None):
+        whole = runner.Run(reward, seed, str(tmp_path / "whole"), model=model)
+        stopped = runner.Run(reward, seed, str(tmp_path / "stopped"), model=model)
         train_run(args, whole)
         save_torch = common.save_torch
         checkpoints = []

@@ -468,3 +468,18 @@ def test_ctrl_c_says_how_the_runs_resume(monkeypatch, force):
     message = str(stop.value.code)
     assert message.startswith("interrupted: finished runs are kept")
     assert ("without --force" in message) == force
+
+
+def test_the_state_only_table_finds_the_first_step_at_the_goal():
+    steps = np.array([1000, 2000, 3000])
+    runs = {"dense": (steps, np.array([[0.2, 0.5, 0.8], [0.2, 0.6, 1.0]])),  # final mean 0.9
+            "a": (steps, np.array([[0.1, 0.85, 0.9], [0.9, 0.9, 0.9]])),
+            "b": (steps, np.array([[0.0, 0.1, 0.2], [0.0, 0.9, 0.0]]))}
+    text = runner.state_only_table(runs, {"a": "method a"}, "dense", ["a", "b", "missing"], 0.0, False, 0.9)
+    rows = {r.split(" | ")[0].strip("| "): r for r in text.splitlines() if r.startswith("| ")}
+    assert "Goal: 0.81" in text and "missing" not in rows
+    assert "| 2000, 1000 | 1500 ± " in rows["method a"]  # each seed's first step at >= 0.81
+    assert "| never, 2000 | 1 of 2 seeds get there |" in rows["b"]  # a seed that gets there and leaves counts
+    # lower is better: the goal lies below doing nothing's score
+    low = {"dense": (steps, np.array([[0.2, 0.1, 0.0]])), "a": (steps, np.array([[0.3, 0.05, 0.2]]))}
+    assert "| 2000 | —" in runner.state_only_table(low, {}, "dense", ["a"], 0.2, True, 0.5)

@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+import torch
 import runner
 from conftest import gif_frames
 import flappy
@@ -389,3 +390,56 @@ def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
     assert "| proposed (13)" in (exp / "reward_analysis.md").read_text()
     assert "| game reward (12) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+
+
+def random_flapping(episodes, seed, steps=300):
+    """Transitions of uniformly random flapping, as D and M read them, their actions, and whether the bird
+    flew freely (below the top of the screen, where a flap does not show, and no crash)."""
+    env = flappy.FlappyBirdEnv()
+    rng = np.random.default_rng(seed)
+    x, actions, free = [], [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        for _ in range(steps):
+            actions.append(int(rng.integers(2)))
+            y = env.y
+            next_obs, _, crashed, _, _ = env.step(actions[-1])
+            x.append(flappy.transition(obs[None], next_obs[None])[0])
+            free.append(y > -flappy.FLAP_SPEED and not crashed)
+            obs = next_obs
+            if crashed:
+                break
+    return torch.stack(x), torch.as_tensor(actions), np.array(free)
+
+
+@pytest.mark.slow
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(small_model):
+    """D, trained as a GAIfO run trains it against the agent's early (random) play, pays the held-out
+    expert video's transitions more than fresh random flapping."""
+    args, demos, *_ = small_model
+    train = {name: v[:-1] for name, v in demos.items()}
+    common.seed_everything(0)
+    gaifo = flappy.gaifo_for(train, "cpu", args.gaifo_gp)
+    agent, *_ = random_flapping(20, seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        gaifo.update((agent[rng.integers(0, len(agent), 32)],), rng)
+    expert = flappy.expert_transitions({name: v[-1:] for name, v in demos.items()})
+    random_play, *_ = random_flapping(5, seed=888)
+    auc = common.auc(gaifo.reward(expert).numpy(), gaifo.reward(random_play).numpy())
+    print(f"GAIfO: AUC expert > random {auc:.3f}")
+    assert auc > 0.75  # chance: 0.5
+
+
+@pytest.mark.slow
+def test_bco_inverse_model_tells_a_flap_from_fresh_random_transitions():
+    x, actions, _ = random_flapping(60, seed=1)
+    common.seed_everything(0)
+    inverse = flappy.TransitionNet(2)
+    common.fit(inverse, x, actions, 10, batch_size=64, lr=1e-3, loss_fn=flappy.F.cross_entropy)
+    fresh, truth, free = random_flapping(10, seed=999)
+    with torch.no_grad():
+        right = (inverse(fresh).argmax(1) == truth).numpy()
+    print(f"BCO inverse model: accuracy {right[free].mean():.3f} where the bird flies freely ({free.sum()} "
+          f"transitions), {right[~free].mean():.3f} elsewhere ({(~free).sum()})")
+    assert right[free].mean() > 0.75  # chance: 0.5; 0.84 here, from 3000 transitions (a BCO run keeps 20 000)

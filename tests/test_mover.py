@@ -10,6 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+import torch
 import runner
 from conftest import gif_frames
 import mover
@@ -196,7 +197,8 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
             metrics["step"].tolist() == [300, 600]
             and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
         )
-        assert np.isfinite(metrics["critic_loss"]).all() and np.isfinite(metrics["reward_mean"]).all()
+        if name != "bco":  # BCO clones, it has no critic and no reward
+            assert np.isfinite(metrics["critic_loss"]).all() and np.isfinite(metrics["reward_mean"]).all()
         frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # 3 episodes: a frame a step, and
         assert 3 <= frames <= 3 * 201 and size == (200, 200)  # each one's start
     assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (
@@ -239,3 +241,90 @@ def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
         assert len(metrics["step"]) == 2 and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
     assert "| proposed, next state (10)" in (exp / "reward_analysis.md").read_text()
     assert "| dense (9) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+
+
+def transitions(episodes):
+    """(s_t, s_{t+1}) of every step of these episodes, as two arrays."""
+    return np.concatenate([s[:-1] for s in episodes]), np.concatenate([s[1:] for s in episodes])
+
+
+def demonstrations(n, seed):
+    (states, lengths), _ = mover.generate_demos(replace(mover.Args(), n_demos=n), seed=seed)
+    return [s[:m] for s, m in zip(states, lengths)]
+
+
+@pytest.mark.slow
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw():
+    """D, trained as a GAIfO run trains it against the agent's early (random) play, pays fresh
+    demonstrator transitions more than fresh random ones: a little with the gradient penalty of the
+    runs (DAC's weight, 10), nearly always without it."""
+    args = mover.Args()
+    demos = demonstrations(100, 1)
+    agent = [torch.as_tensor(v) for v in transitions(mover.random_play(args, 100, seed=1))]
+    expert = transitions(demonstrations(10, 777))
+    random_play = transitions(mover.random_play(args, 10, seed=888))
+    auc = {}
+    for gp_weight in (args.gaifo_gp, 0.0):
+        common.seed_everything(0)
+        gaifo = mover.gaifo_for(demos, "cpu", gp_weight)
+        rng = np.random.default_rng(0)
+        for _ in range(2000):
+            idx = rng.integers(0, len(agent[0]), 64)
+            gaifo.update((agent[0][idx], agent[1][idx]), rng)
+        auc[gp_weight] = common.auc(*[gaifo.reward(*t).numpy() for t in (expert, random_play)])
+    print(f"GAIfO: AUC expert > random, by the penalty's weight: {auc}")
+    assert auc[args.gaifo_gp] > 0.55 and auc[0.0] > 0.95  # chance: 0.5; here 0.59 and 0.998
+
+
+def test_bco_inverse_model_recovers_the_direction_of_fresh_random_commands():
+    """Commands far from the agent show only in their direction (it moves at top speed): M must
+    find that direction, from the agent's position to the command."""
+    args = replace(mover.Args(), episode_len=100)
+    env = mover.MoverEnv()
+
+    def play(episodes, seed):
+        rng = np.random.default_rng(seed)
+        obs, next_obs, commands = [], [], []
+        for i in range(episodes):
+            state, _ = env.reset(seed=seed + i)
+            for _ in range(args.episode_len):
+                commands.append(rng.uniform(-1, 1, 2).astype(np.float32))
+                obs.append(state)
+                state, _, done, _, _ = env.step(commands[-1])
+                next_obs.append(state)
+                if done:
+                    break
+        return np.stack(obs), np.stack(next_obs), np.stack(commands)
+
+    obs, next_obs, commands = play(60, 1)
+    inverse = mover.InverseModel(obs.mean(0), obs.std(0) + 1e-6)
+    common.fit(inverse, np.concatenate([obs, next_obs], 1), commands, 10)
+    obs, next_obs, commands = play(10, 999)
+    with torch.no_grad():
+        got = inverse(torch.as_tensor(np.concatenate([obs, next_obs], 1))).numpy()
+    position = 2 * obs[:, :2] - 1  # the agent's position in command units
+
+    def angle(v):
+        return np.arctan2(v[:, 1], v[:, 0])
+
+    error = np.degrees(np.abs(np.angle(np.exp(1j * (angle(got - position) - angle(commands - position))))))
+    print(f"BCO inverse model: median direction error {np.median(error):.1f} degrees")
+    assert np.median(error) < 15  # a model that guesses: 90
+
+
+@pytest.mark.slow
+def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
+    args = replace(mover.Args(), total_timesteps=6000, eval_every=2000, eval_episodes=20)
+    states, lengths = mover.pad(demonstrations(200, 1))
+    common.save_npz(tmp_path / "demos.npz", states=states, lengths=lengths)
+    mover.train_run(args, runner.Run("bco", 1, str(tmp_path / "bco"), model=str(tmp_path / "demos.npz")))
+    metrics = runner.read_metrics(tmp_path / "bco" / "metrics.csv")
+    rng = np.random.default_rng(0)
+
+    def random_policy(obs):
+        return torch.as_tensor(rng.uniform(-1, 1, (len(obs), 2)))
+
+    random_score, random_steps, _ = mover.evaluate(random_policy, args, "cpu")
+    print(f"BCO: success rate {metrics['score'][-1]:.2f}, steps {metrics['steps_to_target'][-1]:.0f}; uniformly "
+          f"random commands {random_score:.2f}, {random_steps:.0f}")
+    assert len(metrics["score"]) == 3 and metrics["score"][-1] >= random_score + 0.1  # 0.25 against 0.05

@@ -12,6 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import common
+import torch
 import runner
 from conftest import gif_frames
 import reacher
@@ -153,6 +154,16 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     args = replace(reacher.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
                    episode_len=120)
     assert assert_resumes_identically(reacher.train_run, args, "dense", tmp_path) == [360, 600]
+
+
+@pytest.mark.slow
+def test_a_stopped_gaifo_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
+    """GAIfO's D, its Adam and the expert batches it drew come back with the rest."""
+    args = replace(reacher.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
+                   episode_len=120)
+    common.save_npz(tmp_path / "demos.npz", states=reacher.generate_demos(args, episodes=5)[0])
+    demos = str(tmp_path / "demos.npz")
+    assert assert_resumes_identically(reacher.train_run, args, "gaifo", tmp_path, model=demos) == [360, 600]
 
 
 @pytest.mark.slow
@@ -383,3 +394,61 @@ def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert "| proposed (8), as trained" in (exp / "reward_analysis.md").read_text()
     assert "| proposed (8) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+
+
+def transitions(states):
+    """(s_t, s_{t+1}) of every step of these episodes, as two arrays."""
+    return np.concatenate([s[:-1] for s in states]), np.concatenate([s[1:] for s in states])
+
+
+@pytest.mark.slow
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw():
+    """D, trained as a GAIfO run trains it against the agent's early (random) play, pays fresh expert
+    transitions more than fresh random ones."""
+    args = replace(reacher.Args(), episode_len=60)
+    common.seed_everything(0)
+    gaifo = reacher.gaifo_for(list(reacher.generate_demos(args, episodes=200)[0]), "cpu", args.gaifo_gp)
+    agent = [torch.as_tensor(v) for v in transitions(reacher.generate_random_play(args, 200, seed=1))]
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        idx = rng.integers(0, len(agent[0]), 64)
+        gaifo.update((agent[0][idx], agent[1][idx]), rng)
+    expert = transitions(reacher.generate_demos(args, seed=777, episodes=10)[0])
+    random_play = transitions(reacher.generate_random_play(args, 10, seed=888))
+    pays = [gaifo.reward(*t).numpy() for t in (expert, random_play)]
+    print(f"GAIfO: AUC expert > random {common.auc(*pays):.3f}")
+    assert common.auc(*pays) > 0.75  # chance: 0.5; 0.86 here, and without the gradient penalty 0.998
+    env = reacher.ShapedReward(reacher.ReacherEnv(), "gaifo", args, gaifo)
+    env.reset(seed=5)
+    _, reward, *_ = env.step(np.zeros(2, np.float32))  # r_env of a = 0 is 0: the reward is D's logit
+    assert np.isfinite(reward) and reward != 0
+
+
+def test_bco_inverse_model_recovers_the_actions_of_fresh_random_transitions():
+    args = replace(reacher.Args(), episode_len=60)
+    play = reacher.generate_random_play(args, 40, seed=1)
+    obs, next_obs = transitions(play)
+    actions = next_obs[:, 3:5] / reacher.SPEED  # theta_dot = 0.05 a: the actions, away from theta2's limits
+    inverse = reacher.InverseModel(obs.mean(0), obs.std(0) + 1e-6)
+    common.fit(inverse, np.concatenate([obs, next_obs], 1), actions, 10)
+    fresh_obs, fresh_next = transitions(reacher.generate_random_play(args, 10, seed=999))
+    with torch.no_grad():
+        got = inverse(torch.as_tensor(np.concatenate([fresh_obs, fresh_next], 1))).numpy()
+    error = np.abs(got - fresh_next[:, 3:5] / reacher.SPEED).mean()
+    print(f"BCO inverse model: mean absolute action error {error:.3f} (actions in [-1, 1])")
+    assert error < 0.1  # a model that says 0: 0.5
+
+
+def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
+    args = replace(reacher.Args(), episode_len=60, total_timesteps=1200, eval_every=600, eval_episodes=10)
+    states, _, _ = reacher.generate_demos(args, episodes=100)
+    common.save_npz(tmp_path / "demos.npz", states=states)
+    reacher.train_run(args, runner.Run("bco", 1, str(tmp_path / "bco"), model=str(tmp_path / "demos.npz")))
+    score = runner.read_metrics(tmp_path / "bco" / "metrics.csv")["score"]
+    rng = np.random.default_rng(0)
+    def random_policy(obs):
+        return torch.as_tensor(rng.uniform(-1, 1, (len(obs), 2)))
+
+    random_score = reacher.evaluate(random_policy, args, "cpu")[0]
+    print(f"BCO: final distance {score[-1]:.3f}, uniformly random actions {random_score:.3f}")
+    assert len(score) == 2 and score[-1] < 0.85 * random_score  # 0.154 against 0.216 here
