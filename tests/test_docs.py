@@ -3,6 +3,8 @@
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 LINK = re.compile(r"\]\(([^)\s]+)\)")
@@ -40,3 +42,22 @@ def test_nothing_in_the_repository_points_outside_it():
     hits = [f"{p.relative_to(ROOT)}:{n}" for p in files for n, line in enumerate(p.read_text().splitlines(), 1)
             if outside.search(line) and p.name != "test_docs.py"]
     assert not hits, hits
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", [p.name for p in sorted((ROOT / "docs" / "runs").glob("*"))])
+def test_a_docs_figure_is_redrawn_from_its_runs_without_training(tmp_path, script):
+    """docs/runs/<experiment>/ holds each run's metrics.csv and config.json: --plot-only gives the summary
+    the docs show, to the byte, and trains nothing."""
+    import shutil
+    import subprocess
+    import sys
+
+    shutil.copytree(ROOT / "docs" / "runs" / script, tmp_path / script)
+    seeds = sorted({p.name[4:] for p in (tmp_path / script).glob("*/seed*")}, key=int)
+    out = subprocess.run([sys.executable, f"{script}.py", "--seeds", *seeds, "--plot-only", "--run-dir",
+                          str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    made = (tmp_path / script / "summary.md").read_text()
+    assert made == (ROOT / "docs" / "runs" / script / "summary.md").read_text()
+    assert "trained on" not in out.stdout and not (tmp_path / "cache").exists()

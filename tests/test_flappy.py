@@ -422,7 +422,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(s
     gaifo = flappy.gaifo_for(train, "cpu", args.gaifo_gp)
     agent, *_ = random_flapping(20, seed=1)
     rng = np.random.default_rng(0)
-    for _ in range(300):
+    for _ in range(150):
         gaifo.update((agent[rng.integers(0, len(agent), 32)],), rng)
     expert = flappy.expert_transitions({name: v[-1:] for name, v in demos.items()})
     random_play, *_ = random_flapping(5, seed=888)

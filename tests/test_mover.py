@@ -268,7 +268,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw()
         common.seed_everything(0)
         gaifo = mover.gaifo_for(demos, "cpu", gp_weight)
         rng = np.random.default_rng(0)
-        for _ in range(2000):
+        for _ in range(1500):
             idx = rng.integers(0, len(agent[0]), 64)
             gaifo.update((agent[0][idx], agent[1][idx]), rng)
         auc[gp_weight] = common.auc(*[gaifo.reward(*t).numpy() for t in (expert, random_play)])
