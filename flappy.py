@@ -855,7 +855,7 @@ def gaifo_for(demos, device, gp_weight):
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 32 kB each) for M
 
 
-def train_bco(args, run, device):
+def train_bco(args, run, device, rng):
     """BCO(alpha): eval_every steps of uniformly random flapping, then at each evaluation M is fitted on the
     agent's own recent transitions, labels the expert's transitions with its likelier action, and the
     policy (the BC classifier) is cloned from them and evaluated; the next eval_every steps are its own
@@ -867,7 +867,6 @@ def train_bco(args, run, device):
     env = make_env(args)
     obs, _ = env.reset(seed=run.seed)
     own = deque(maxlen=BCO_MEMORY)  # (transition, action)
-    rng = np.random.default_rng(run.seed)
     log = runner.MetricsLog(run.out, METRICS)
     for step in range(args.total_timesteps):
         if step < args.eval_every:  # before the first fit: uniformly random flapping
@@ -933,7 +932,7 @@ def train_run(args, run):
         score, pipes = evaluate(policy, args, device)
         return runner.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
     if run.reward == "bco":  # BCO learns by cloning, not by RL
-        return train_bco(args, run, device)
+        return train_bco(args, run, device, rng)
 
     gaifo = None
     if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run

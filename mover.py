@@ -841,13 +841,11 @@ class InverseModel(nn.Module):
 BCO_NOISE = 0.1  # std of the Gaussian noise on the cloned policy's commands in its own play
 
 
-def train_bco(args, run):
+def train_bco(args, run, rng):
     """BCO(alpha): eval_every steps of uniformly random commands, then at each evaluation M is fitted on all
     the agent's own transitions so far, labels the expert's transitions with commands, and the policy (the
     actor's network) is cloned from them and evaluated; the next eval_every steps are its own play. Both
     networks go on from their last fit, model_epochs epochs each. total_timesteps counts the steps played."""
-    common.seed_everything(run.seed)
-    rng = np.random.default_rng(run.seed)
     expert = common.load_demos(run.model, "states", dim=12)
     expert_obs = np.concatenate([s[:-1] for s in expert])
     expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
@@ -893,7 +891,7 @@ def train_run(args, run):
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     if run.reward == "bco":  # BCO learns by cloning, not by RL
-        return train_bco(args, run)
+        return train_bco(args, run, rng)
     gaifo = None
     if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
         gaifo = gaifo_for(common.load_demos(run.model, "states", dim=12), device, args.gaifo_gp)

@@ -781,14 +781,12 @@ class InverseModel(nn.Module):
 BCO_NOISE = 0.1  # std of the Gaussian noise on the cloned policy's actions in its own play
 
 
-def train_bco(args, run):
+def train_bco(args, run, rng):
     """BCO(alpha): eval_every steps of uniformly random play, then at each evaluation M is fitted on all the
     agent's own transitions so far, labels the expert's transitions with actions, and the policy (the BC
     curve's network) is cloned from them and evaluated; the next eval_every steps are its own play. Both
     networks go on from their last fit, model_epochs epochs each (as BC's). total_timesteps counts the steps
     played."""
-    common.seed_everything(run.seed)
-    rng = np.random.default_rng(run.seed)
     expert = common.load_demos(run.model, "states", dim=7)
     expert_obs = np.concatenate([s[:-1] for s in expert])
     expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
@@ -837,7 +835,7 @@ def train_run(args, run):
         score, dense_return = evaluate(load_model("bc", run.model), args, device)
         return runner.log_once(run.out, METRICS, step=0, score=score, dense_return=dense_return)
     if run.reward == "bco":  # BCO learns by cloning, not by RL
-        return train_bco(args, run)
+        return train_bco(args, run, rng)
 
     gaifo = None
     if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
