@@ -394,18 +394,22 @@ def discriminator_loss(d, expert, agent, mix, gp_weight=10.0):
     return loss + gp_weight * ((norm - 1) ** 2).mean()
 
 
-class GAIfO:
-    """GAIfO's discriminator D (a network of the script's, its output a logit) with its Adam and its expert
-    transitions (a tuple of tensors, one row each, on D's device). reward(): the current D's log D -
-    log(1 - D), i.e. its logit; update(): one step of D on a batch of the agent's own transitions against as
-    many expert ones. An off-policy learner asks the reward of each replayed batch (Discriminator-Actor-
-    Critic), an on-policy one that of each rollout."""
+GAIFO_LR = 1e-3  # the learning rate of D's Adam (DAC; docs/state_only.md)
 
-    def __init__(self, d, expert, gp_weight=10.0, lr=1e-3):
+
+class GAIfO:
+    """GAIfO's discriminator D (a network of the script's, its output a logit) with its Adam (`opt`: another,
+    such as mario.py's, whose state its A3C workers share) and its expert transitions (a tuple of tensors,
+    one row each, on D's device). reward(): the current D's log D - log(1 - D), i.e. its logit; update():
+    one step of D on a batch of the agent's own transitions against as many expert ones. An off-policy
+    learner asks the reward of each replayed batch (Discriminator-Actor-Critic), an on-policy one that of
+    each rollout."""
+
+    def __init__(self, d, expert, gp_weight=10.0, opt=None):
         self.d = d
         self.expert = expert
         self.gp_weight = gp_weight
-        self.opt = torch.optim.Adam(d.parameters(), lr=lr)
+        self.opt = opt or torch.optim.Adam(d.parameters(), lr=GAIFO_LR)
         self.device = expert[0].device
 
     def reward(self, *transition):

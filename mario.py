@@ -3,8 +3,9 @@
 Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations for Reward
 Shaping", Section "Super Mario Bros.". `python mario.py` records 15 expert videos of 1-1 (five
 search-based "players"), trains the internal model on the videos only, calibrates zeta from
-standing still, analyses the reward (reward_analysis.md), then trains A3C with four rewards
-(Δposition, Δscore, curiosity, proposed) and draws the paper's Mario figure. The real NES game
+standing still, analyses the reward (reward_analysis.md), then trains A3C with each reward
+(Δposition, Δscore, curiosity, proposed; our contrast; GAIfO's learned one), clones BCO's policy, and
+draws the paper's Mario figure with them. The real NES game
 comes from gym-super-mario-bros (Python 3.13 or newer). docs/mario.md explains the choices.
 """
 
@@ -14,7 +15,7 @@ import signal
 import sys
 import time
 import traceback
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args
@@ -32,8 +33,9 @@ import common
 import runner
 
 
-Curve = Literal["position", "score", "curiosity", "proposed", "contrast"]
+Curve = Literal["position", "score", "curiosity", "proposed", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
+STATE_ONLY = ("proposed", "contrast", "gaifo", "bco")  # the methods that learn from expert frames alone
 
 
 # ---------------------------------------------------------------------------
@@ -89,6 +91,8 @@ class Args:
     """forward-loss weight against the inverse loss (Pathak et al.: 0.2)"""
     icm_loss_scale: float = 10.0
     """ICM loss weight against the policy loss (noreward-rl PREDICTION_LR_SCALE: 10)"""
+    gaifo_gp: float = 10.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
     # evaluation
     eval_every: int = 4_000
     """agent steps between greedy evaluations of the shared model (a separate process)"""
@@ -101,7 +105,8 @@ class Args:
         runner.check_args(self, CURVES)
         at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
                                   "model_epochs", "random_episodes", "rollout_len"), 1)
-        for name, low in dict(at_least, learning_rate=0, entropy_coef=0, icm_eta=0, icm_loss_scale=0).items():
+        at_zero = dict.fromkeys(("learning_rate", "entropy_coef", "icm_eta", "icm_loss_scale", "gaifo_gp"), 0)
+        for name, low in dict(at_least, **at_zero).items():
             if getattr(self, name) < low:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least {low}")
         if not 0 <= self.icm_beta <= 1:
@@ -109,7 +114,8 @@ class Args:
 
 
 LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curiosity": "curiosity (ICM)",
-          "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0"}
+          "proposed": "proposed (videos only)", "contrast": "contrast: theta vs random-play theta_0",
+          "gaifo": "GAIfO, state-only peer", "bco": "BCO, state-only peer"}
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
 PRESETS = {
     "smoke": dict(rollout_len=10, episode_len=60, n_videos=2, search_budget=100, model_filters=4,
@@ -138,6 +144,7 @@ RIGHT_A_B = 10
 LEFT = 3
 OBS_SIZE = 42
 STACK = 4
+START_X = 40  # info["x_pos"] at the start of 1-1: where standing still stays
 
 
 def require_mario():
@@ -308,7 +315,8 @@ def generate_videos(args, seed=12345):
 
 
 def expert_data(args, cache):
-    """Demonstration frames (gray 42x42) per video, every demo-skip-th frame; videos only."""
+    """Demonstration frames (gray 42x42) per video, every demo-skip-th frame; videos only. Returns them, the
+    videos' key and report, and their file."""
     if args.demos:
         videos = common.load_videos(args.demos)
         for k, video in enumerate(videos):
@@ -317,6 +325,7 @@ def expert_data(args, cache):
                                        "Mario Bros. video?")
         key = "file-" + runner.file_hash(args.demos)
         report = []
+        path = args.demos
     else:
         key = runner.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
                                  args.episode_len, "with report")
@@ -329,7 +338,7 @@ def expert_data(args, cache):
         raise common.DemoError(
             f"{args.demos or 'videos'}: too few frames for one transition at --demo-skip {args.demo_skip}"
         )
-    return demos, key, report
+    return demos, key, report, path
 
 
 def expert_videos(args):
@@ -646,10 +655,10 @@ def write_analysis(exp_dir, args, report, r, train_frames):
 # ---------------------------------------------------------------------------
 # A3C (Hogwild) with an LSTM actor-critic, and the curiosity module (ICM)
 # ---------------------------------------------------------------------------
-def conv_head():
+def conv_head(channels=STACK):
     """noreward-rl's "universe" head: four 3x3 convs, stride 2, 32 filters, ELU; 42x42 -> 3x3x32 = 288."""
     layers = []
-    for c in (STACK, 32, 32, 32):
+    for c in (channels, 32, 32, 32):
         layers += [nn.Conv2d(c, 32, 3, 2, 1), nn.ELU()]
     return nn.Sequential(*layers, nn.Flatten())
 
@@ -706,9 +715,10 @@ def shared_adam(model, state, lr):
     return optimizer
 
 
-def rollout_rewards(args, name, local, rollout, video_reward=None):
+def rollout_rewards(args, name, local, rollout, reward_model=None, rng=None):
     """The run's reward r_t of every transition of one rollout, all curves made here; with the ICM loss
-    for curiosity (its forward model's error is the reward). `video_reward`: a VideoReward."""
+    for curiosity (its forward model's error is the reward). `reward_model`: a VideoReward, or GAIfO's
+    (common.GAIfO), which then takes its step on the rollout; rng: the worker's numpy Generator."""
     obs = torch.as_tensor(np.stack(rollout["obs"]))
     if name in ("position", "score"):  # (15) Δposition, (16) Δscore, from the emulator's info
         infos = rollout["infos"]
@@ -717,7 +727,11 @@ def rollout_rewards(args, name, local, rollout, video_reward=None):
         inverse, forward = local.icm.losses(obs[:-1], obs[1:], torch.as_tensor(rollout["actions"]))
         icm_loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
         return args.icm_eta * forward.detach().numpy(), icm_loss
-    return video_reward(obs[:-1].numpy(), obs[1:, -1].numpy()), 0.0  # (17) proposed, or the contrast
+    if name == "gaifo":  # r = log D - log(1 - D) of the current shared D, then D's step on this rollout
+        rewards = reward_model.reward(transition(obs)).numpy()
+        reward_model.update((transition(obs),), rng)
+        return rewards, 0.0
+    return reward_model(obs[:-1].numpy(), obs[1:, -1].numpy()), 0.0  # (17) proposed, or the contrast
 
 
 def a3c_loss(args, rollout, rewards, bootstrap):
@@ -739,23 +753,31 @@ def a3c_loss(args, rollout, rewards, bootstrap):
     return loss, tuple(torch.stack([policy_loss, value_loss, entropy.sum()]).detach().tolist())
 
 
-def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors):
+def a3c_worker(rank, args, run, nets, expert, counter, stats, stop, errors):
     """One Hogwild worker: rollouts on its own emulator, gradients applied to the shared model; the
-    sums of each interval's rewards and loss terms go to `stats` for the evaluator's metrics.csv."""
+    sums of each interval's rewards and loss terms go to `stats` for the evaluator's metrics.csv. `nets`:
+    {"model": (the shared ActorCritic, its Adam's shared state)}, and GAIfO's D as "d"; `expert`: GAIfO's
+    expert transitions."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us through `stop`
     try:
         runner.init_worker()
         common.seed_everything(run.seed * 1000 + rank)
         env = make_env(args)
         local = ActorCritic(run.reward == "curiosity")
+        shared, adam_state = nets["model"]
         optimizer = shared_adam(shared, adam_state, args.learning_rate)
         device = runner.pick_device(args.job.device)
-        video_reward = None
-        if run.model:  # proposed: zeta; contrast: theta_0 and sigma^2
+        reward_model = None  # what the reward reads: the internal model(s), or GAIfO's D
+        if run.reward in ("proposed", "contrast"):  # proposed: zeta; contrast: theta_0 and sigma^2
             theta = load_internal_model(run.model).to(device)
             reference = load_internal_model(run.reference).to(device) if run.reference else None
-            video_reward = VideoReward(run.reward, theta, reference=reference, **run.constants(),
+            reward_model = VideoReward(run.reward, theta, reference=reference, **run.constants(),
                                        bfloat16=args.job.fast)
+        if run.reward == "gaifo":  # the shared D and an Adam over it whose state is shared too (Hogwild)
+            d, d_state = nets["d"]
+            reward_model = common.GAIfO(d, (expert,), args.gaifo_gp,
+                                        opt=shared_adam(d, d_state, common.GAIFO_LR))
+        rng = np.random.default_rng(run.seed * 1000 + rank)  # the expert transitions D is shown
         obs, info = env.reset()
         hc = None
         done = False
@@ -777,7 +799,7 @@ def a3c_worker(rank, args, run, shared, adam_state, counter, stats, stop, errors
                     break
             with torch.no_grad():  # a lost life ends the return; a cut episode (time limit) is bootstrapped
                 bootstrap = 0.0 if done and not truncated else float(local(torch.as_tensor(obs[None]), hc)[1])
-            rewards, icm_loss = rollout_rewards(args, run.reward, local, rollout, video_reward)
+            rewards, icm_loss = rollout_rewards(args, run.reward, local, rollout, reward_model, rng)
             loss, terms = a3c_loss(args, rollout, rewards, bootstrap)
             loss = icm_loss + loss
             local.zero_grad()
@@ -824,7 +846,7 @@ def greedy_episode(env, ac, stuck_limit=200, frames=None):
                 return best, bool(info["flag_get"])
 
 
-def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, resumed):
+def a3c_evaluator(args, run, nets, counter, stats, stop, errors, resumed):
     """A3C's test(): each time the workers pass eval-every steps, a greedy episode of a snapshot of the
     shared policy, its row in metrics.csv and a checkpoint (Evaluations). `resumed`: (step, values) of
     the checkpoint the run resumes from, or None."""
@@ -832,15 +854,15 @@ def a3c_evaluator(args, run, shared, adam_state, counter, stats, stop, errors, r
     try:
         runner.init_worker()
         env = make_env(args)
-        ac = ActorCritic(run.reward == "curiosity")
+        local = {"model": ActorCritic(run.reward == "curiosity"), "d": TransitionNet(1)}
         evaluations = Evaluations(args, run, counter, stats, resumed)
         for step in evaluations.steps():
             while counter.value < step and not stop.is_set():
                 time.sleep(0.05)
             if counter.value < step:
                 return  # stopped: the rows so far stay in metrics.partial.csv, the last checkpoint too
-            evaluations.snapshot(ac, shared, adam_state)  # ac: the shared policy now
-            x, flag = greedy_episode(env, ac)
+            evaluations.snapshot(local, nets)  # local["model"]: the shared policy now
+            x, flag = greedy_episode(env, local["model"])
             evaluations.log(step, score=float(x), flag=int(flag))
         evaluations.finish()
         env.close()
@@ -875,13 +897,16 @@ class Evaluations:
         every = sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps})
         return [step for step in every if step > self.first_step]
 
-    def snapshot(self, ac, shared, adam_state):
-        """ac <- the shared model; Adam's state, the agent steps and the interval's sums at this moment."""
+    def snapshot(self, local, nets):
+        """local[name] <- each shared net (nets: name -> (net, its Adam's state)); the Adams' states, the
+        agent steps and the interval's sums at this moment."""
         self.snapshot_step = self.counter.value
         self.now = time.time()
-        ac.load_state_dict(shared.state_dict())
-        self.model = ac
-        self.adam = [{k: v.clone() for k, v in s.items()} for s in adam_state]
+        self.modules = {name: local[name] for name in nets}
+        self.adam = {}
+        for name, (net, state) in nets.items():
+            self.modules[name].load_state_dict(net.state_dict())
+            self.adam[name] = [{k: v.clone() for k, v in s.items()} for s in state]
         with self.stats.get_lock():
             sums = dict(zip(STATS, self.stats[:]))
             self.stats[:] = [0.0] * len(STATS)
@@ -894,13 +919,95 @@ class Evaluations:
         self.log_file.log(step=step, **scores, snapshot_step=self.snapshot_step, **self.means,
                           seconds=round(seconds, 1), sps=sps)
         if step < self.args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
-            runner.save_checkpoint(self.out, step, {"model": self.model}, {}, adam=self.adam,
+            runner.save_checkpoint(self.out, step, self.modules, {}, adam=self.adam,
                                    counter=self.snapshot_step, seconds=seconds)
         self.last_step = self.snapshot_step
         self.last_time = self.now
 
     def finish(self):
         self.log_file.finish()
+
+
+# ---------------------------------------------------------------------------
+# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with A3C, and BCO
+# ---------------------------------------------------------------------------
+def transition(states):
+    """(T + 1, 4, 42, 42) uint8 states -> the T transitions (T, 5, 42, 42): the 4 frames of s_t and the
+    newest of s_{t+1}, what D and M read (the internal model's input and target)."""
+    states = torch.as_tensor(states)
+    return torch.cat([states[:-1], states[1:, -1:]], 1)
+
+
+def expert_transitions(args):
+    """Every transition of the expert videos (expert_data, from the cache), as D and M read them."""
+    demos = expert_data(args, Path(args.job.run_dir) / "cache" / "mario")[0]
+    return torch.cat([transition(stack(d)) for d in demos])
+
+
+class TransitionNet(nn.Module):
+    """The conv head over a transition's 5 frames as channels (or a state's 4), then 256 ReLU units:
+    GAIfO's D (one output, the logit of "an expert transition"), BCO's inverse model M or its policy (the
+    14 actions' logits)."""
+
+    def __init__(self, outputs, channels=STACK + 1):
+        super().__init__()
+        self.net = nn.Sequential(conv_head(channels), nn.Linear(288, 256), nn.ReLU(), nn.Linear(256, outputs))
+
+    def forward(self, frames):  # uint8, or (the gradient penalty's mixes) float
+        out = self.net(frames.float() / 255.0)
+        return out[:, 0] if out.shape[1] == 1 else out
+
+
+BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 8.8 kB each) for M
+
+
+def train_bco(args, run, bar=None):
+    """BCO(alpha), in one process: eval_every steps of uniformly random actions, then at each evaluation M
+    is fitted on the agent's own recent transitions, labels the expert's transitions with its likeliest
+    action, and the policy is cloned from them and scored as every curve is (greedy_episode); the next
+    eval_every steps are its own play, its action drawn from its softmax. The networks go on from their
+    last fit: model_epochs epochs the first time, 2 after. total_timesteps counts the steps played."""
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    expert = expert_transitions(args)
+    inverse, policy = TransitionNet(len(ACTIONS)), TransitionNet(len(ACTIONS), channels=STACK)
+    player = lambda obs, hc: (policy(obs), None, None)  # the policy, called as ActorCritic is (no LSTM)
+    env, eval_env = make_env(args), make_env(args)
+    obs, _ = env.reset()
+    own = deque(maxlen=BCO_MEMORY)  # (transition, action)
+    log = runner.MetricsLog(run.out, ["step", "score", "flag"])
+    evaluations = set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps}
+    for step in range(args.total_timesteps + 1):
+        if step in evaluations:
+            if step > 0:
+                epochs = args.model_epochs if step <= args.eval_every else 2
+                x, y = torch.stack([t for t, _ in own]), torch.as_tensor([a for _, a in own])
+                common.fit(inverse, x, y, epochs, batch_size=64, seed=step, desc="BCO inverse model",
+                           loss_fn=F.cross_entropy)
+                with torch.no_grad():
+                    labels = torch.cat([inverse(batch).argmax(1) for batch in expert.split(512)])
+                common.fit(policy, expert[:, :STACK], labels, epochs, batch_size=64, seed=step,
+                           desc="BCO policy", loss_fn=F.cross_entropy)
+            x_reached, flag = greedy_episode(eval_env, player)
+            log.log(step=step, score=float(x_reached), flag=int(flag))
+        if step == args.total_timesteps:
+            break
+        if step < args.eval_every:  # before the first fit: uniformly random actions
+            action = int(rng.integers(len(ACTIONS)))
+        else:
+            with torch.no_grad():
+                p = F.softmax(policy(torch.as_tensor(obs[None]))[0].double(), 0).numpy()
+            action = int(rng.choice(len(ACTIONS), p=p))
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        own.append((transition(np.stack([obs, next_obs]))[0], action))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        if bar is not None:
+            bar.update(1)
+    env.close()
+    if args.job.gif:
+        save_gif(player, args, Path(run.out) / "policy.gif")
+    eval_env.close()
+    log.finish()
 
 
 def a3c_context():
@@ -915,27 +1022,35 @@ def a3c_context():
 def train_run(args, run, bar=None):
     """One (reward, seed) A3C run: `workers` Hogwild processes and the evaluator. Ctrl-C or an
     error in any of them stops them all (no orphans); the evaluated rows stay on disk."""
+    if run.reward == "bco":  # BCO learns by cloning, not by A3C
+        return train_bco(args, run, bar)
     ctx = a3c_context()
     runner.one_blas_thread_per_child()
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()
-    state = shared_adam_state(shared)
+    nets = {"model": (shared, shared_adam_state(shared))}  # what the workers share, each with its Adam's state
+    expert = None
+    if run.reward == "gaifo":  # GAIfO's D is shared as the model is, and the expert transitions it reads
+        d = TransitionNet(1).share_memory()
+        nets["d"] = (d, shared_adam_state(d))
+        expert = expert_transitions(args).share_memory_()
     counter = ctx.Value("l", 0)
-    # a stopped run resumes from the shared model and Adam of its last evaluation (docs/engineering.md,
+    # a stopped run resumes from the shared nets and Adams of its last evaluation (docs/engineering.md,
     # "Resume"); the workers' emulators start the level again
-    resumed = runner.load_checkpoint(run.out, {"model": shared}, {})
+    resumed = runner.load_checkpoint(run.out, {name: net for name, (net, _) in nets.items()}, {})
     if resumed:
-        for s, saved in zip(state, resumed[1]["adam"]):
-            for k, v in saved.items():
-                s[k].copy_(v)
+        for name, (_, state) in nets.items():
+            for s, saved in zip(state, resumed[1]["adam"][name]):
+                for k, v in saved.items():
+                    s[k].copy_(v)
         counter.value = resumed[1]["counter"]
     stats = ctx.Array("d", len(STATS))
     stop = ctx.Event()
     errors = ctx.Queue()
-    procs = [ctx.Process(target=a3c_worker, args=(r, args, run, shared, state, counter, stats, stop, errors),
+    procs = [ctx.Process(target=a3c_worker, args=(r, args, run, nets, expert, counter, stats, stop, errors),
                          daemon=True) for r in range(args.job.workers)]
     procs.append(ctx.Process(target=a3c_evaluator, daemon=True,
-                             args=(args, run, shared, state, counter, stats, stop, errors, resumed)))
+                             args=(args, run, nets, counter, stats, stop, errors, resumed)))
     for p in procs:
         p.start()
     seen = 0
@@ -978,13 +1093,13 @@ def save_gif(ac, args, path, seconds=60):
 
 
 # ---------------------------------------------------------------------------
-# main: videos -> internal model -> its reward analysed -> four A3C curves -> the figure
+# main: videos -> internal model -> its reward analysed -> every curve (A3C, and BCO) -> the figure
 # ---------------------------------------------------------------------------
 def prepare_reward(args, cache, exp_dir):
     """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
     and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the models each curve reads
     with their constants, and the videos' report."""
-    demos, demo_key, report = expert_data(args, cache)
+    demos, demo_key, report, demo_file = expert_data(args, cache)
     path = train_internal_model(args, cache, demos, demo_key)
     reference = train_reference(args, cache, demos) if "contrast" in args.rewards else None
     names = [path.name, reference.name if reference else ""]
@@ -998,6 +1113,7 @@ def prepare_reward(args, cache, exp_dir):
         results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
     models = {"proposed": dict(model=path, zeta=results["zeta"])}  # what each curve's reward reads
+    models.update({name: dict(model=demo_file) for name in ("gaifo", "bco")})  # the videos, for config.json
     if reference:
         models["contrast"] = dict(model=path, reference=reference, sigma2=results["sigma2"])
     return models, report
@@ -1024,7 +1140,7 @@ def main(args):
     text = runner.plot_and_summarise(
         exp_dir, finished, LABELS, levels, "x position reached",
         "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
-        bounds=(0.0, np.inf),
+        bounds=(0.0, np.inf), compare=("position", STATE_ONLY, START_X),
         note=f"Score: the furthest x of one greedy episode (deterministic), after {args.total_timesteps} "
              f"agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the internal model's "
              "reward on expert and random play.")

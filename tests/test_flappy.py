@@ -290,13 +290,15 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
 
 @pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
+    """Three curves, two workers, GIFs, and a finished run reused (every curve: the smoke test)."""
+    curves = ["bc", "game", "proposed"]
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2",
             "--model-epochs", "1", "--bc-epochs", "1", "--workers", "2", "--batch-size", "8"]
-    out = run_cli(*argv, "--gif", cwd=repo_root)
+    out = run_cli(*argv, "--rewards", *curves, "--gif", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "flappy"
-    for name in flappy.CURVES:
+    for name in curves:
         metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
         if name != "bc":  # every other frame of one episode, half size
@@ -365,12 +367,11 @@ def test_the_q_networks_foreach_adam_steps_bit_for_bit_as_torchs_one_tensor_at_a
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fast", [False, True])
-def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically, fast):
-    """DQN, with a replay memory small enough to wrap around between checkpoints; --fast too (fused
-    Adam, channels-last Q-network)."""
+def test_a_stopped_fast_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
+    """DQN with --fast (fused Adam, channels-last Q-network), with a replay memory small enough to wrap
+    around between checkpoints (without --fast: the next test)."""
     args = replace(flappy.Args(), total_timesteps=600, learning_starts=100, eval_every=200, eval_episodes=1,
-                   episode_len=100, buffer_size=200, batch_size=8, job=runner.RunOptions(fast=fast))
+                   episode_len=100, buffer_size=200, batch_size=8, job=runner.RunOptions(fast=True))
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
 
 
@@ -431,15 +432,46 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(s
     assert auc > 0.75  # chance: 0.5
 
 
-@pytest.mark.slow
-def test_bco_inverse_model_tells_a_flap_from_fresh_random_transitions():
+@pytest.fixture(scope="module")
+def flap_model():
+    """BCO's inverse model M fitted on 60 episodes of uniformly random flapping (about 3000 transitions)."""
     x, actions, _ = random_flapping(60, seed=1)
     common.seed_everything(0)
     inverse = flappy.TransitionNet(2)
     common.fit(inverse, x, actions, 10, batch_size=64, lr=1e-3, loss_fn=flappy.F.cross_entropy)
+    return inverse
+
+
+@pytest.mark.slow
+def test_bco_inverse_model_tells_a_flap_from_fresh_random_transitions(flap_model):
     fresh, truth, free = random_flapping(10, seed=999)
     with torch.no_grad():
-        right = (inverse(fresh).argmax(1) == truth).numpy()
+        right = (flap_model(fresh).argmax(1) == truth).numpy()
     print(f"BCO inverse model: accuracy {right[free].mean():.3f} where the bird flies freely ({free.sum()} "
           f"transitions), {right[~free].mean():.3f} elsewhere ({(~free).sum()})")
     assert right[free].mean() > 0.75  # chance: 0.5; 0.84 here, from 3000 transitions (a BCO run keeps 20 000)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured, not reproduced at this size: M, fitted on random flapping (half of it flaps), labels "
+    "71 % of the expert's transitions as flaps (the expert flaps in 6 %), and the clone survives 19 steps "
+    "against random flapping's 50 (docs/state_only.md)",
+)
+@pytest.mark.slow
+def test_bco_clones_a_policy_that_beats_random_flapping(flap_model, small_model):
+    """BCO's step at each evaluation (train_bco): M labels the expert's transitions, the policy is cloned."""
+    args, demos, *_ = small_model
+    expert = flappy.expert_transitions(demos)
+    with torch.no_grad():
+        labels = flap_model(expert).argmax(1)
+    common.seed_everything(0)
+    policy = flappy.QNetwork()
+    common.fit(policy, expert[:, :flappy.STACK], labels, 5, batch_size=64, lr=args.learning_rate,
+               loss_fn=flappy.F.cross_entropy)
+    rng = np.random.default_rng(0)
+    score, _ = flappy.evaluate(policy, args, "cpu", episodes=5)
+    random_score, _ = flappy.evaluate(lambda obs: torch.as_tensor(rng.random((len(obs), 2))), args, "cpu", 5)
+    print(f"BCO: labels {labels.float().mean():.2f} flaps; the clone survives {score:.0f} steps, uniformly "
+          f"random flapping {random_score:.0f}")
+    assert score > 2 * random_score

@@ -1,7 +1,8 @@
 """docs/lab.md cannot rot: each exercise's command runs at its smoke size (--preset smoke in place of --preset
-lab), its edit of a script is applied first where it has one, and the files the handout tells the student to
+lab, with the lab preset's curves), its edit of a script is applied first where it has one, and the files the handout tells the student to
 look at are written."""
 
+import importlib
 import re
 import shutil
 import subprocess
@@ -57,6 +58,9 @@ def test_each_exercise_runs_at_its_smoke_size(title, commands, files, edit, tmp_
         argv = command.split("#")[0].split()
         assert "--preset" in argv and argv[argv.index("--preset") + 1] == "lab", command
         argv[argv.index("--preset") + 1] = "smoke"
+        lab_curves = importlib.import_module(argv[0].removesuffix(".py")).PRESETS["lab"].get("rewards")
+        if lab_curves and "--rewards" not in argv:  # the smoke preset's are every curve: the lab's ones only
+            argv += ["--rewards", *lab_curves]
         out = subprocess.run([sys.executable, *argv, "--workers", "1"], cwd=tree, capture_output=True, text=True,
                              timeout=600)
         assert out.returncode == 0, f"{command}\n{out.stderr[-2000:]}"

@@ -108,7 +108,7 @@ def test_videos_of_another_size_are_usable_and_bad_ones_refused(tmp_path):
     frames, _ = mario.record(env, [mario.RIGHT_B] * 15)  # before the first Goomba
     env.close()
     common.save_npz(tmp_path / "video.npz", frames=frames.repeat(2, 1).repeat(2, 2))  # full 240 x 256 size
-    got, _, _ = mario.expert_data(replace(args, demos=str(tmp_path / "video.npz")), tmp_path)
+    got = mario.expert_data(replace(args, demos=str(tmp_path / "video.npz")), tmp_path)[0]
     assert len(got) == 1 and got[0].shape == (16, 42, 42)
     assert np.abs(got[0].astype(int) - np.stack([common.gray_resize(f, 42) for f in frames])).max() <= 2
     common.save_npz(tmp_path / "short.npz", frames=frames[:2])
@@ -241,11 +241,11 @@ def small_analysis(tmp_path_factory):
     args = replace(mario.Args(), n_videos=3, search_budget=400, model_filters=8, model_epochs=3,
                    random_episodes=2, episode_len=400)
     cache = tmp_path_factory.mktemp("cache")
-    demos, key, _ = mario.expert_data(args, cache)
+    demos, key, _, _ = mario.expert_data(args, cache)
     model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key))
     reference = mario.load_internal_model(mario.train_reference(args, cache, demos))
     analysis = mario.analyse_reward(args, model, demos, reference, picture=cache / "reward_series.png")
-    return dict(analysis, picture=cache / "reward_series.png")
+    return dict(analysis, picture=cache / "reward_series.png", demos=demos)
 
 
 @pytest.mark.slow
@@ -289,3 +289,63 @@ def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
         assert list(metrics["step"]) == [0, 20] and (metrics["score"] >= 40).all()  # Mario starts at x = 40
     assert "| proposed (17) max(0, -e + zeta)" in (exp / "reward_analysis.md").read_text()
     assert (exp / "reward_series.png").stat().st_size > 10_000 and (exp / "figure.png").stat().st_size > 10_000
+
+
+# ---------------------------------------------------------------------------
+# Part 3: the state-only peers, GAIfO's discriminator and BCO's inverse model
+# ---------------------------------------------------------------------------
+def random_transitions(env, n, seed):
+    """n transitions of uniformly random play as D and M read them, and their actions."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset()
+    x, actions = [], []
+    while len(x) < n:
+        action = int(rng.integers(len(mario.ACTIONS)))
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        x.append(mario.transition(np.stack([obs, next_obs]))[0])
+        actions.append(action)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    return mario.torch.stack(x), mario.torch.as_tensor(actions)
+
+
+@pytest.fixture(scope="module")
+def random_play(env):
+    """1500 random transitions to train D or M on, and 300 fresh ones to test them on."""
+    return random_transitions(env, 1500, seed=1), random_transitions(env, 300, seed=2)
+
+
+@pytest.mark.slow
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(small_analysis, random_play):
+    """D, trained as a GAIfO run trains it against the agent's early (random) play, pays the held-out expert
+    video's transitions more than fresh random play."""
+    demos = small_analysis["demos"]
+    (agent, _), (fresh, _) = random_play
+    common.seed_everything(0)
+    train = mario.torch.cat([mario.transition(mario.stack(d)) for d in demos[:-1]])
+    gaifo = common.GAIfO(mario.TransitionNet(1), (train,), mario.Args().gaifo_gp)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        gaifo.update((agent[rng.integers(0, len(agent), 32)],), rng)
+    expert = gaifo.reward(mario.transition(mario.stack(demos[-1]))).numpy()  # the held-out video
+    fresh = gaifo.reward(fresh).numpy()
+    auc = common.auc(expert, fresh)
+    print(f"GAIfO's D: AUC {auc:.3f}, mean reward expert {expert.mean():.2f}, random {fresh.mean():.2f}")
+    assert auc > 0.9 and expert.mean() > fresh.mean()  # 1.000 here
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured, not reproduced: at 42 x 42 one agent step moves Mario by under a pixel and his motion "
+    "comes from the actions before, so M fitted on random play names fresh random actions at chance "
+    "(docs/state_only.md)",
+)
+@pytest.mark.slow
+def test_bco_inverse_model_recovers_marios_actions_on_fresh_random_transitions(random_play):
+    (x, actions), (fresh, truth) = random_play
+    common.seed_everything(0)
+    inverse = mario.TransitionNet(len(mario.ACTIONS))
+    common.fit(inverse, x, actions, 10, batch_size=64, loss_fn=mario.F.cross_entropy)
+    with mario.torch.no_grad():
+        accuracy = float((inverse(fresh).argmax(1) == truth).float().mean())
+    print(f"BCO's inverse model: accuracy {accuracy:.3f} on fresh random transitions (chance: 1/14)")
+    assert accuracy > 2 / len(mario.ACTIONS)

@@ -43,26 +43,26 @@ def tiny_dir(tmp_path_factory):
 
 @needs_game
 def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo_root, tiny_dir):
+    """Four curves (every curve: the smoke test), GIFs, and the finished runs reused."""
+    curves = ["position", "proposed", "gaifo", "bco"]
     argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40",
-            "--eval-every", "20", "--gif"]
+            "--eval-every", "20", "--rewards", *curves, "--gif"]
     out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     exp = tiny_dir / "mario"
     assert (exp / "figure.png").stat().st_size > 0 and "proposed" in (exp / "summary.md").read_text()
     assert "zeta" in (exp / "reward_analysis.md").read_text()
-    for name in mario.CURVES:
+    for name in curves:
         metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
-        assert (metrics["snapshot_step"] >= metrics["step"]).all() and (
-            exp / name / "seed1" / "config.json"
-        ).exists()
-        assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
+        assert (exp / name / "seed1" / "config.json").exists()
+        if name != "bco":  # BCO clones: no A3C, no losses
+            assert (metrics["snapshot_step"] >= metrics["step"]).all()
+            assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
         frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step of the greedy episode
         assert 1 <= frames <= 60 and size == (128, 120)
     again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
-    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(
-        mario.CURVES
-    )
+    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(curves)
 
 
 @needs_game

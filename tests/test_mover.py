@@ -184,14 +184,16 @@ def test_the_recorder_without_a_window_says_so_in_one_line_and_writes_nothing(re
 
 @pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
+    """Three curves, two workers and GIFs (every curve: the smoke test)."""
+    curves = ["dense", "proposed_pos", "bco"]
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--n-demos", "20", "--model-epochs", "1",
             "--workers", "2", "--episode-len", "200"]
-    out = subprocess.run([sys.executable, "mover.py", *argv, "--gif"], cwd=repo_root, capture_output=True,
-                         text=True, timeout=600)
+    out = subprocess.run([sys.executable, "mover.py", *argv, "--rewards", *curves, "--gif"], cwd=repo_root,
+                         capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "mover"
-    for name in mover.CURVES:
+    for name in curves:
         metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert (
             metrics["step"].tolist() == [300, 600]

@@ -1,5 +1,6 @@
 import os
 import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -166,25 +167,18 @@ def test_a_stopped_gaifo_run_resumes_to_the_same_metrics(tmp_path, assert_resume
     assert assert_resumes_identically(reacher.train_run, args, "gaifo", tmp_path, model=demos) == [360, 600]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("damage, message", [
-    (b"", "its replay memory cannot be read"),
-    (b"PK\x03\x04 not a zip", "its replay memory cannot be read"),
-    ("misfit", "its replay memory cannot be read"),
-    ("deleted", "one is missing"),
-    ("junk row", "holds a damaged one"),
-    ("lost row", "lost rows of its checkpoint"),
-])
-def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, capsys, damage, message):
-    """A replay file cut short, garbage, holding arrays of another shape or deleted, or metrics.partial.csv
-    with a row damaged or lost: the run says so in one line and starts anew, to the metrics.csv of a run
-    never stopped (no traceback on every rerun, no rows silently changed or missing)."""
-    args = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
-                   episode_len=120)
-    whole = runner.Run("dense", 3, str(tmp_path / "whole"))
-    stopped = runner.Run("dense", 3, str(tmp_path / "stopped"))
-    reacher.train_run(args, whole)
-    with pytest.MonkeyPatch.context() as patch:  # stopped as a kill would, right after its first checkpoint
+DAMAGE_ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
+                      episode_len=120)
+
+
+@pytest.fixture(scope="module")
+def whole_and_stopped(tmp_path_factory):
+    """A run never stopped, and the same run stopped as a kill would, right after its first checkpoint."""
+    tmp = tmp_path_factory.mktemp("damage")
+    whole = runner.Run("dense", 3, str(tmp / "whole"))
+    stopped = runner.Run("dense", 3, str(tmp / "stopped"))
+    reacher.train_run(DAMAGE_ARGS, whole)
+    with pytest.MonkeyPatch.context() as patch:
         saved = common.save_torch
 
         def save_then_stop(path, obj):
@@ -194,7 +188,27 @@ def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, 
 
         patch.setattr(common, "save_torch", save_then_stop)
         with pytest.raises(KeyboardInterrupt):
-            reacher.train_run(args, stopped)
+            reacher.train_run(DAMAGE_ARGS, stopped)
+    return Path(whole.out), Path(stopped.out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage, message", [
+    (b"", "its replay memory cannot be read"),
+    (b"PK\x03\x04 not a zip", "its replay memory cannot be read"),
+    ("misfit", "its replay memory cannot be read"),
+    ("deleted", "one is missing"),
+    ("junk row", "holds a damaged one"),
+    ("lost row", "lost rows of its checkpoint"),
+])
+def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(whole_and_stopped, tmp_path, capsys, damage,
+                                                                     message):
+    """A replay file cut short, garbage, holding arrays of another shape or deleted, or metrics.partial.csv
+    with a row damaged or lost: the run says so in one line and starts anew, to the metrics.csv of a run
+    never stopped (no traceback on every rerun, no rows silently changed or missing)."""
+    whole, stopped_once = whole_and_stopped
+    shutil.copytree(stopped_once, tmp_path / "stopped")  # each damage to a copy of the one stopped run
+    stopped = runner.Run("dense", 3, str(tmp_path / "stopped"))
     (replay,) = (Path(stopped.out) / "replay").glob("*.npz")
     rows = Path(stopped.out) / "metrics.partial.csv"
     if damage == "misfit":  # a readable file whose arrays do not fit the memory
@@ -207,9 +221,9 @@ def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(tmp_path, 
     else:
         replay.write_bytes(damage)
     capsys.readouterr()
-    reacher.train_run(args, stopped)
+    reacher.train_run(DAMAGE_ARGS, stopped)
     assert message in capsys.readouterr().out
-    assert (Path(stopped.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
+    assert (Path(stopped.out) / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
 
 
 def run_cli(*argv, cwd):
@@ -284,15 +298,17 @@ def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
 
 @pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
+    """Three curves, two workers, GIFs, and a finished run reused (every curve: the smoke test)."""
+    curves = ["dense", "proposed", "gaifo"]
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20",
             "--model-epochs", "1", "--workers", "2"]
-    out = run_cli(*argv, "--gif", cwd=repo_root)
+    out = run_cli(*argv, "--rewards", *curves, "--gif", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "reacher"
-    for name in reacher.CURVES:
+    for name in curves:
         metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
+        assert len(metrics["step"]) == 2 and np.isfinite(metrics["score"]).all()
     assert (exp / "figure.png").stat().st_size > 10_000
     frames, size = gif_frames(exp / "proposed" / "seed1" / "policy.gif")  # every other step of 100 (pillow
     assert 2 <= frames <= 50 and size == (200, 200)  # merges a frame equal to the one before it)
