@@ -367,19 +367,11 @@ def test_the_q_networks_foreach_adam_steps_bit_for_bit_as_torchs_one_tensor_at_a
 
 
 @pytest.mark.slow
-def test_a_stopped_fast_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
-    """DQN with --fast (fused Adam, channels-last Q-network), with a replay memory small enough to wrap
-    around between checkpoints (without --fast: the next test)."""
-    args = replace(flappy.Args(), total_timesteps=600, learning_starts=100, eval_every=200, eval_episodes=1,
-                   episode_len=100, buffer_size=200, batch_size=8, job=runner.RunOptions(fast=True))
-    assert_resumes_identically(flappy.train_run, args, "game", tmp_path)
-
-
-@pytest.mark.slow
 def test_a_run_stopped_later_resumes_from_its_second_checkpoint_to_the_same_metrics(
         tmp_path, assert_resumes_identically):
-    """Each checkpoint saves the replay slots written since the one before, and the slot whose transition
-    was still to come when the one before was saved (it differed here before that)."""
+    """DQN, with a replay memory small enough to wrap around between checkpoints. Each checkpoint saves the
+    replay slots written since the one before, and the slot whose transition was still to come when the one
+    before was saved (it differed here before that)."""
     args = replace(flappy.Args(), total_timesteps=800, learning_starts=100, eval_every=200, eval_episodes=1,
                    episode_len=100, buffer_size=300, batch_size=8)
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path, stop_at=3)

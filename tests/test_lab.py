@@ -1,6 +1,6 @@
 """docs/lab.md cannot rot: each exercise's command runs at its smoke size (--preset smoke in place of --preset
-lab, with the lab preset's curves), its edit of a script is applied first where it has one, and the files the handout tells the student to
-look at are written."""
+lab, with the lab preset's curves), its edit of a script is applied first where it has one, and the files
+the handout tells the student to look at are written."""
 
 import importlib
 import re

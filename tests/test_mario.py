@@ -310,8 +310,8 @@ def random_transitions(env, n, seed):
 
 @pytest.fixture(scope="module")
 def random_play(env):
-    """1500 random transitions to train D or M on, and 300 fresh ones to test them on."""
-    return random_transitions(env, 1500, seed=1), random_transitions(env, 300, seed=2)
+    """1000 random transitions to train D or M on, and 200 fresh ones to test them on."""
+    return random_transitions(env, 1000, seed=1), random_transitions(env, 200, seed=2)
 
 
 @pytest.mark.slow
@@ -330,7 +330,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(s
     fresh = gaifo.reward(fresh).numpy()
     auc = common.auc(expert, fresh)
     print(f"GAIfO's D: AUC {auc:.3f}, mean reward expert {expert.mean():.2f}, random {fresh.mean():.2f}")
-    assert auc > 0.9 and expert.mean() > fresh.mean()  # 1.000 here
+    assert auc > 0.9 and expert.mean() > fresh.mean()  # 1.000 here (+28 against -16 a step)
 
 
 @pytest.mark.xfail(

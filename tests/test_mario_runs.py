@@ -106,14 +106,16 @@ def interrupt_after_rows(argv, cwd, partial, rows):
 @needs_game
 def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_evaluation(repo_root,
                                                                                         tiny_dir):
+    """A GAIfO run: its checkpoint holds GAIfO's shared D and D's Adam beside the policy's."""
     argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
-            "--rewards", "position", "--total-timesteps", "1000000", "--eval-every", "20"]
-    partial = tiny_dir / "stopped" / "position" / "seed1" / "metrics.partial.csv"
+            "--rewards", "gaifo", "--total-timesteps", "1000000", "--eval-every", "20"]
+    partial = tiny_dir / "stopped" / "gaifo" / "seed1" / "metrics.partial.csv"
     interrupt_after_rows(argv, repo_root, partial, 3)
     assert not (partial.parent / "metrics.csv").exists()
     first = partial.read_text().splitlines()
     checkpoint = common.load_torch(partial.parent / "checkpoint.pt")
     assert checkpoint["step"] >= 40 and checkpoint["values"]["counter"] >= checkpoint["step"]
+    assert set(checkpoint["modules"]) == {"model", "d"} and float(checkpoint["values"]["adam"]["d"][0]["step"]) > 0
     out = interrupt_after_rows(argv, repo_root, partial, len(first))
     assert f"resumed from step {checkpoint['step']}" in out
     rows = runner.read_metrics(partial)
