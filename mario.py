@@ -1028,7 +1028,7 @@ def train_run(args, run, bar=None):
     runner.one_blas_thread_per_child()
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()
-    nets = {"model": (shared, shared_adam_state(shared))}  # what the workers share, each with its Adam's state
+    nets = {"model": (shared, shared_adam_state(shared))}  # name -> (net, its Adam's state), all shared
     expert = None
     if run.reward == "gaifo":  # GAIfO's D is shared as the model is, and the expert transitions it reads
         d = TransitionNet(1).share_memory()
