@@ -6,10 +6,12 @@ the shared model after its one Adam step, saved to compare two checkouts bit for
     python benchmarks/a3c_rollout.py --compare A.pt B.pt          # bit-identical, curve by curve?
 
 The worker runs in this process (no Hogwild race): 20 agent steps, one update. Checkouts from before
-runner.Run's named fields (model, reference, zeta, sigma2) are given (model, calibration) instead.
+runner.Run's named fields (model, reference, zeta, sigma2) are given (model, calibration) instead; those
+from before GAIfO take the shared model and its Adam state as two arguments, not `nets`.
 """
 
 import dataclasses
+import inspect
 import json
 import multiprocessing as mp
 import os
@@ -48,7 +50,10 @@ def rollout(run_dir, folder):
         state = mario.shared_adam_state(shared)
         ctx = mp.get_context("fork")
         counter, stats, stop, errors = ctx.Value("l", 0), ctx.Array("d", 5), ctx.Event(), ctx.Queue()
-        mario.a3c_worker(0, args, run, shared, state, counter, stats, stop, errors)
+        if "nets" in inspect.signature(mario.a3c_worker).parameters:  # since GAIfO: {name: (net, Adam state)}
+            mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop, errors)
+        else:
+            mario.a3c_worker(0, args, run, shared, state, counter, stats, stop, errors)
         if not errors.empty():
             raise SystemExit(errors.get())
         results[reward] = {"stats": torch.tensor(stats[:], dtype=torch.float64),
