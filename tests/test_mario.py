@@ -308,6 +308,19 @@ def random_transitions(env, n, seed):
     return mario.torch.stack(x), mario.torch.as_tensor(actions)
 
 
+@needs_game
+def test_one_agent_step_from_a_standstill_moves_mario_by_under_a_pixel_at_42_x_42(env):
+    """Why BCO's inverse model cannot name Mario's actions from one transition (docs/state_only.md)."""
+    moved = {}
+    for action in (mario.RIGHT, mario.RIGHT_B, mario.LEFT):
+        env.reset()
+        for _ in range(5):
+            info = env.step(mario.NOOP)[4]
+        moved[" + ".join(mario.ACTIONS[action])] = env.step(action)[4]["x_pos"] - info["x_pos"]
+    print(f"x_pos moved by {moved} of the NES's 256 pixels")  # right 1, right + B 1, left -2 here
+    assert all(0 < abs(dx) * mario.OBS_SIZE / 256 < 1 for dx in moved.values())
+
+
 @pytest.fixture(scope="module")
 def random_play(env):
     """1000 random transitions to train D or M on, and 200 fresh ones to test them on."""
