@@ -854,7 +854,9 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, errors, resumed):
     try:
         runner.init_worker()
         env = make_env(args)
-        local = {"model": ActorCritic(run.reward == "curiosity"), "d": TransitionNet(1)}
+        local = {"model": ActorCritic(run.reward == "curiosity")}  # the shared nets' copies, to snapshot into
+        if "d" in nets:
+            local["d"] = TransitionNet(1)
         evaluations = Evaluations(args, run, counter, stats, resumed)
         for step in evaluations.steps():
             while counter.value < step and not stop.is_set():
@@ -902,10 +904,10 @@ class Evaluations:
         agent steps and the interval's sums at this moment."""
         self.snapshot_step = self.counter.value
         self.now = time.time()
-        self.modules = {name: local[name] for name in nets}
+        self.modules = local
         self.adam = {}
         for name, (net, state) in nets.items():
-            self.modules[name].load_state_dict(net.state_dict())
+            local[name].load_state_dict(net.state_dict())
             self.adam[name] = [{k: v.clone() for k, v in s.items()} for s in state]
         with self.stats.get_lock():
             sums = dict(zip(STATS, self.stats[:]))
