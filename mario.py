@@ -947,9 +947,8 @@ def expert_transitions(args):
 
 
 class TransitionNet(nn.Module):
-    """The conv head over a transition's 5 frames as channels (or a state's 4), then 256 ReLU units:
-    GAIfO's D (one output, the logit of "an expert transition"), BCO's inverse model M or its policy (the
-    14 actions' logits)."""
+    """The conv head over a transition's 5 frames as channels (or a state's 4), 256 ReLU units: GAIfO's D
+    (one output: the logit of "an expert transition"), BCO's inverse model M or policy (14 action logits)."""
 
     def __init__(self, outputs, channels=STACK + 1):
         super().__init__()
@@ -964,17 +963,19 @@ BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 8.8
 
 
 def train_bco(args, run, bar=None):
-    """BCO(alpha), in one process: eval_every steps of uniformly random actions, then at each evaluation M
-    is fitted on the agent's own recent transitions, labels the expert's transitions with its likeliest
-    action, and the policy is cloned from them and scored as every curve is (greedy_episode); the next
-    eval_every steps are its own play, its action drawn from its softmax. The networks go on from their
-    last fit: model_epochs epochs the first time, 2 after. total_timesteps counts the steps played."""
+    """BCO(alpha), in one process: eval_every steps of random actions; at each evaluation M, fitted on the
+    agent's recent transitions (model_epochs epochs, then 2), labels the expert's, the policy is cloned from
+    them and scored (greedy_episode); then eval_every steps of its own play, drawn from its softmax."""
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     expert = expert_transitions(args)
-    inverse, policy = TransitionNet(len(ACTIONS)), TransitionNet(len(ACTIONS), channels=STACK)
-    player = lambda obs, hc: (policy(obs), None, None)  # the policy, called as ActorCritic is (no LSTM)
-    env, eval_env = make_env(args), make_env(args)
+    inverse = TransitionNet(len(ACTIONS))
+    policy = TransitionNet(len(ACTIONS), channels=STACK)
+
+    def player(obs, hc):  # the policy, called as ActorCritic is (no LSTM)
+        return policy(obs), None, None
+
+    env = make_env(args)
     obs, _ = env.reset()
     own = deque(maxlen=BCO_MEMORY)  # (transition, action)
     log = runner.MetricsLog(run.out, ["step", "score", "flag"])
@@ -983,15 +984,17 @@ def train_bco(args, run, bar=None):
         if step in evaluations:
             if step > 0:
                 epochs = args.model_epochs if step <= args.eval_every else 2
-                x, y = torch.stack([t for t, _ in own]), torch.as_tensor([a for _, a in own])
+                x = torch.stack([t for t, _ in own])
+                y = torch.as_tensor([a for _, a in own])
                 common.fit(inverse, x, y, epochs, batch_size=64, seed=step, desc="BCO inverse model",
                            loss_fn=F.cross_entropy)
                 with torch.no_grad():
                     labels = torch.cat([inverse(batch).argmax(1) for batch in expert.split(512)])
                 common.fit(policy, expert[:, :STACK], labels, epochs, batch_size=64, seed=step,
                            desc="BCO policy", loss_fn=F.cross_entropy)
-            x_reached, flag = greedy_episode(eval_env, player)
+            x_reached, flag = greedy_episode(env, player)  # then its own play starts the level again
             log.log(step=step, score=float(x_reached), flag=int(flag))
+            obs, _ = env.reset()
         if step == args.total_timesteps:
             break
         if step < args.eval_every:  # before the first fit: uniformly random actions
@@ -1008,7 +1011,6 @@ def train_bco(args, run, bar=None):
     env.close()
     if args.job.gif:
         save_gif(player, args, Path(run.out) / "policy.gif")
-    eval_env.close()
     log.finish()
 
 
