@@ -1091,7 +1091,7 @@ def main(args):
         if len(steps) > 1
     ]
     text += (f"\nFirst evaluation step at which the greedy policy survives {half:.0f} steps or more:\n\n"
-             "| curve | mean of seeds | each seed |\n|---|---|---|\n" + "\n".join(speed) + "\n")
+             "| curve | the mean curve | each seed |\n|---|---|---|\n" + "\n".join(speed) + "\n")
     common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
