@@ -15,11 +15,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, get_args
 
+# torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
+# other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
+# "Threads"). Read when torch and numpy load: set first.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import gymnasium as gym
 import numpy as np
-# torch's OpenMP threads sleep while they wait, not spin: beside other work the model fits stay fast,
-# and no number changes (benchmarks/README.md, "Threads"). Read when torch loads: set first.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 import torch.nn as nn
 import torch.nn.functional as F

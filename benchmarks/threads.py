@@ -3,7 +3,7 @@ on every core, with 1 thread and with one a CPU (torch's default wait policy, an
 
     python benchmarks/threads.py                  # every step: about 12 min on 2 cores
     python benchmarks/threads.py reacher_fit      # some of them: reacher_fit mover_fit flappy_fit mario_fit
-                                                  # reacher_rl mover_rl flappy_rl
+                                                  # reacher_rl mover_rl flappy_rl flappy_resize
 
 Each measurement is a fresh process (OpenMP reads its wait policy when torch is loaded). A fit is timed
 from its first epoch to its last (its data made and cached first, untimed); "weights" is a digest of the
@@ -12,6 +12,8 @@ hand-crafted curve for one evaluation interval in one thread, as every run has (
 one BLAS thread for numpy: runner.one_blas_thread_per_child). The busy machine: one Python busy loop per
 CPU of this process (runner.cpus()), started before the step and stopped after it: two processes per
 core. A script's own runs sleep while they wait (the OMP_WAIT_POLICY it sets); "default" is torch's.
+flappy_resize: Flappy Bird frames made 80 x 80 gray (common.gray_resize, two matrix products in numpy),
+with numpy's BLAS (OpenBLAS) on 1 thread and on one a CPU; every script sets it to one before numpy loads.
 """
 
 import hashlib
@@ -28,6 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 FITS = ["reacher_fit", "mover_fit", "flappy_fit", "mario_fit"]
 RL = ["reacher_rl", "mover_rl", "flappy_rl"]
+RESIZE = ["flappy_resize"]
 
 
 def fit(task):
@@ -94,13 +97,32 @@ def rl(task):
         return seconds, hashlib.md5((Path(tmp) / "metrics.csv").read_bytes()).hexdigest()[:10]
 
 
+def resize(task):
+    """(seconds, digest) of 500 Flappy Bird frames (50 different ones) made 80 x 80 gray."""
+    import numpy as np
+
+    import common
+    import flappy
+
+    env, rng, frames = flappy.FlappyBirdEnv(), np.random.default_rng(0), []
+    env.reset(seed=0)
+    while len(frames) < 50:
+        frames.append(env.render())
+        if env.step(int(rng.random() < 0.15))[2]:
+            env.reset()
+    start = time.perf_counter()
+    gray = [common.gray_resize(frames[i % 50], flappy.OBS_SIZE) for i in range(500)]
+    seconds = time.perf_counter() - start
+    return seconds, hashlib.md5(b"".join(g.tobytes() for g in gray)).hexdigest()[:10]
+
+
 def child(task, threads):
     sys.path.insert(0, str(ROOT))
     os.chdir(ROOT)
     import torch
 
     torch.set_num_threads(threads)
-    seconds, digest = fit(task) if task in FITS else rl(task)
+    seconds, digest = fit(task) if task in FITS else resize(task) if task in RESIZE else rl(task)
     print(json.dumps({"seconds": seconds, "digest": digest}))
 
 
@@ -117,6 +139,8 @@ def measure(task, threads, policy, busy):
         env["OMP_WAIT_POLICY"] = policy
     if task in RL:  # as every run's worker has them (runner.one_blas_thread_per_child): numpy's BLAS too
         env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if task in RESIZE:  # here the thread count is numpy's BLAS's
+        env["OPENBLAS_NUM_THREADS"] = str(threads)
     hogs = [mp.Process(target=busy_loop, daemon=True) for _ in range(cpus() if busy else 0)]
     for hog in hogs:
         hog.start()
@@ -143,7 +167,8 @@ def main(tasks):
     print("| step | threads | wait policy | idle, s | busy, s | busy / idle | weights or metrics |")
     print("|---|---|---|---|---|---|---|")
     for task in tasks:
-        configs = [(1, "")] if task in RL else [(1, ""), (n, ""), (n, "PASSIVE")]
+        configs = [(1, "")] if task in RL else [(1, ""), (n, "")] if task in RESIZE else [
+            (1, ""), (n, ""), (n, "PASSIVE")]
         for threads, policy in configs:
             idle = measure(task, threads, policy, busy=False)
             busy = measure(task, threads, policy, busy=True)
@@ -157,7 +182,7 @@ if __name__ == "__main__":
     if sys.argv[1:2] == ["--child"]:
         child(sys.argv[2], int(sys.argv[3]))
     else:
-        unknown = set(sys.argv[1:]) - set(FITS + RL)
+        unknown = set(sys.argv[1:]) - set(FITS + RL + RESIZE)
         if unknown:
-            raise SystemExit(f"unknown step(s) {sorted(unknown)}: choose from {' '.join(FITS + RL)}")
-        main(sys.argv[1:] or FITS + RL)
+            raise SystemExit(f"unknown step(s) {sorted(unknown)}: choose from {' '.join(FITS + RL + RESIZE)}")
+        main(sys.argv[1:] or FITS + RL + RESIZE)

@@ -4,8 +4,10 @@ import sys
 from pathlib import Path
 
 # two test files run at once on two cores, and a script's torch threads busy-wait for the other's
-# (benchmarks/threads.py): they sleep instead, which changes no number. Read when torch loads: first.
+# (benchmarks/threads.py): they sleep instead, and numpy's BLAS keeps to one thread (the scripts do the
+# same), which changes no number. Read when torch and numpy load: first.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
