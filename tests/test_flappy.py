@@ -290,24 +290,21 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
 
 @pytest.mark.slow
 def test_end_to_end_tiny_run(repo_root, tmp_path):
-    """Three curves, two workers, GIFs, and a finished run reused (every curve: the smoke test)."""
-    curves = ["bc", "game", "proposed"]
+    """Two curves, two workers and GIFs (every curve: the smoke test; a finished run reused: Reacher's)."""
+    curves = ["game", "proposed"]
     argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
             "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2",
-            "--model-epochs", "1", "--bc-epochs", "1", "--workers", "2", "--batch-size", "8"]
+            "--model-epochs", "1", "--workers", "2", "--batch-size", "8"]
     out = run_cli(*argv, "--rewards", *curves, "--gif", cwd=repo_root)
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "flappy"
     for name in curves:
         metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
-        if name != "bc":  # every other frame of one episode, half size
-            frames, size = gif_frames(exp / name / "seed1" / "policy.gif")
-            assert 1 <= frames <= 76 and size == (flappy.WIDTH // 2, flappy.HEIGHT // 2)
+        assert len(metrics["step"]) == 2 and (metrics["score"] >= 1).all()
+        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # every other frame of one episode,
+        assert 1 <= frames <= 76 and size == (flappy.WIDTH // 2, flappy.HEIGHT // 2)  # half size
     assert (exp / "figure.png").stat().st_size > 10_000
     assert "proposed, next bird position (13)" in (exp / "summary.md").read_text()
-    again = run_cli(*argv, "--rewards", "game", cwd=repo_root)
-    assert again.returncode == 0 and "reused" in again.stdout
 
 
 def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
