@@ -11,7 +11,8 @@ import pytest
 import runner
 
 pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
-from test_reacher import run_cli, session_alive
+from test_reacher import run_cli
+from test_reacher_runs import session_alive
 
 
 CLUSTER = ["--rewards", "dense", "--seeds", "1", "2", "--n-demos", "5", "--eval-episodes", "1",

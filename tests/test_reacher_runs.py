@@ -1,0 +1,178 @@
+"""Reacher's runs end to end: the same seed, stopped and resumed, damaged files, the command line with two
+workers, interrupted (a file of its own so that pytest-xdist can give these slow tests and test_reacher.py's
+to different cores)."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import common
+import runner
+from conftest import gif_frames
+import reacher
+from test_reacher import run_cli
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fast", [False, True])
+def test_same_seed_gives_identical_metrics(tmp_path, fast):
+    args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
+                   episode_len=100, job=runner.RunOptions(fast=fast))
+    for out in ("a", "b"):
+        reacher.train_run(args, runner.Run("dense", 3, str(tmp_path / out)))
+    a, b = ((tmp_path / out / "metrics.csv").read_bytes() for out in ("a", "b"))
+    assert a == b and len(a.splitlines()) == 3  # byte-identical: the wall-clock sps is in timing.csv
+
+
+@pytest.mark.slow
+def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
+    args = replace(reacher.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
+                   episode_len=120)
+    assert assert_resumes_identically(reacher.train_run, args, "dense", tmp_path) == [360, 600]
+
+
+@pytest.mark.slow
+def test_a_stopped_gaifo_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
+    """GAIfO's D, its Adam and the expert batches it drew come back with the rest."""
+    args = replace(reacher.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
+                   episode_len=120)
+    common.save_npz(tmp_path / "demos.npz", states=reacher.generate_demos(args, episodes=5)[0])
+    demos = str(tmp_path / "demos.npz")
+    assert assert_resumes_identically(reacher.train_run, args, "gaifo", tmp_path, model=demos) == [360, 600]
+
+
+DAMAGE_ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
+                      episode_len=120)
+
+
+@pytest.fixture(scope="module")
+def whole_and_stopped(tmp_path_factory):
+    """A run never stopped, and the same run stopped as a kill would, right after its first checkpoint."""
+    tmp = tmp_path_factory.mktemp("damage")
+    whole = runner.Run("dense", 3, str(tmp / "whole"))
+    stopped = runner.Run("dense", 3, str(tmp / "stopped"))
+    reacher.train_run(DAMAGE_ARGS, whole)
+    with pytest.MonkeyPatch.context() as patch:
+        saved = common.save_torch
+
+        def save_then_stop(path, obj):
+            saved(path, obj)
+            if Path(path).name == "checkpoint.pt":
+                raise KeyboardInterrupt
+
+        patch.setattr(common, "save_torch", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            reacher.train_run(DAMAGE_ARGS, stopped)
+    return Path(whole.out), Path(stopped.out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage, message", [
+    (b"", "its replay memory cannot be read"),
+    (b"PK\x03\x04 not a zip", "its replay memory cannot be read"),
+    ("misfit", "its replay memory cannot be read"),
+    ("deleted", "one is missing"),
+    ("junk row", "holds a damaged one"),
+    ("lost row", "lost rows of its checkpoint"),
+])
+def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(whole_and_stopped, tmp_path, capsys, damage,
+                                                                     message):
+    """A replay file cut short, garbage, holding arrays of another shape or deleted, or metrics.partial.csv
+    with a row damaged or lost: the run says so in one line and starts anew, to the metrics.csv of a run
+    never stopped (no traceback on every rerun, no rows silently changed or missing)."""
+    whole, stopped_once = whole_and_stopped
+    shutil.copytree(stopped_once, tmp_path / "stopped")  # each damage to a copy of the one stopped run
+    stopped = runner.Run("dense", 3, str(tmp_path / "stopped"))
+    (replay,) = (Path(stopped.out) / "replay").glob("*.npz")
+    rows = Path(stopped.out) / "metrics.partial.csv"
+    if damage == "misfit":  # a readable file whose arrays do not fit the memory
+        common.save_npz(replay, slots=np.arange(3), obs=np.zeros((3, 2), np.float32))
+    elif damage == "deleted":
+        replay.unlink()
+    elif damage in ("junk row", "lost row"):
+        header = rows.read_text().splitlines()[0]  # the checkpoint's one row: damaged, or lost
+        rows.write_text(header + ("\nstep,junk\n" if damage == "junk row" else "\n"))
+    else:
+        replay.write_bytes(damage)
+    capsys.readouterr()
+    reacher.train_run(DAMAGE_ARGS, stopped)
+    assert message in capsys.readouterr().out
+    assert (Path(stopped.out) / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_end_to_end_tiny_run(repo_root, tmp_path):
+    """Three curves, two workers, GIFs, and a finished run reused (every curve: the smoke test)."""
+    curves = ["dense", "proposed", "gaifo"]
+    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
+            "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20",
+            "--model-epochs", "1", "--workers", "2"]
+    out = run_cli(*argv, "--rewards", *curves, "--gif", cwd=repo_root)
+    assert out.returncode == 0, out.stderr[-2000:]
+    exp = tmp_path / "reacher"
+    for name in curves:
+        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        assert len(metrics["step"]) == 2 and np.isfinite(metrics["score"]).all()
+    assert (exp / "figure.png").stat().st_size > 10_000
+    frames, size = gif_frames(exp / "proposed" / "seed1" / "policy.gif")  # every other step of 100 (pillow
+    assert 2 <= frames <= 50 and size == (200, 200)  # merges a frame equal to the one before it)
+    assert "proposed (8)" in (exp / "summary.md").read_text()
+    header = (exp / "proposed" / "seed1" / "metrics.csv").read_text().splitlines()[0]
+    assert header.split(",")[4:8] == ["reward_mean", "critic_loss", "actor_loss", "q_mean"]
+    again = run_cli(*argv, "--rewards", "dense", cwd=repo_root)  # finished runs are reused, not retrained
+    assert again.returncode == 0 and "reused" in again.stdout
+
+
+def session_alive(sid):
+    """Is any process of session `sid` still running (the run's workers included)?"""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            return True
+    return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+@pytest.mark.parametrize("sig, presses", [(signal.SIGINT, 1), (signal.SIGINT, 2), (signal.SIGTERM, 1),
+                                          (signal.SIGKILL, 1)])
+def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tmp_path, sig, presses):
+    """Ctrl-C (the whole group; once, or twice quickly), kill, and kill -9 of the main process only (what
+    the OOM killer does): no process of the run survives it, and no unfinished run looks finished."""
+    argv = ["--run-dir", str(tmp_path), "--rewards", "dense", "sparse", "--total-timesteps", "50000",
+            "--eval-every", "200", "--eval-episodes", "1", "--episode-len", "100", "--n-demos", "5",
+            "--workers", "2"]
+    proc = subprocess.Popen([sys.executable, "reacher.py", *argv], cwd=repo_root, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while len(list(tmp_path.glob("reacher/*/seed1/metrics.partial.csv"))) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    if sig == signal.SIGINT:
+        for press in range(presses):
+            os.killpg(proc.pid, sig)  # Ctrl-C hits the whole group
+            time.sleep(0.2)
+    else:
+        proc.send_signal(sig)  # the main process only
+    _, err = proc.communicate(timeout=60)
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+    else:
+        assert proc.returncode == 1 and "interrupted" in err and "Traceback" not in err
+    deadline = time.time() + 10  # the workers die with their parent (PR_SET_PDEATHSIG)
+    while session_alive(proc.pid) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not session_alive(proc.pid)
+    for name in ("dense", "sparse"):
+        assert not (tmp_path / "reacher" / name / "seed1" / "metrics.csv").exists()
