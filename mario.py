@@ -1104,8 +1104,12 @@ def save_gif(ac, args, path, seconds=60):
 def prepare_reward(args, cache, exp_dir):
     """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
     and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the models each curve reads
-    with their constants, and the videos' report."""
+    with their constants, and the videos' report. Without a curve that reads theta' (proposed, contrast),
+    neither it nor the analysis is made: GAIfO and BCO read the videos alone."""
     demos, demo_key, report, demo_file = expert_data(args, cache)
+    models = {name: dict(model=demo_file) for name in ("gaifo", "bco")}  # the videos, for config.json
+    if not {"proposed", "contrast"} & set(args.rewards) and not args.job.plot_reward:
+        return models, report
     path = train_internal_model(args, cache, demos, demo_key)
     reference = train_reference(args, cache, demos) if "contrast" in args.rewards else None
     names = [path.name, reference.name if reference else ""]
@@ -1118,8 +1122,7 @@ def prepare_reward(args, cache, exp_dir):
         picture = exp_dir / "reward_series.png"
         results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
-    models = {"proposed": dict(model=path, zeta=results["zeta"])}  # what each curve's reward reads
-    models.update({name: dict(model=demo_file) for name in ("gaifo", "bco")})  # the videos, for config.json
+    models["proposed"] = dict(model=path, zeta=results["zeta"])  # what each curve's reward reads
     if reference:
         models["contrast"] = dict(model=path, reference=reference, sigma2=results["sigma2"])
     return models, report

@@ -98,6 +98,20 @@ def test_videos_of_another_size_are_usable_and_bad_ones_refused(tmp_path):
         mario.expert_data(replace(args, demos=str(tmp_path / "black.npz")), tmp_path)
 
 
+def test_curves_that_read_no_internal_model_train_none_and_analyse_nothing(tmp_path, monkeypatch):
+    """Delta position, GAIfO and BCO read the game or the videos: no 3D-CNN for them (minutes on a CPU)."""
+    videos = tmp_path / "videos.npz"
+    monkeypatch.setattr(mario, "expert_data", lambda args, cache: ([], "key", [{"x": 3161}], videos))
+    monkeypatch.setattr(mario, "train_internal_model", lambda *a: pytest.fail("theta' was trained"))
+    monkeypatch.setattr(mario, "train_reference", lambda *a: pytest.fail("theta_0 was trained"))
+    args = replace(mario.Args(), rewards=("position", "gaifo", "bco"))
+    models, report = mario.prepare_reward(args, tmp_path / "cache", tmp_path)
+    assert models == {"gaifo": {"model": videos}, "bco": {"model": videos}} and report == [{"x": 3161}]
+    assert not list(tmp_path.iterdir())  # no reward_analysis.md
+    with pytest.raises(pytest.fail.Exception, match="theta' was trained"):  # a curve that reads it does
+        mario.prepare_reward(replace(args, rewards=("position", "proposed")), tmp_path / "cache", tmp_path)
+
+
 @pytest.mark.slow
 def test_cli_rejects_bad_values(repo_root, tmp_path):
     for argv, message in ((["--rewards", "nope"], "'nope'"), (["--demo-skip", "0"], "at least 1")):
