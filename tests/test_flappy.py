@@ -186,8 +186,11 @@ def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
 
 @pytest.fixture(scope="module")
 def small_model(tmp_path_factory):
+    """theta (and the contrast's theta_0) on 5 expert videos of 400 steps, 5 epochs each: with 10 the
+    margins were wider (never flapping's contrast -0.012, at 5 epochs -0.033, the bound 0.05) and the fits
+    took 24 s more."""
     cache = tmp_path_factory.mktemp("cache")
-    args = replace(flappy.Args(), n_demos=5, episode_len=400, model_epochs=10)
+    args = replace(flappy.Args(), n_demos=5, episode_len=400, model_epochs=5)
     demos, key = flappy.expert_data(args, cache)
     path = flappy.train_models(args, cache, demos, key, {"proposed"})["proposed"]["model"]
     return args, demos, flappy.load_internal_model(path), cache, path
