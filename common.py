@@ -427,3 +427,14 @@ class GAIfO:
         loss.backward()
         self.opt.step()
         return loss.detach()
+
+    def relabel(self, *transition, rng):
+        """A replayed batch's reward from the current D, then D's step on that batch (an off-policy learner's
+        form, Discriminator-Actor-Critic's)."""
+        reward = self.reward(*transition)
+        self.update(transition, rng)
+        return reward
+
+    def modules(self):
+        """What a run's checkpoint saves of it: D and its Adam."""
+        return dict(d=self.d, d_opt=self.opt)

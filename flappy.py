@@ -5,6 +5,13 @@ Reward Shaping", Section "Flappy Bird" and its figure "Performance for Flappy Bi
 `python flappy.py` generates 10 expert videos, trains the internal model on them, then
 trains DQN on the game reward and on the proposed reward, and behaviour cloning, and
 writes runs/flappy/figure.png and runs/flappy/summary.md. docs/flappy.md explains the curves.
+
+How this file runs (its sections are in this order): 1. `main`: the expert's videos, frames
+only (`expert_data`); 2. `train_models`: Algorithm 1, step 1, theta' from the frames to the
+bird's next height (cached); 3. `runner.run_curves` -> `train_curve` for each (curve, seed)
+-> `train_run`: step 2, DQN on the reward r_t of `ShapedReward` (equations (12), (13));
+4. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the reward
+analysis and series, GAIfO, BCO and the GIF.
 """
 
 import copy
@@ -506,7 +513,7 @@ def train_models(args, cache, demos, demo_key, needed):
     reads, as runner.Run's fields}; behaviour cloning's is the demos' cache file (each of its runs trains
     its policy: train_bc)."""
     demo_file = cache / f"demos80_{demo_key}.npz"  # BC and the state-only peers read the demos themselves
-    models = {name: dict(model=demo_file) for name in ("bc", "gaifo", "bco")}
+    inputs = {name: dict(model_file=demo_file) for name in ("bc", "gaifo", "bco")}
     held_out = 1 if len(demos["frames"]) > 1 else 0
     train = slice(0, len(demos["frames"]) - held_out)
     test = slice(-1, None) if held_out else train
@@ -517,10 +524,10 @@ def train_models(args, cache, demos, demo_key, needed):
         e = bird_errors(load_internal_model(theta), demos["frames"][test], demos["heights"][test])
         print(f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % "
               f"{np.quantile(e, 0.9) * HEIGHT:.2f} px (sigma = {args.sigma * HEIGHT:.1f} px)")
-        models["proposed"] = dict(model=theta)
+        inputs["proposed"] = dict(model_file=theta)
     if "contrast" in needed:
-        models["contrast"] = train_reference(args, cache, demos, models["proposed"]["model"])
-    return models
+        inputs["contrast"] = train_reference(args, cache, demos, theta)  # ours: Beyond the paper
+    return inputs
 
 
 def train_theta(args, frames, heights, name="internal model", stats=None):
@@ -534,64 +541,14 @@ def train_theta(args, frames, heights, name="internal model", stats=None):
     y = (y - init["mean"]) / init["std"]
     return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs, batch_size=64)
 
-
 def load_internal_model(path):
     """theta' (or theta_0) from its file (common.model_file)."""
     return common.load_model(path, InternalModel)
-
 
 def bird_errors(model, frames, heights):
     """e = |y_{t+1} - theta'(s_t)| along each video, in fractions of the screen height."""
     x = np.concatenate([stack(f)[:-1] for f in frames])
     return np.abs(model.predict(x) - np.concatenate([h[1:] for h in heights]))
-
-
-def train_reference(args, cache, demos, theta_path):
-    """theta_0 of the contrast curve: theta's network, input (4 frames), target (the bird's next
-    height found by image processing), statistics and training, on videos of uniformly random
-    flapping, as many transitions as theta had. sigma^2 from theta's errors on the held-out video
-    (common.contrast_sigma2)."""
-    theta = load_internal_model(theta_path)
-    n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
-    key = runner.config_hash("contrast_theta0", args.model_epochs, n_transitions, args.episode_len)
-    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
-                         lambda: train_theta0(args, cache, n_transitions, theta))
-    sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
-    print(
-        f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "
-        "held-out video)"
-    )
-    return dict(model=theta_path, reference=path, sigma2=sigma2)
-
-
-def train_theta0(args, cache, n_transitions, theta):
-    """theta_0 on videos of random flapping (random_videos), with theta's statistics."""
-    random_key = runner.config_hash("random", n_transitions, args.episode_len)
-    path = runner.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
-    random_play = read_cached_videos(path)
-    stats = dict(mean=float(theta.mean), std=float(theta.std))
-    return train_theta(args, random_play["frames"], random_play["heights"], "contrast theta_0", stats)
-
-
-def random_videos(args, n_transitions):
-    """Gray frames and the heights found in them, of uniformly random flapping: cached like the demos."""
-    videos = play_videos(args, n_transitions, seed=54321, flap_probability=0.5)
-    return video_file(*process_videos(videos, source="random flapping"))
-
-
-class QNetwork(nn.Module):
-    """Three conv and two FC layers, ReLU (paper; the sizes of Keras-FlappyBird's network).
-    Also the behaviour-cloning classifier (its two outputs are then the action logits)."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(STACK, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
-                                 nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * 6 * 6, 512),
-                                 nn.ReLU(), nn.Linear(512, 2))
-
-    def forward(self, obs):  # uint8 (N, 4, 80, 80): frames stay uint8 until here
-        return self.net(obs.float() / 255.0)
-
 
 def train_bc(demos, args, seed):
     """Behaviour cloning: the Q-network's layers as a flap/no-flap classifier on the demos' (frames, action)
@@ -652,117 +609,33 @@ class ShapedReward(gym.Wrapper):
         return float(common.gaussian_reward(e ** 2 if self.args.squared_error else e, self.args.sigma))
 
 
-def make_env(args, run=None, gaifo=None):
-    """The game; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded, or
-    GAIfO's D) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+def make_env(args, run=None, learnt=None):
+    """The game; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded, or the
+    reward `learnt` during the run: GAIfO's D) and the episode returns (RecordEpisodeStatistics)."""
     env = gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
     if run is None:
         return env
-    model = gaifo  # GAIfO's D, trained during the run; the other curves' models are fixed
-    if run.model and gaifo is None:
-        model = load_internal_model(run.model)
-    reference = load_internal_model(run.reference) if run.reference else None
+    model, reference = runner.reward_models(run, load_internal_model, learnt)
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
-    return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
-
-
-def analyse_rewards(args, demos, models, exp_dir, seed=30_000):
-    """What each internal-model reward of this command pays: on the held-out expert video, on
-    fresh videos of uniformly random flapping and of never flapping (as many transitions).
-    Writes reward_analysis.md; returns its rows' numbers."""
-    n = len(demos["frames"][-1]) - 1
-    sets = [(demos["frames"][-1:], demos["heights"][-1:])]
-    for k, p in enumerate((0.5, 0.0)):
-        frames, heights, _ = process_videos(play_videos(args, n, seed + 1000 * k, p), source="analysis")
-        sets.append((frames, heights))
-    rewards = {}
-    if "proposed" in models:
-        e = [bird_errors(load_internal_model(models["proposed"]["model"]), *s) for s in sets]
-        trained = ", as trained" if args.squared_error else ""
-        rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
-            common.gaussian_reward(v ** 2, args.sigma) for v in e]
-        trained = "" if args.squared_error else ", as trained"
-        rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2){trained}"] = [
-            common.gaussian_reward(v, args.sigma) for v in e]
-    if "contrast" in models:
-        contrast = models["contrast"]
-        e = [bird_errors(load_internal_model(contrast["model"]), *s) for s in sets]
-        e0 = [bird_errors(load_internal_model(contrast["reference"]), *s) for s in sets]
-        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
-    if not rewards:
-        return {}
-    text = (
-        f"# Flappy Bird: what each internal-model reward pays\n\nThe held-out expert video ({n} "
-        "transitions), "
-        "and as many transitions of fresh videos of uniformly random flapping and of never flapping; "
-        "reward per "
-        "transition, errors on the bird's height found in the frames.\n\n"
-        + common.ranking_table(rewards, nothing="never flap")
-        + "\n"
-    )
-    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
-    print(text)
-    return rewards
-
-
-def reward_series(args, models, exp_dir, seed=50_000, steps=300):
-    """What each internal-model reward pays for flapping and for not flapping, step by step along a
-    fresh expert episode (seed never in the demos), the expert's choice marked: reward_series.png.
-    Returns {label: (reward of flap (steps,), of no flap (steps,), the expert's actions (steps,))}."""
-    import matplotlib.pyplot as plt
-
-    curves = {}
-    if "proposed" in models:
-        model = load_internal_model(models["proposed"]["model"])
-        curves[f"{LABELS['proposed']}, as trained"] = ShapedReward(FlappyBirdEnv(), "proposed", args, model)
-        if args.squared_error:
-            printed = replace(args, squared_error=False)
-            curves[f"{LABELS['proposed']}, as printed (of e, not e^2)"] = ShapedReward(
-                FlappyBirdEnv(), "proposed", printed, model)
-    if "contrast" in models:
-        contrast = models["contrast"]
-        theta, theta0 = (load_internal_model(contrast[k]) for k in ("model", "reference"))
-        curves["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
-            FlappyBirdEnv(), "contrast", args, theta, theta0, sigma2=contrast["sigma2"])
-    env = FlappyBirdEnv()
-    expert = LookAheadExpert()
-    obs, _ = env.reset(seed=seed)
-    series = {label: np.zeros((2, steps)) for label in curves}
-    actions = np.zeros(steps, int)
-    for t in range(steps):
-        actions[t] = expert(env)
-        for a in (0, 1):  # the next frame of each action, from a copy of the game
-            other = copy.deepcopy(env)
-            other.step(a)
-            for label, shaped in curves.items():
-                series[label][a, t] = shaped.model_reward(obs, other.render())
-        obs, _, crashed, _, _ = env.step(actions[t])
-        if crashed:  # the expert looks ahead: it does not, in practice
-            steps = t + 1
-            break
-    actions = actions[:steps]
-    series = {label: rewards[:, :steps] for label, rewards in series.items()}
-    fig, axes = plt.subplots(len(curves), 1, figsize=(10, 2.4 * len(curves)), squeeze=False, sharex=True)
-    for ax, (label, (no_flap, flap)) in zip(axes[:, 0], series.items()):
-        ax.plot(flap, color="tab:orange", lw=1, label="flap")
-        ax.plot(no_flap, color="tab:blue", lw=1, label="no flap")
-        chosen = np.where(actions == 1, flap, no_flap)
-        better = (chosen >= np.where(actions == 1, no_flap, flap)).mean()
-        ax.plot(np.arange(steps), chosen, "k.", ms=2, label="the expert's choice")
-        ax.set_title(f"{label}: the expert's choice earns at least the other's in {better:.0%} of the steps",
-                     fontsize=9)
-        ax.legend(fontsize=7, loc="lower right")
-    axes[-1, 0].set_xlabel(f"step of a fresh expert episode (seed {seed})")
-    fig.tight_layout()
-    path = Path(exp_dir) / "reward_series.png"
-    common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
-    plt.close(fig)
-    return {label: (flap, no_flap, actions) for label, (no_flap, flap) in series.items()}
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 # ---------------------------------------------------------------------------
 # RL: DQN (Mnih et al. 2015) with a target network and epsilon-greedy exploration
 # ---------------------------------------------------------------------------
+class QNetwork(nn.Module):
+    """Three conv and two FC layers, ReLU (paper; the sizes of Keras-FlappyBird's network).
+    Also the behaviour-cloning classifier (its two outputs are then the action logits)."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(STACK, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
+                                 nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * 6 * 6, 512),
+                                 nn.ReLU(), nn.Linear(512, 2))
+
+    def forward(self, obs):  # uint8 (N, 4, 80, 80): frames stay uint8 until here
+        return self.net(obs.float() / 255.0)
+
 class FrameReplay:
     """Replay memory that stores each 80x80 frame once, uint8 (6.4 kB a step, not 4 x 2 x 6.4):
     slot i holds a frame, its step in the episode, and the transition that leaves it.
@@ -819,14 +692,313 @@ class FrameReplay:
                       self.dones[idx])
         ]
 
+def epsilon(args, step):
+    span = args.exploration_fraction * args.total_timesteps
+    return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
+
+def q_networks(args, device):
+    """The Q-network, its target network (a copy) and the Q-network's Adam: its foreach form, the arithmetic
+    of torch's CPU default (one tensor at a time) bit for bit (tested), with less overhead per step; with
+    --fast, channels-last weights (oneDNN's convolutions are faster on them) and fused Adam (one pass over
+    each tensor a step, other rounding)."""
+    q_network = QNetwork().to(device)
+    target_network = QNetwork().to(device)
+    target_network.load_state_dict(q_network.state_dict())
+    if args.job.fast:
+        q_network.to(memory_format=torch.channels_last)
+        target_network.to(memory_format=torch.channels_last)
+    kind = {"fused": True} if args.job.fast else {"foreach": True}
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, **kind)
+    return q_network, target_network, optimizer
+
+METRICS = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
+
+
+def train_run(args, run, learnt_reward=None):
+    """Step 2 of Algorithm 1 for one (reward, seed) run: DQN on the run's reward r_t (make_env), a greedy
+    evaluation every eval_every steps. learnt_reward(args, run, device): for a reward that is learnt during
+    the run (gaifo_for, Beyond the paper), that reward: the env pays it, each replayed batch is paid anew."""
+    device = runner.pick_device(args.job.device)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    learnt = learnt_reward(args, run, device) if learnt_reward else None
+    env = make_env(args, run, learnt)
+    env.action_space.seed(run.seed)
+    q_network, target_network, optimizer = q_networks(args, device)
+    rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
+    # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
+    log = runner.RunLog(run.out, METRICS, ["td_loss", "q_mean"], args.eval_every, env, rb,
+                        q_network=q_network, target_network=target_network, optimizer=optimizer, rng=rng,
+                        **(learnt.modules() if learnt else {}))
+
+    obs, _ = env.reset(seed=run.seed)
+    rb.start(obs)
+    obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint (rb has obs)
+    for global_step in range(start, args.total_timesteps):
+        eps = epsilon(args, global_step)
+        if rng.random() < eps:
+            action = int(env.action_space.sample())
+        else:
+            with torch.no_grad():
+                action = int(q_network(torch.as_tensor(obs, device=device)[None]).argmax(1)[0])
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        rb.add(action, reward, next_obs, terminated)  # truncation bootstraps: only terminations are "done"
+        log.step(reward, info)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = log.reset(env)  # env.reset()
+            rb.start(obs)
+
+        if global_step >= max(args.learning_starts, 4 * STACK) and global_step % args.train_frequency == 0:
+            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            if learnt:  # the batch paid by the current learnt reward, which then learns from the batch
+                b_rew = learnt.relabel(transition(b_obs, b_next), rng=rng)
+            with torch.no_grad():
+                target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).max(1).values
+            q = q_network(b_obs).gather(1, b_act[:, None])[:, 0]
+            loss = F.mse_loss(q, target)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            log.update(loss, q.mean())
+        if global_step % args.target_update == 0:
+            target_network.load_state_dict(q_network.state_dict())
+
+        if (global_step + 1) % args.eval_every == 0:
+            score, pipes = evaluate(q_network, args, device)
+            log.log(global_step + 1, score=score, pipes=pipes, epsilon=eps)
+        log.save_if_due(global_step + 1)  # run plumbing: a checkpoint at the first episode start after a row
+    if args.job.gif:
+        save_gif(q_network, args, device, Path(run.out) / "policy.gif")
+    log.finish()
+
+
+EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
+def evaluate(policy, args, device, episodes=None):
+    """Greedy policy on fixed-seed episodes, all stepped together: mean steps survived
+    (episode_len at most) and mean pipes passed. `policy` maps observations to action scores."""
+    envs = [FlappyBirdEnv() for _ in range(episodes or args.eval_episodes)]
+    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
+    steps = np.full(len(envs), args.episode_len)
+    active = np.ones(len(envs), bool)
+    for t in range(args.episode_len):
+        with torch.no_grad():
+            actions = policy(torch.as_tensor(obs[active], device=device)).argmax(1).cpu().numpy()
+        for i, a in zip(np.flatnonzero(active), actions):
+            obs[i], _, crashed, _, _ = envs[i].step(a)
+            if crashed:
+                active[i] = False
+                steps[i] = t + 1
+        if not active.any():
+            break
+    return float(steps.mean()), float(np.mean([env.pipes_passed for env in envs]))
+
 
 # ---------------------------------------------------------------------------
-# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with DQN, and BCO
+# The figure, and main
 # ---------------------------------------------------------------------------
+def reference_levels(args):
+    """Scores of the expert and of never / always flapping, on the evaluation seeds."""
+    levels = {}
+    for label, act in (("expert", LookAheadExpert()), ("never flap", lambda env: 0)):
+        steps = []
+        for i in range(args.eval_episodes):
+            env = FlappyBirdEnv()
+            env.reset(seed=EVAL_SEED + i)
+            for t in range(args.episode_len):
+                if env.step(act(env))[2]:
+                    break
+            steps.append(t + 1)
+        levels[label] = float(np.mean(steps))
+    return levels
+
+
+def train_curve(args, run):
+    """One (reward, seed) run of the figure: behaviour cloning and BCO learn without RL; every other curve
+    is train_run's DQN, GAIfO's with its discriminator learnt alongside (both peers: Beyond the paper)."""
+    if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        device = runner.pick_device(args.job.device)
+        policy = train_bc(read_cached_videos(run.model_file), args, run.seed).to(device)
+        score, pipes = evaluate(policy, args, device)
+        return runner.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
+    if run.reward == "bco":
+        return train_bco(args, run)
+    return train_run(args, run, gaifo_for if run.reward == "gaifo" else None)
+
+
+def main(args):
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields); --plot-only: none
+    if not args.job.plot_only:
+        torch.set_num_threads(runner.cpus())
+        cache = Path(args.job.run_dir) / "cache" / "flappy"
+        demos, demo_key = expert_data(args, cache)
+        if "bc" in args.rewards and "actions" not in demos:
+            raise common.DemoError(
+                f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
+                "actions (leave it out with --rewards game proposed contrast)"
+            )
+        run_inputs = train_models(args, cache, demos, demo_key, set(args.rewards))
+        analyse_rewards(args, demos, {k: v for k, v in run_inputs.items() if k in args.rewards}, exp_dir)
+        if args.job.plot_reward:
+            reward_series(args, {k: v for k, v in run_inputs.items() if k in args.rewards}, exp_dir)
+            print(f"wrote {exp_dir / 'reward_series.png'}")
+            return
+    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve)
+    if finished is None:
+        return  # submitted to SLURM
+    levels = reference_levels(args)
+    text = runner.plot_and_summarise(
+        exp_dir, finished, LABELS, levels, f"steps survived (of {args.episode_len})",
+        "Flappy Bird: performance of DQN with each reward", lower_is_better=False,
+        bounds=(0.0, args.episode_len), compare=("game", STATE_ONLY, levels["never flap"]),
+        note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
+             f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also "
+             "holds the pipes passed.")
+    # how fast each curve converges: the first evaluation surviving half the episode
+    half = args.episode_len / 2
+
+    def first(scores, steps):
+        return str(int(steps[np.argmax(scores >= half)])) if (scores >= half).any() else "never"
+
+    speed = [
+        f"| {LABELS[name]} | {first(scores.mean(0), steps)} | {', '.join(first(s, steps) for s in scores)} |"
+        for name, (steps, scores) in finished.items()
+        if len(steps) > 1
+    ]
+    text += (f"\nFirst evaluation step at which the greedy policy survives {half:.0f} steps or more:\n\n"
+             "| curve | the mean curve | each seed |\n|---|---|---|\n" + "\n".join(speed) + "\n")
+    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+# ---------------------------------------------------------------------------
+# Beyond the paper: the contrast curve's theta_0 (ours), the reward analysis and series, the state-only
+# peers GAIfO and BCO (Torabi, Warnell, Stone 2018), the policy's GIF
+# ---------------------------------------------------------------------------
+def train_reference(args, cache, demos, theta_path):
+    """theta_0 of the contrast curve: theta's network, input (4 frames), target (the bird's next
+    height found by image processing), statistics and training, on videos of uniformly random
+    flapping, as many transitions as theta had. sigma^2 from theta's errors on the held-out video
+    (common.contrast_sigma2)."""
+    theta = load_internal_model(theta_path)
+    n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
+    key = runner.config_hash("contrast_theta0", args.model_epochs, n_transitions, args.episode_len)
+    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
+                         lambda: train_theta0(args, cache, n_transitions, theta))
+    sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
+    print(
+        f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "
+        "held-out video)"
+    )
+    return dict(model_file=theta_path, reference_file=path, sigma2=sigma2)
+
+
+def train_theta0(args, cache, n_transitions, theta):
+    """theta_0 on videos of random flapping (random_videos), with theta's statistics."""
+    random_key = runner.config_hash("random", n_transitions, args.episode_len)
+    path = runner.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
+    random_play = read_cached_videos(path)
+    stats = dict(mean=float(theta.mean), std=float(theta.std))
+    return train_theta(args, random_play["frames"], random_play["heights"], "contrast theta_0", stats)
+
+def random_videos(args, n_transitions):
+    """Gray frames and the heights found in them, of uniformly random flapping: cached like the demos."""
+    videos = play_videos(args, n_transitions, seed=54321, flap_probability=0.5)
+    return video_file(*process_videos(videos, source="random flapping"))
+
+
+def analyse_rewards(args, demos, run_inputs, exp_dir, seed=30_000):
+    """What each internal-model reward of this command pays: on the held-out expert video, on
+    fresh videos of uniformly random flapping and of never flapping (as many transitions).
+    Writes reward_analysis.md; returns its rows' numbers."""
+    n = len(demos["frames"][-1]) - 1
+    sets = [(demos["frames"][-1:], demos["heights"][-1:])]
+    for k, p in enumerate((0.5, 0.0)):
+        frames, heights, _ = process_videos(play_videos(args, n, seed + 1000 * k, p), source="analysis")
+        sets.append((frames, heights))
+    rewards = {}
+    if "proposed" in run_inputs:
+        e = [bird_errors(load_internal_model(run_inputs["proposed"]["model_file"]), *s) for s in sets]
+        trained = ", as trained" if args.squared_error else ""
+        rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
+            common.gaussian_reward(v ** 2, args.sigma) for v in e]
+        trained = "" if args.squared_error else ", as trained"
+        rewards[f"proposed (13) as printed, exp(-e / 2 sigma^2){trained}"] = [
+            common.gaussian_reward(v, args.sigma) for v in e]
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        e = [bird_errors(load_internal_model(contrast["model_file"]), *s) for s in sets]
+        e0 = [bird_errors(load_internal_model(contrast["reference_file"]), *s) for s in sets]
+        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
+    if not rewards:
+        return {}
+    setting = (f"The held-out expert video ({n} transitions), and as many transitions of fresh videos of "
+               "uniformly random flapping and of never flapping; reward per transition, errors on the bird's "
+               "height found in the frames.")
+    return runner.write_reward_analysis(exp_dir, "Flappy Bird", setting, rewards, nothing="never flap")
+
+
+def reward_series(args, run_inputs, exp_dir, seed=50_000, steps=300):
+    """What each internal-model reward pays for flapping and for not flapping, step by step along a
+    fresh expert episode (seed never in the demos), the expert's choice marked: reward_series.png.
+    Returns {label: (reward of flap (steps,), of no flap (steps,), the expert's actions (steps,))}."""
+    import matplotlib.pyplot as plt
+
+    curves = {}
+    if "proposed" in run_inputs:
+        model = load_internal_model(run_inputs["proposed"]["model_file"])
+        curves[f"{LABELS['proposed']}, as trained"] = ShapedReward(FlappyBirdEnv(), "proposed", args, model)
+        if args.squared_error:
+            printed = replace(args, squared_error=False)
+            curves[f"{LABELS['proposed']}, as printed (of e, not e^2)"] = ShapedReward(
+                FlappyBirdEnv(), "proposed", printed, model)
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        theta, theta0 = (load_internal_model(contrast[k]) for k in ("model_file", "reference_file"))
+        curves["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
+            FlappyBirdEnv(), "contrast", args, theta, theta0, sigma2=contrast["sigma2"])
+    env = FlappyBirdEnv()
+    expert = LookAheadExpert()
+    obs, _ = env.reset(seed=seed)
+    series = {label: np.zeros((2, steps)) for label in curves}
+    actions = np.zeros(steps, int)
+    for t in range(steps):
+        actions[t] = expert(env)
+        for a in (0, 1):  # the next frame of each action, from a copy of the game
+            other = copy.deepcopy(env)
+            other.step(a)
+            for label, shaped in curves.items():
+                series[label][a, t] = shaped.model_reward(obs, other.render())
+        obs, _, crashed, _, _ = env.step(actions[t])
+        if crashed:  # the expert looks ahead: it does not, in practice
+            steps = t + 1
+            break
+    actions = actions[:steps]
+    series = {label: rewards[:, :steps] for label, rewards in series.items()}
+    fig, axes = plt.subplots(len(curves), 1, figsize=(10, 2.4 * len(curves)), squeeze=False, sharex=True)
+    for ax, (label, (no_flap, flap)) in zip(axes[:, 0], series.items()):
+        ax.plot(flap, color="tab:orange", lw=1, label="flap")
+        ax.plot(no_flap, color="tab:blue", lw=1, label="no flap")
+        chosen = np.where(actions == 1, flap, no_flap)
+        better = (chosen >= np.where(actions == 1, no_flap, flap)).mean()
+        ax.plot(np.arange(steps), chosen, "k.", ms=2, label="the expert's choice")
+        ax.set_title(f"{label}: the expert's choice earns at least the other's in {better:.0%} of the steps",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[-1, 0].set_xlabel(f"step of a fresh expert episode (seed {seed})")
+    fig.tight_layout()
+    path = Path(exp_dir) / "reward_series.png"
+    common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
+    plt.close(fig)
+    return {label: (flap, no_flap, actions) for label, (no_flap, flap) in series.items()}
+
+
 def transition(obs, next_obs):
     """(N, 5, 80, 80) uint8: the 4 frames of s_t and the newest frame of s_{t+1}, what D and M read."""
     return torch.cat([torch.as_tensor(obs), torch.as_tensor(next_obs)[:, -1:]], 1)
-
 
 class TransitionNet(nn.Module):
     """The FrameEncoder's conv layers over a transition's 5 frames as channels, then 128 ReLU units:
@@ -843,27 +1015,30 @@ class TransitionNet(nn.Module):
         out = self.net(frames.float() / 255.0)
         return out[:, 0] if out.shape[1] == 1 else out
 
-
 def expert_transitions(demos):
     """Every transition of the demo videos, as D and M read them (transition)."""
     return torch.cat([transition(stack(f)[:-1], stack(f)[1:]) for f in demos["frames"]])
 
 
-def gaifo_for(demos, device, gp_weight):
-    """GAIfO (common.GAIfO) with this D and the demos' transitions."""
-    return common.GAIfO(TransitionNet(1).to(device), (expert_transitions(demos).to(device),), gp_weight)
+def gaifo_for(args, run, device):
+    """GAIfO's reward for train_run (common.GAIfO): this D and the transitions of the run's demo videos."""
+    expert = expert_transitions(read_cached_videos(run.model_file)).to(device)
+    return common.GAIfO(TransitionNet(1).to(device), (expert,), args.gaifo_gp)
 
 
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 32 kB each) for M
 
 
-def train_bco(args, run, device, rng):
+def train_bco(args, run):
     """BCO(alpha): eval_every steps of uniformly random flapping, then at each evaluation M is fitted on the
     agent's own recent transitions, labels the expert's transitions with its likelier action, and the
     policy (the BC classifier) is cloned from them and evaluated; the next eval_every steps are its own
     play, its action drawn from its softmax. The networks go on from their last fit: bc_epochs epochs the
     first time, 2 after. total_timesteps counts the steps played."""
-    expert = expert_transitions(read_cached_videos(run.model))
+    device = runner.pick_device(args.job.device)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    expert = expert_transitions(read_cached_videos(run.model_file))
     inverse = TransitionNet(2)
     policy = QNetwork()
     env = make_env(args)
@@ -900,122 +1075,6 @@ def train_bco(args, run, device, rng):
     log.finish()
 
 
-def epsilon(args, step):
-    span = args.exploration_fraction * args.total_timesteps
-    return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
-
-
-def q_networks(args, device):
-    """The Q-network, its target network (a copy) and the Q-network's Adam: its foreach form, the arithmetic
-    of torch's CPU default (one tensor at a time) bit for bit (tested), with less overhead per step; with
-    --fast, channels-last weights (oneDNN's convolutions are faster on them) and fused Adam (one pass over
-    each tensor a step, other rounding)."""
-    q_network = QNetwork().to(device)
-    target_network = QNetwork().to(device)
-    target_network.load_state_dict(q_network.state_dict())
-    if args.job.fast:
-        q_network.to(memory_format=torch.channels_last)
-        target_network.to(memory_format=torch.channels_last)
-    kind = {"fused": True} if args.job.fast else {"foreach": True}
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, **kind)
-    return q_network, target_network, optimizer
-
-
-METRICS = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
-
-
-def train_run(args, run):
-    """One (reward, seed) run: DQN on the curve's reward (or BC), greedy evaluation every eval_every steps."""
-    device = runner.pick_device(args.job.device)
-    common.seed_everything(run.seed)
-    rng = np.random.default_rng(run.seed)
-    if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        policy = train_bc(read_cached_videos(run.model), args, run.seed).to(device)
-        score, pipes = evaluate(policy, args, device)
-        return runner.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
-    if run.reward == "bco":  # BCO learns by cloning, not by RL
-        return train_bco(args, run, device, rng)
-
-    gaifo = None
-    if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
-        gaifo = gaifo_for(read_cached_videos(run.model), device, args.gaifo_gp)
-    env = make_env(args, run, gaifo)
-    env.action_space.seed(run.seed)
-    q_network, target_network, optimizer = q_networks(args, device)
-    rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
-    stats = runner.LoopStats(run.out, METRICS, ["td_loss", "q_mean"], args.eval_every)
-    peer = dict(d=gaifo.d, d_opt=gaifo.opt) if gaifo else {}  # GAIfO's D resumes with the rest
-    checkpoint = runner.Checkpointer(stats, env, rb, q_network=q_network,
-                                     target_network=target_network, optimizer=optimizer, rng=rng, **peer)
-
-    obs, _ = env.reset(seed=run.seed)
-    rb.start(obs)
-    obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint (rb has obs)
-    for global_step in checkpoint.steps(first_step, args.total_timesteps):  # checkpoints at episode starts
-        eps = epsilon(args, global_step)
-        if rng.random() < eps:
-            action = int(env.action_space.sample())
-        else:
-            with torch.no_grad():
-                action = int(q_network(torch.as_tensor(obs, device=device)[None]).argmax(1)[0])
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        rb.add(action, reward, next_obs, terminated)  # truncation bootstraps: only terminations are "done"
-        stats.step(reward, info)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-            rb.start(obs)
-
-        if global_step >= max(args.learning_starts, 4 * STACK) and global_step % args.train_frequency == 0:
-            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
-            if gaifo:  # the batch's reward from the current D; then D's own step
-                b_rew = gaifo.reward(transition(b_obs, b_next))
-                gaifo.update((transition(b_obs, b_next),), rng)
-            with torch.no_grad():
-                target = b_rew + args.gamma * (1 - b_done) * target_network(b_next).max(1).values
-            q = q_network(b_obs).gather(1, b_act[:, None])[:, 0]
-            loss = F.mse_loss(q, target)
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            stats.update(loss, q.mean())
-        if global_step % args.target_update == 0:
-            target_network.load_state_dict(q_network.state_dict())
-
-        if (global_step + 1) % args.eval_every == 0:
-            score, pipes = evaluate(q_network, args, device)
-            stats.log(global_step + 1, score=score, pipes=pipes, epsilon=eps)
-    if args.job.gif:
-        save_gif(q_network, args, device, Path(run.out) / "policy.gif")
-    stats.finish()
-
-
-# ---------------------------------------------------------------------------
-# Evaluation and figure
-# ---------------------------------------------------------------------------
-EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
-
-
-def evaluate(policy, args, device, episodes=None):
-    """Greedy policy on fixed-seed episodes, all stepped together: mean steps survived
-    (episode_len at most) and mean pipes passed. `policy` maps observations to action scores."""
-    envs = [FlappyBirdEnv() for _ in range(episodes or args.eval_episodes)]
-    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
-    steps = np.full(len(envs), args.episode_len)
-    active = np.ones(len(envs), bool)
-    for t in range(args.episode_len):
-        with torch.no_grad():
-            actions = policy(torch.as_tensor(obs[active], device=device)).argmax(1).cpu().numpy()
-        for i, a in zip(np.flatnonzero(active), actions):
-            obs[i], _, crashed, _, _ = envs[i].step(a)
-            if crashed:
-                active[i] = False
-                steps[i] = t + 1
-        if not active.any():
-            break
-    return float(steps.mean()), float(np.mean([env.pipes_passed for env in envs]))
-
-
 def save_gif(policy, args, device, path):
     """The greedy policy on the first evaluation episode, until it crashes: every other frame, half size,
     in real time (15 frames/s)."""
@@ -1032,71 +1091,6 @@ def save_gif(policy, args, device, path):
             break
     runner.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
-
-def reference_levels(args):
-    """Scores of the expert and of never / always flapping, on the evaluation seeds."""
-    levels = {}
-    for label, act in (("expert", LookAheadExpert()), ("never flap", lambda env: 0)):
-        steps = []
-        for i in range(args.eval_episodes):
-            env = FlappyBirdEnv()
-            env.reset(seed=EVAL_SEED + i)
-            for t in range(args.episode_len):
-                if env.step(act(env))[2]:
-                    break
-            steps.append(t + 1)
-        levels[label] = float(np.mean(steps))
-    return levels
-
-
-# ---------------------------------------------------------------------------
-# main
-# ---------------------------------------------------------------------------
-def main(args):
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
-    if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
-        cache = Path(args.job.run_dir) / "cache" / "flappy"
-        demos, demo_key = expert_data(args, cache)
-        if "bc" in args.rewards and "actions" not in demos:
-            raise common.DemoError(
-                f"{args.demos}: no 'actions' array; behaviour cloning (bc) needs the expert's "
-                "actions (leave it out with --rewards game proposed contrast)"
-            )
-        models = train_models(args, cache, demos, demo_key, set(args.rewards))
-        analyse_rewards(args, demos, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
-        if args.job.plot_reward:
-            reward_series(args, {k: v for k, v in models.items() if k in args.rewards}, exp_dir)
-            print(f"wrote {exp_dir / 'reward_series.png'}")
-            return
-    finished = runner.run_curves(exp_dir, args, models, train_run)
-    if finished is None:
-        return  # submitted to SLURM
-    levels = reference_levels(args)
-    text = runner.plot_and_summarise(
-        exp_dir, finished, LABELS, levels, f"steps survived (of {args.episode_len})",
-        "Flappy Bird: performance of DQN with each reward", lower_is_better=False,
-        bounds=(0.0, args.episode_len), compare=("game", STATE_ONLY, levels["never flap"]),
-        note=f"Score: mean steps survived in {args.eval_episodes} greedy evaluation episodes (at most "
-             f"{args.episode_len} steps), after {args.total_timesteps} training steps; metrics.csv also "
-             "holds the pipes passed.")
-    # how fast each curve converges: the first evaluation surviving half the episode
-    half = args.episode_len / 2
-
-    def first(scores, steps):
-        return str(int(steps[np.argmax(scores >= half)])) if (scores >= half).any() else "never"
-
-    speed = [
-        f"| {LABELS[name]} | {first(scores.mean(0), steps)} | {', '.join(first(s, steps) for s in scores)} |"
-        for name, (steps, scores) in finished.items()
-        if len(steps) > 1
-    ]
-    text += (f"\nFirst evaluation step at which the greedy policy survives {half:.0f} steps or more:\n\n"
-             "| curve | the mean curve | each seed |\n|---|---|---|\n" + "\n".join(speed) + "\n")
-    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
-    print(text)
-    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
 
 if __name__ == "__main__":

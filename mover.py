@@ -5,9 +5,17 @@ Reward Shaping", Section "Mover with Obstacle" and its figure "Performance for m
 with obstacle". `python mover.py` trains every curve of that figure and writes
 runs/mover/figure.png and runs/mover/summary.md; `python mover.py --record-demos FILE`
 records your own demonstrations with the mouse. docs/mover.md explains the curves.
+
+How this file runs (its sections are in this order): 1. `main`: the demonstrator's
+state-only demonstrations (`expert_data`); 2. `train_models`: Algorithm 1, step 1, theta
+and theta' (cached) and each one's sigma; 3. `runner.run_curves` -> `train_curve` for each
+(curve, seed) -> `train_run`: step 2, DDPG on the reward r_t of `ShapedReward` (equations
+(9)-(11)); 4. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the
+reward analysis and maps, GAIfO, BCO and the GIF.
 """
 
 import copy
+import functools
 import os
 from collections import deque
 from dataclasses import dataclass, field
@@ -474,24 +482,24 @@ def expert_demos(args):
 
 def train_models(args, cache, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
-    Returns {curve: what its reward reads, as runner.Run's fields}: theta's (theta''s) file and sigma of
+    Returns {curve: what its runs read, as runner.Run's fields}: theta's (theta''s) file and sigma of
     the Gaussian, from held-out expert errors; the contrast curve's theta, theta_0 and sigma^2."""
     episodes, demo_key, demo_file = expert_data(args, cache)
     held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
     train = episodes[:-held_out] or episodes
     test = episodes[-held_out:]
-    models = {}
+    inputs = {}
     names = needed & {"proposed", "proposed_pos"} | ({"proposed"} if "contrast" in needed else set())
     for name in sorted(names):
         key = runner.config_hash(name, demo_key, args.model_epochs, args.model_input, args.model_window)
         file = runner.cached(cache / f"{name}_{key}.pt", lambda: train_theta(args, train, name))
-        models[name] = dict(model=file, sigma=held_out_sigma(args, load_model(file), test, name))
+        inputs[name] = dict(model_file=file, sigma=held_out_sigma(args, load_model(file), test, name))
     if "contrast" in needed:
-        models["contrast"] = train_reference(args, cache, models["proposed"]["model"], train, test)
-    for name in ("gaifo", "bco"):  # the state-only peers learn from the expert states during RL
+        inputs["contrast"] = train_reference(args, cache, inputs["proposed"]["model_file"], train, test)
+    for name in ("gaifo", "bco"):  # the state-only peers (Beyond the paper) read the expert states in RL
         if name in needed:
-            models[name] = dict(model=demo_file)
-    return models
+            inputs[name] = dict(model_file=demo_file)
+    return inputs
 
 
 def train_theta(args, episodes, name):
@@ -508,7 +516,6 @@ def train_theta(args, episodes, name):
     y = (y[:, OUTPUTS[name]] - mean) / std
     return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs)
 
-
 def held_out_sigma(args, model, test, name):
     """sigma of (10), (11): the Gaussian reward exp(-e / 2 sigma^2) is 0.5 at the --sigma-quantile of the
     model's errors on held-out expert episodes."""
@@ -517,50 +524,6 @@ def held_out_sigma(args, model, test, name):
     sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
     print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
     return sigma
-
-
-def train_reference(args, cache, theta_path, train, test):
-    """theta_0 of the contrast curve (train_theta0), and sigma^2 from theta's errors on the held-out expert
-    episodes (common.contrast_sigma2)."""
-    n_transitions = sum(len(e) - 1 for e in train)
-    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs,
-                             args.model_input, args.model_window)
-    theta = load_model(theta_path)
-    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
-                         lambda: train_theta0(args, cache, n_transitions, theta))
-    x, y = model_windows(args, test)
-    sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
-    print(
-        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
-        "episodes)"
-    )
-    return dict(model=theta_path, reference=path, sigma2=sigma2)
-
-
-def train_theta0(args, cache, n_transitions, theta):
-    """theta_0: theta's network, input, target (the next state), statistics and training, on uniformly
-    random position commands, as many transitions as theta had (cached like the demos)."""
-    random_key = runner.config_hash("random", n_transitions, args.episode_len)
-    path = runner.cached(cache / f"random_states_{random_key}.npz",
-                         lambda: random_states(args, n_transitions))
-    episodes = common.load_demos(path, "states", dim=12)
-    common.seed_everything(0)
-    x, y = model_windows(args, episodes)
-    init = dict(in_dim=theta.lstm.input_size, out_dim=12, in_mean=theta.in_mean, in_std=theta.in_std,
-                mean=theta.mean, std=theta.std)
-    model = InternalModel(**init)
-    y = (y - theta.mean.numpy()) / theta.std.numpy()
-    return common.fit_model("contrast theta_0", model, init, x, y.astype(np.float32), args.model_epochs)
-
-
-def random_states(args, n_transitions, seed=54321):
-    """Episodes of uniformly random position commands, at least n_transitions in all."""
-    episodes = []
-    while sum(len(e) - 1 for e in episodes) < n_transitions:
-        episodes += random_play(args, 1, seed + len(episodes))
-    states, lengths = pad(episodes)
-    return dict(states=states, lengths=lengths)
-
 
 def load_model(path, fast=False):
     """An internal model from its file (common.model_file); fast: for a reward's one window a step,
@@ -581,7 +544,7 @@ class ShapedReward(gym.Wrapper):
     theta', the next position; keeps the agent's own recent states (the model's window). The contrast curve
     also reads theta_0 and sigma^2 (common.contrast_reward). The dense curve (9) keeps the env's reward."""
 
-    def __init__(self, env, name, args, model=None, sigma=1.0, reference=None, sigma2=1.0):
+    def __init__(self, env, name, args, model=None, reference=None, sigma=1.0, sigma2=1.0):
         super().__init__(env)
         self.name = name
         self.args = args
@@ -626,105 +589,15 @@ class ShapedReward(gym.Wrapper):
         return float(prediction_error(self.model, window, next_obs[OUTPUTS[self.name]][None])[0])
 
 
-def make_env(args, run=None, gaifo=None):
-    """The arena; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded, or
-    GAIfO's D) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+def make_env(args, run=None, learnt=None):
+    """The arena; for a training run, with the run's reward r_t (ShapedReward, its model(s) loaded, or the
+    reward `learnt` during the run: GAIfO's D) and the episode returns (RecordEpisodeStatistics)."""
     env = gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    model = gaifo  # GAIfO's D, trained during the run; the other curves' models are fixed
-    if run.model and gaifo is None:
-        model = load_model(run.model, args.job.fast)
-    reference = load_model(run.reference, args.job.fast) if run.reference else None
-    env = ShapedReward(env, run.reward, args, model, reference=reference, **run.constants())
-    return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
-
-
-def analyse_rewards(args, models, exp_dir, episodes=60, seed=30_000):
-    """What each internal-model reward of this command pays on fresh episodes no model saw: the
-    demonstrator's, uniformly random commands, and doing nothing (the command is the agent's own
-    position). Writes reward_analysis.md; returns its rows' numbers."""
-    expert = [demonstrate(MoverEnv(), seed + i, np.random.default_rng(seed + i), args.episode_len)[0]
-              for i in range(episodes)]
-    sets = [
-        expert,
-        random_play(args, episodes, seed + 1000),
-        random_play(args, episodes, seed + 2000, still=True),
-    ]
-
-    def errors(model, outputs):
-        out = []
-        for states in sets:
-            x, y = model_windows(args, states)
-            out.append(prediction_error(model, x, y[:, outputs]))
-        return out
-
-    rewards = {}
-    for name in ("proposed", "proposed_pos"):
-        if name in models and name in args.rewards:
-            sigma = models[name]["sigma"]
-            e = errors(load_model(models[name]["model"]), OUTPUTS[name])
-            rewards[f"{LABELS[name]}: exp(-e / 2 sigma^2), sigma = {sigma:.3f}"] = [
-                common.gaussian_reward(v, sigma) for v in e]
-    if "contrast" in models:
-        contrast = models["contrast"]
-        e = errors(load_model(contrast["model"]), OUTPUTS["proposed"])
-        e0 = errors(load_model(contrast["reference"]), OUTPUTS["proposed"])
-        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
-    if not rewards:
-        return {}
-    text = (
-        f"# Mover: what each internal-model reward pays\n\nModel input: {args.model_input}; {episodes} "
-        "fresh episodes each of the demonstrator, uniformly random commands and doing nothing (the command "
-        "is "
-        "the agent's own position); reward per transition.\n\n"
-        + common.ranking_table(rewards, nothing="doing nothing")
-        + "\n"
-    )
-    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
-    print(text)
-    return rewards
-
-
-def reward_maps(args, models, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=30_000, n=21):
-    """What each reward pays for every position command of an n x n grid over the arena, in states of
-    fresh demonstrator episodes (the analysis's first ones) given as (episode, step); the demonstrator's
-    command marked: reward_maps.png. Returns {label: (maps (states, n, n), its commands (states, 2), their
-    rewards (states,))}."""
-    grid = np.linspace(-1, 1, n)
-    actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: y, column: x
-    envs = {"dense (9), the task's reward": ShapedReward(MoverEnv(), "dense", args)}
-    for name in ("proposed", "proposed_pos"):
-        if name in args.rewards:
-            model = load_model(models[name]["model"], args.job.fast)
-            sigma = models[name]["sigma"]
-            env = ShapedReward(MoverEnv(), name, args, model, sigma=sigma)
-            envs[f"{LABELS[name]}, sigma = {sigma:.3f}"] = env
-    if "contrast" in models:
-        contrast = models["contrast"]
-        theta, theta0 = (load_model(contrast[k], args.job.fast) for k in ("model", "reference"))
-        envs["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
-            MoverEnv(), "contrast", args, theta, reference=theta0, sigma2=contrast["sigma2"]
-        )
-    maps = {}
-    for label, env in envs.items():
-        rewards = np.zeros((len(points), n, n))
-        experts = np.zeros((len(points), 2))
-        expert_rewards = np.zeros(len(points))
-        for i, (episode, step) in enumerate(points):
-            env.reset(seed=seed + episode)
-            demonstrator = HumanLikeDemonstrator(env.unwrapped, np.random.default_rng(seed + episode))
-            for _ in range(step):
-                env.step(demonstrator())
-            experts[i] = demonstrator()
-            rewards[i] = np.reshape([env.branch().step(a)[1] for a in actions], (n, n))
-            expert_rewards[i] = env.branch().step(experts[i])[1]
-        maps[label] = (rewards, experts, expert_rewards)
-    titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
-    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
-                            "Mover: the reward of every position command in states of fresh demonstrator "
-                            "episodes")
-    return maps
+    model, reference = runner.reward_models(run, functools.partial(load_model, fast=args.job.fast), learnt)
+    env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 # ---------------------------------------------------------------------------
@@ -741,7 +614,6 @@ class Actor(nn.Module):
     def forward(self, x):
         return self.net(x)
 
-
 class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim):
         super().__init__()
@@ -750,7 +622,6 @@ class Critic(nn.Module):
 
     def forward(self, x, a):
         return self.net(torch.cat([x, a], 1))
-
 
 class OUNoise:
     def __init__(self, size, theta, sigma, rng):
@@ -766,7 +637,6 @@ class OUNoise:
     def __call__(self):
         self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal(self.size)
         return self.x
-
 
 class ReplayBuffer:
     def __init__(self, size, obs_dim, act_dim):
@@ -797,9 +667,294 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
+METRICS = ["step", "score", "steps_to_target", "collisions", "train_return", "reward_mean", "critic_loss",
+           "actor_loss", "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
+
+
+
+def train_run(args, run, learnt_reward=None):
+    """Step 2 of Algorithm 1 for one (reward, seed) run: DDPG on the run's reward r_t (make_env), a greedy
+    evaluation every eval_every steps. learnt_reward(args, run, device): for a reward that is learnt during
+    the run (gaifo_for, Beyond the paper), that reward: the env pays it, each replayed batch is paid anew."""
+    device = runner.pick_device(args.job.device)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    learnt = learnt_reward(args, run, device) if learnt_reward else None
+    env = make_env(args, run, learnt)
+    env.action_space.seed(run.seed)
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    actor = Actor(obs_dim, act_dim).to(device)
+    critic = Critic(obs_dim, act_dim).to(device)
+    actor_target = Actor(obs_dim, act_dim).to(device)
+    critic_target = Critic(obs_dim, act_dim).to(device)
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    fused = True if args.job.fast else None  # one pass over each tensor a step; None: torch's default
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
+    noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
+    # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
+    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every, env, rb,
+                        actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
+                        actor_target=actor_target, critic_target=critic_target, rng=rng,
+                        **(learnt.modules() if learnt else {}))
+
+    obs, _ = env.reset(seed=run.seed)
+    obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint
+    for global_step in range(start, args.total_timesteps):
+        if global_step < args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
+            action = np.clip(action + noise(), -1, 1).astype(np.float32)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        # truncation bootstraps: only terminations are "done"
+        rb.add(obs, next_obs, action, reward, terminated)
+        log.step(reward, info)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = log.reset(env)  # env.reset()
+            noise.reset()
+
+        if global_step >= args.learning_starts:
+            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            if learnt:  # the batch paid by the current learnt reward, which then learns from the batch
+                b_rew = learnt.relabel(b_obs, b_next, rng=rng)
+            with torch.no_grad():
+                next_q = critic_target(b_next, actor_target(b_next)).view(-1)
+                target_q = b_rew + args.gamma * (1 - b_done) * next_q
+            q = critic(b_obs, b_act).view(-1)
+            critic_loss = F.mse_loss(q, target_q)
+            critic_opt.zero_grad()
+            critic_loss.backward()
+            critic_opt.step()
+            actor_loss = -critic(b_obs, actor(b_obs)).mean()
+            actor_opt.zero_grad()
+            actor_loss.backward()
+            actor_opt.step()
+            with torch.no_grad():
+                for net, target in ((actor, actor_target), (critic, critic_target)):
+                    for p, tp in zip(net.parameters(), target.parameters()):
+                        tp.lerp_(p, args.tau)
+            log.update(critic_loss, actor_loss, q.mean())
+
+        if (global_step + 1) % args.eval_every == 0:
+            score, steps, collisions = evaluate(actor, args, device)
+            log.log(global_step + 1, score=score, steps_to_target=steps, collisions=collisions)
+        log.save_if_due(global_step + 1)  # run plumbing: a checkpoint at the first episode start after a row
+    if args.job.gif:
+        save_gif(actor, args, device, Path(run.out) / "policy.gif")
+    log.finish()
+
+
+EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
+
+def evaluate(policy, args, device, episodes=None):
+    """Greedy policy on fixed-seed episodes: success rate, mean steps (episode_len when the
+    target is not reached) and collision rate. `policy` maps a batch of states to actions."""
+    n = episodes or args.eval_episodes
+    envs = [MoverEnv() for _ in range(n)]
+    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
+    steps = np.full(n, args.episode_len)
+    result = np.zeros((n, 2), bool)
+    active = np.ones(n, bool)
+    for t in range(args.episode_len):
+        with torch.no_grad():
+            actions = policy(torch.as_tensor(obs, device=device)).cpu().numpy()
+        for i in np.flatnonzero(active):
+            obs[i], _, done, _, info = envs[i].step(actions[i])
+            if done:
+                active[i] = False
+                result[i] = (info["success"], info["collision"])
+                steps[i] = t + 1 if info["success"] else args.episode_len
+        if not active.any():
+            break
+    return float(result[:, 0].mean()), float(steps.mean()), float(result[:, 1].mean())
+
+
 # ---------------------------------------------------------------------------
-# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with DDPG, and BCO
+# The figure, and main
 # ---------------------------------------------------------------------------
+def demonstrator_level(args):
+    """Success rate of the human-like demonstrator on the evaluation seeds."""
+    wins = []
+    for i in range(args.eval_episodes):
+        env = MoverEnv()
+        env.reset(seed=EVAL_SEED + i)
+        demonstrator = HumanLikeDemonstrator(env, np.random.default_rng(i))
+        for _ in range(args.episode_len):
+            *_, done, _, info = env.step(demonstrator())
+            if done:
+                break
+        wins.append(info["success"])
+    return float(np.mean(wins))
+
+
+def train_curve(args, run):
+    """One (reward, seed) run: BCO learns without RL (Beyond the paper); every other curve by train_run's
+    DDPG, GAIfO's with its D."""
+    if run.reward == "bco":
+        return train_bco(args, run)
+    return train_run(args, run, gaifo_for if run.reward == "gaifo" else None)
+
+
+def main(args):
+    if args.record_demos:
+        return DemoRecorder(args.record_demos, args).run()
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields); --plot-only: none
+    if not args.job.plot_only:
+        torch.set_num_threads(runner.cpus())
+        run_inputs = train_models(args, Path(args.job.run_dir) / "cache" / "mover", set(args.rewards))
+        analyse_rewards(args, run_inputs, exp_dir)
+        if args.job.plot_reward:
+            reward_maps(args, run_inputs, exp_dir)
+            print(f"wrote {exp_dir / 'reward_maps.png'}")
+            return
+    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve)
+    if finished is None:
+        return  # submitted to SLURM
+    text = runner.plot_and_summarise(
+        exp_dir, finished, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
+        "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
+        compare=("dense", STATE_ONLY, 0.0),  # doing nothing never reaches the target
+        note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
+             f"{args.episode_len} steps) that reach the target, after {args.total_timesteps} training steps; "
+             "metrics.csv also holds steps_to_target and collisions.")
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+# ---------------------------------------------------------------------------
+# Beyond the paper: the contrast curve's theta_0 (ours), the reward analysis and maps, the state-only
+# peers GAIfO and BCO (Torabi, Warnell, Stone 2018), the policy's GIF
+# ---------------------------------------------------------------------------
+def train_reference(args, cache, theta_path, train, test):
+    """theta_0 of the contrast curve (train_theta0), and sigma^2 from theta's errors on the held-out expert
+    episodes (common.contrast_sigma2)."""
+    n_transitions = sum(len(e) - 1 for e in train)
+    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs,
+                             args.model_input, args.model_window)
+    theta = load_model(theta_path)
+    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
+                         lambda: train_theta0(args, cache, n_transitions, theta))
+    x, y = model_windows(args, test)
+    sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
+    print(
+        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
+        "episodes)"
+    )
+    return dict(model_file=theta_path, reference_file=path, sigma2=sigma2)
+
+
+def train_theta0(args, cache, n_transitions, theta):
+    """theta_0: theta's network, input, target (the next state), statistics and training, on uniformly
+    random position commands, as many transitions as theta had (cached like the demos)."""
+    random_key = runner.config_hash("random", n_transitions, args.episode_len)
+    path = runner.cached(cache / f"random_states_{random_key}.npz",
+                         lambda: random_states(args, n_transitions))
+    episodes = common.load_demos(path, "states", dim=12)
+    common.seed_everything(0)
+    x, y = model_windows(args, episodes)
+    init = dict(in_dim=theta.lstm.input_size, out_dim=12, in_mean=theta.in_mean, in_std=theta.in_std,
+                mean=theta.mean, std=theta.std)
+    model = InternalModel(**init)
+    y = (y - theta.mean.numpy()) / theta.std.numpy()
+    return common.fit_model("contrast theta_0", model, init, x, y.astype(np.float32), args.model_epochs)
+
+def random_states(args, n_transitions, seed=54321):
+    """Episodes of uniformly random position commands, at least n_transitions in all."""
+    episodes = []
+    while sum(len(e) - 1 for e in episodes) < n_transitions:
+        episodes += random_play(args, 1, seed + len(episodes))
+    states, lengths = pad(episodes)
+    return dict(states=states, lengths=lengths)
+
+
+def analyse_rewards(args, run_inputs, exp_dir, episodes=60, seed=30_000):
+    """What each internal-model reward of this command pays on fresh episodes no model saw: the
+    demonstrator's, uniformly random commands, and doing nothing (the command is the agent's own
+    position). Writes reward_analysis.md; returns its rows' numbers."""
+    expert = [demonstrate(MoverEnv(), seed + i, np.random.default_rng(seed + i), args.episode_len)[0]
+              for i in range(episodes)]
+    sets = [
+        expert,
+        random_play(args, episodes, seed + 1000),
+        random_play(args, episodes, seed + 2000, still=True),
+    ]
+
+    def errors(model, outputs):
+        out = []
+        for states in sets:
+            x, y = model_windows(args, states)
+            out.append(prediction_error(model, x, y[:, outputs]))
+        return out
+
+    rewards = {}
+    for name in ("proposed", "proposed_pos"):
+        if name in run_inputs and name in args.rewards:
+            sigma = run_inputs[name]["sigma"]
+            e = errors(load_model(run_inputs[name]["model_file"]), OUTPUTS[name])
+            rewards[f"{LABELS[name]}: exp(-e / 2 sigma^2), sigma = {sigma:.3f}"] = [
+                common.gaussian_reward(v, sigma) for v in e]
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        e = errors(load_model(contrast["model_file"]), OUTPUTS["proposed"])
+        e0 = errors(load_model(contrast["reference_file"]), OUTPUTS["proposed"])
+        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
+    if not rewards:
+        return {}
+    setting = (f"Model input: {args.model_input}; {episodes} fresh episodes each of the demonstrator, "
+               "uniformly random commands and doing nothing (the command is the agent's own position); "
+               "reward per transition.")
+    return runner.write_reward_analysis(exp_dir, "Mover", setting, rewards, nothing="doing nothing")
+
+
+def reward_maps(args, run_inputs, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=30_000, n=21):
+    """What each reward pays for every position command of an n x n grid over the arena, in states of
+    fresh demonstrator episodes (the analysis's first ones) given as (episode, step); the demonstrator's
+    command marked: reward_maps.png. Returns {label: (maps (states, n, n), its commands (states, 2), their
+    rewards (states,))}."""
+    grid = np.linspace(-1, 1, n)
+    actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: y, column: x
+    envs = {"dense (9), the task's reward": ShapedReward(MoverEnv(), "dense", args)}
+    for name in ("proposed", "proposed_pos"):
+        if name in args.rewards:
+            model = load_model(run_inputs[name]["model_file"], args.job.fast)
+            sigma = run_inputs[name]["sigma"]
+            env = ShapedReward(MoverEnv(), name, args, model, sigma=sigma)
+            envs[f"{LABELS[name]}, sigma = {sigma:.3f}"] = env
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        theta, theta0 = (load_model(contrast[k], args.job.fast) for k in ("model_file", "reference_file"))
+        envs["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
+            MoverEnv(), "contrast", args, theta, reference=theta0, sigma2=contrast["sigma2"]
+        )
+    maps = {}
+    for label, env in envs.items():
+        rewards = np.zeros((len(points), n, n))
+        experts = np.zeros((len(points), 2))
+        expert_rewards = np.zeros(len(points))
+        for i, (episode, step) in enumerate(points):
+            env.reset(seed=seed + episode)
+            demonstrator = HumanLikeDemonstrator(env.unwrapped, np.random.default_rng(seed + episode))
+            for _ in range(step):
+                env.step(demonstrator())
+            experts[i] = demonstrator()
+            rewards[i] = np.reshape([env.branch().step(a)[1] for a in actions], (n, n))
+            expert_rewards[i] = env.branch().step(experts[i])[1]
+        maps[label] = (rewards, experts, expert_rewards)
+    titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
+    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
+                            "Mover: the reward of every position command in states of fresh demonstrator "
+                            "episodes")
+    return maps
+
+
 class Discriminator(nn.Module):
     """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition", from both states in expert-std units;
     two 100-unit tanh layers (DAC's)."""
@@ -816,13 +971,14 @@ class Discriminator(nn.Module):
         return self.net(pair)[..., 0]
 
 
-def gaifo_for(expert_states, device, gp_weight):
-    """GAIfO (common.GAIfO) with this D and the expert's transitions (s_t, s_{t+1})."""
+def gaifo_for(args, run, device):
+    """GAIfO's reward for train_run (common.GAIfO): this D and the expert's transitions (s_t, s_{t+1})."""
+    expert_states = common.load_demos(run.model_file, "states", dim=12)
     obs = np.concatenate([s[:-1] for s in expert_states])
     next_obs = np.concatenate([s[1:] for s in expert_states])
     d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
     expert = (torch.as_tensor(obs, device=device), torch.as_tensor(next_obs, device=device))
-    return common.GAIfO(d, expert, gp_weight)
+    return common.GAIfO(d, expert, args.gaifo_gp)
 
 
 class InverseModel(nn.Module):
@@ -843,12 +999,14 @@ class InverseModel(nn.Module):
 BCO_NOISE = 0.1  # std of the Gaussian noise on the cloned policy's commands in its own play
 
 
-def train_bco(args, run, rng):
+def train_bco(args, run):
     """BCO(alpha): eval_every steps of uniformly random commands, then at each evaluation M is fitted on all
     the agent's own transitions so far, labels the expert's transitions with commands, and the policy (the
     actor's network) is cloned from them and evaluated; the next eval_every steps are its own play. Both
     networks go on from their last fit, model_epochs epochs each. total_timesteps counts the steps played."""
-    expert = common.load_demos(run.model, "states", dim=12)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    expert = common.load_demos(run.model_file, "states", dim=12)
     expert_obs = np.concatenate([s[:-1] for s in expert])
     expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
     inverse = InverseModel(expert_obs.mean(0), expert_obs.std(0) + 1e-6)
@@ -883,122 +1041,8 @@ def train_bco(args, run, rng):
     log.finish()
 
 
-METRICS = ["step", "score", "steps_to_target", "collisions", "train_return", "reward_mean", "critic_loss",
-           "actor_loss", "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
-
-
-def train_run(args, run):
-    """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    device = runner.pick_device(args.job.device)
-    common.seed_everything(run.seed)
-    rng = np.random.default_rng(run.seed)
-    if run.reward == "bco":  # BCO learns by cloning, not by RL
-        return train_bco(args, run, rng)
-    gaifo = None
-    if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
-        gaifo = gaifo_for(common.load_demos(run.model, "states", dim=12), device, args.gaifo_gp)
-    env = make_env(args, run, gaifo)
-    env.action_space.seed(run.seed)
-    obs_dim = env.observation_space.shape[0]
-    act_dim = env.action_space.shape[0]
-    actor = Actor(obs_dim, act_dim).to(device)
-    critic = Critic(obs_dim, act_dim).to(device)
-    actor_target = Actor(obs_dim, act_dim).to(device)
-    critic_target = Critic(obs_dim, act_dim).to(device)
-    actor_target.load_state_dict(actor.state_dict())
-    critic_target.load_state_dict(critic.state_dict())
-    fused = True if args.job.fast else None  # one pass over each tensor a step; None: torch's default
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
-    noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
-    stats = runner.LoopStats(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every)
-    peer = dict(d=gaifo.d, d_opt=gaifo.opt) if gaifo else {}  # GAIfO's D resumes with the rest
-    checkpoint = runner.Checkpointer(stats, env, rb, actor=actor, critic=critic, actor_opt=actor_opt,
-                                     critic_opt=critic_opt, actor_target=actor_target,
-                                     critic_target=critic_target, rng=rng, **peer)
-
-    obs, _ = env.reset(seed=run.seed)
-    obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint
-    for global_step in checkpoint.steps(first_step, args.total_timesteps):  # checkpoints at episode starts
-        if global_step < args.learning_starts:
-            action = env.action_space.sample()
-        else:
-            with torch.no_grad():
-                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
-            action = np.clip(action + noise(), -1, 1).astype(np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        # truncation bootstraps: only terminations are "done"
-        rb.add(obs, next_obs, action, reward, terminated)
-        stats.step(reward, info)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-            noise.reset()
-
-        if global_step >= args.learning_starts:
-            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
-            if gaifo:  # the batch's reward from the current D; then D's own step
-                b_rew = gaifo.reward(b_obs, b_next)
-                gaifo.update((b_obs, b_next), rng)
-            with torch.no_grad():
-                next_q = critic_target(b_next, actor_target(b_next)).view(-1)
-                target_q = b_rew + args.gamma * (1 - b_done) * next_q
-            q = critic(b_obs, b_act).view(-1)
-            critic_loss = F.mse_loss(q, target_q)
-            critic_opt.zero_grad()
-            critic_loss.backward()
-            critic_opt.step()
-            actor_loss = -critic(b_obs, actor(b_obs)).mean()
-            actor_opt.zero_grad()
-            actor_loss.backward()
-            actor_opt.step()
-            with torch.no_grad():
-                for net, target in ((actor, actor_target), (critic, critic_target)):
-                    for p, tp in zip(net.parameters(), target.parameters()):
-                        tp.lerp_(p, args.tau)
-            stats.update(critic_loss, actor_loss, q.mean())
-
-        if (global_step + 1) % args.eval_every == 0:
-            score, steps, collisions = evaluate(actor, args, device)
-            stats.log(global_step + 1, score=score, steps_to_target=steps, collisions=collisions)
-    if args.job.gif:
-        save_gif(actor, args, device, Path(run.out) / "policy.gif")
-    stats.finish()
-
-
-# ---------------------------------------------------------------------------
-# Evaluation and figure
-# ---------------------------------------------------------------------------
-EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
-
-
-def evaluate(policy, args, device, episodes=None):
-    """Greedy policy on fixed-seed episodes: success rate, mean steps (episode_len when the
-    target is not reached) and collision rate. `policy` maps a batch of states to actions."""
-    n = episodes or args.eval_episodes
-    envs = [MoverEnv() for _ in range(n)]
-    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
-    steps = np.full(n, args.episode_len)
-    result = np.zeros((n, 2), bool)
-    active = np.ones(n, bool)
-    for t in range(args.episode_len):
-        with torch.no_grad():
-            actions = policy(torch.as_tensor(obs, device=device)).cpu().numpy()
-        for i in np.flatnonzero(active):
-            obs[i], _, done, _, info = envs[i].step(actions[i])
-            if done:
-                active[i] = False
-                result[i] = (info["success"], info["collision"])
-                steps[i] = t + 1 if info["success"] else args.episode_len
-        if not active.any():
-            break
-    return float(result[:, 0].mean()), float(steps.mean()), float(result[:, 1].mean())
-
-
 def save_gif(actor, args, device, path, episodes=3):
-    """The greedy policy on the first `episodes` evaluation episodes, one after another, its path drawn,
-    one frame a step (10 steps/s)."""
+    """The greedy policy on the first evaluation episodes, one after another, its path drawn (10 steps/s)."""
     env = MoverEnv()
     frames = []
     for i in range(episodes):
@@ -1015,50 +1059,6 @@ def save_gif(actor, args, device, path, episodes=3):
                 break
     runner.save_gif(path, frames, env.metadata["render_fps"])
 
-
-def demonstrator_level(args):
-    """Success rate of the human-like demonstrator on the evaluation seeds."""
-    wins = []
-    for i in range(args.eval_episodes):
-        env = MoverEnv()
-        env.reset(seed=EVAL_SEED + i)
-        demonstrator = HumanLikeDemonstrator(env, np.random.default_rng(i))
-        for _ in range(args.episode_len):
-            *_, done, _, info = env.step(demonstrator())
-            if done:
-                break
-        wins.append(info["success"])
-    return float(np.mean(wins))
-
-
-# ---------------------------------------------------------------------------
-# main
-# ---------------------------------------------------------------------------
-def main(args):
-    if args.record_demos:
-        return DemoRecorder(args.record_demos, args).run()
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
-    if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
-        models = train_models(args, Path(args.job.run_dir) / "cache" / "mover", set(args.rewards))
-        analyse_rewards(args, models, exp_dir)
-        if args.job.plot_reward:
-            reward_maps(args, models, exp_dir)
-            print(f"wrote {exp_dir / 'reward_maps.png'}")
-            return
-    finished = runner.run_curves(exp_dir, args, models, train_run)
-    if finished is None:
-        return  # submitted to SLURM
-    text = runner.plot_and_summarise(
-        exp_dir, finished, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
-        "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
-        compare=("dense", STATE_ONLY, 0.0),  # doing nothing never reaches the target
-        note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
-             f"{args.episode_len} steps) that reach the target, after {args.total_timesteps} training steps; "
-             "metrics.csv also holds steps_to_target and collisions.")
-    print(text)
-    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
 
 if __name__ == "__main__":

@@ -4,9 +4,20 @@ Kimura, Chaudhury, Tachibana, Dasgupta (2018), "Internal Model from Observations
 Reward Shaping", Section "Reacher" and its figure "Performance of RL for reacher".
 `python reacher.py` trains every curve of that figure and writes
 runs/reacher/figure.png and runs/reacher/summary.md; docs/reacher.md explains the curves.
+
+How this file runs (its sections are in this order):
+1. `main`: the expert's state-only demonstrations (`expert_data`);
+2. `train_models`: Algorithm 1, step 1, theta and the figure's baseline models (cached);
+3. `calibrated`: psi's constant c, from uniformly random actions;
+4. `runner.run_curves` -> `train_curve` for each (curve, seed) -> `train_run`: step 2,
+   DDPG on the reward r_t of `ShapedReward` (the paper's equations (4)-(8));
+5. the figure and its summary (`runner.plot_and_summarise`).
+"Beyond the paper", after `main`: the reward analysis and maps, the contrast's models,
+GAIfO, BCO and the GIF.
 """
 
 import copy
+import functools
 import os
 from collections import deque
 from dataclasses import dataclass, field
@@ -233,7 +244,6 @@ def expert_action(env, gain):
             best = err
     return np.clip(gain * best / SPEED, -1.0, 1.0).astype(np.float32)
 
-
 def generate_demos(args, seed=12345, episodes=None):
     """Expert episodes: states (E, T+1, 7) and, stored apart, actions (E, T, 2)."""
     env = ReacherEnv()
@@ -249,7 +259,6 @@ def generate_demos(args, seed=12345, episodes=None):
         final.append(env.distance())
     return states, actions, np.array(final)
 
-
 def generate_random_play(args, episodes, seed, still=False):
     """Episodes of uniformly random actions (theta_0's data: no expert), or of doing nothing
     (a = 0, `still`); states only (E, T+1, 7)."""
@@ -262,6 +271,25 @@ def generate_random_play(args, episodes, seed, still=False):
             action = np.zeros(2) if still else rng.uniform(-1, 1, 2)
             states[i, t + 1], *_ = env.step(action)
     return states
+
+def expert_data(args, cache):
+    """Generated (or --demos) expert states, the actions where there are any, the data's key and its file."""
+    if args.demos:
+        states = common.load_demos(args.demos, "states", dim=7)  # raises first on a file it cannot read
+        with np.load(args.demos, allow_pickle=False) as data:
+            has_actions = "actions" in data.files
+        actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
+        return states, actions, "file-" + runner.file_hash(args.demos), args.demos
+    key = runner.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
+    path = runner.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
+    return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key, str(path)
+
+def expert_demos(args):
+    """The analytic expert's episodes (states, and the actions that only PM and BC read): a cache file."""
+    states, actions, final = generate_demos(args)
+    print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
+          f"{(final < 0.01).mean():.1%} within 0.01")
+    return dict(states=states, actions=actions)
 
 
 # ---------------------------------------------------------------------------
@@ -283,7 +311,6 @@ class InternalModel(nn.Module):
     def forward(self, x):
         return self.head(self.lstm((x - self.in_mean) / self.in_std)[0][:, -1])
 
-
 class GenerativeModel(nn.Module):
     """theta_g: reconstructs a state through a 2-unit code; no temporal order (GM baseline)."""
 
@@ -297,7 +324,6 @@ class GenerativeModel(nn.Module):
     def forward(self, x):  # x: (N, 1, dim), the window of make_windows(window=1)
         return self.net((x[:, -1] - self.mean) / self.std)
 
-
 def prediction_error(model, x, next_state, standardize):
     """e = ||s_{t+1} - theta(x)||, in expert-std units or in raw state units."""
     with torch.no_grad():
@@ -306,19 +332,6 @@ def prediction_error(model, x, next_state, standardize):
         if standardize:
             return torch.linalg.norm((target - model.mean) / model.std - pred, dim=-1).numpy()
         return torch.linalg.norm(target - (pred * model.std + model.mean), dim=-1).numpy()
-
-
-class Actor(nn.Module):
-    """DDPG actor 400-300 ReLU, tanh output (paper); also the BC policy."""
-
-    def __init__(self, obs_dim, act_dim):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, 400), nn.ReLU(), nn.Linear(400, 300), nn.ReLU(),
-                                 nn.Linear(300, act_dim), nn.Tanh())
-
-    def forward(self, x):
-        return self.net(x)
-
 
 class BCPolicy(nn.Module):
     """Behaviour cloning: the actor network trained on expert state-action pairs, reading
@@ -334,40 +347,9 @@ class BCPolicy(nn.Module):
         return self.actor(x[..., self.features])
 
 
-class Critic(nn.Module):
-    def __init__(self, obs_dim, act_dim):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, 400), nn.ReLU(), nn.Linear(400, 300), nn.ReLU(),
-                                 nn.Linear(300, 1))
-
-    def forward(self, x, a):
-        return self.net(torch.cat([x, a], 1))
-
-
-def expert_data(args, cache):
-    """Generated (or --demos) expert states, the actions where there are any, the data's key and its file."""
-    if args.demos:
-        states = common.load_demos(args.demos, "states", dim=7)  # raises first on a file it cannot read
-        with np.load(args.demos, allow_pickle=False) as data:
-            has_actions = "actions" in data.files
-        actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
-        return states, actions, "file-" + runner.file_hash(args.demos), args.demos
-    key = runner.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
-    path = runner.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
-    return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key, str(path)
-
-
-def expert_demos(args):
-    """The analytic expert's episodes (states, and the actions that only PM and BC read): a cache file."""
-    states, actions, final = generate_demos(args)
-    print(f"expert: {args.n_demos} episodes, final distance median {np.median(final):.4f}, "
-          f"{(final < 0.01).mean():.1%} within 0.01")
-    return dict(states=states, actions=actions)
-
-
 def train_models(args, cache, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
-    Returns {curve, or ("bc", seed): what its reward reads, as runner.Run's fields (model, ...)}."""
+    Returns {curve, or ("bc", seed): the files and constants its runs read, as runner.Run's fields}."""
     states, actions, demo_key, demo_file = expert_data(args, cache)
     if actions is not None and [len(a) for a in actions] != [len(s) - 1 for s in states]:
         raise common.DemoError("expert actions do not match the states (need one action per transition)")
@@ -382,24 +364,25 @@ def train_models(args, cache, needed):
     def path(name, *settings):  # a model's file: its name carries what it was trained on and with
         return cache / f"{name}_{runner.config_hash(name, demo_key, args.model_epochs, *settings)}.pt"
 
-    models = {}
+    inputs = {}
     if "proposed" in needed:
-        file = path("proposed", args.model_input, args.model_window)
-        models["proposed"] = dict(model=runner.cached(file, lambda: train_theta(args, states, mean, std)))
+        theta = runner.cached(path("proposed", args.model_input, args.model_window),
+                              lambda: train_theta(args, states, mean, std))
+        inputs["proposed"] = dict(model_file=theta)
     if "pm" in needed:
-        file = path("pm", args.model_window)
-        models["pm"] = dict(model=runner.cached(file, lambda: train_pm(args, states, actions, mean, std)))
+        pm = runner.cached(path("pm", args.model_window), lambda: train_pm(args, states, actions, mean, std))
+        inputs["pm"] = dict(model_file=pm)
     if "gm" in needed:
-        models["gm"] = dict(model=runner.cached(path("gm"), lambda: train_gm(args, states, mean, std)))
+        inputs["gm"] = dict(model_file=runner.cached(path("gm"), lambda: train_gm(args, states, mean, std)))
     for seed in args.seeds if "bc" in needed else ():  # one BC policy per seed
-        file = path("bc", args.model_input, seed)
-        models["bc", seed] = dict(model=runner.cached(file, lambda: train_bc(args, states, actions, seed)))
-    if "contrast" in needed:
-        models["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
-    for name in ("gaifo", "bco"):  # the state-only peers learn from the expert states during RL
+        bc = runner.cached(path("bc", args.model_input, seed), lambda: train_bc(args, states, actions, seed))
+        inputs["bc", seed] = dict(model_file=bc)
+    if "contrast" in needed:  # ours (Beyond the paper): theta and theta_0
+        inputs["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
+    for name in ("gaifo", "bco"):  # the state-only peers (Beyond the paper) read the expert states in RL
         if name in needed:
-            models[name] = dict(model=demo_file)
-    return models
+            inputs[name] = dict(model_file=demo_file)
+    return inputs
 
 
 def train_theta(args, episodes, mean, std, name="proposed"):
@@ -413,7 +396,6 @@ def train_theta(args, episodes, mean, std, name="proposed"):
     x, y = model_windows(args, episodes)
     return common.fit_model(name, model, init, x, ((y - mean) / std).astype(np.float32), args.model_epochs)
 
-
 def train_pm(args, states, actions, mean, std):
     """theta_{+a}, the state-action model of (6): (s, a)_{t-3..t} -> s_{t+1}."""
     sa = [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
@@ -424,7 +406,6 @@ def train_pm(args, states, actions, mean, std):
     x, y = common.make_windows(states, args.model_window, inputs=[np.vstack([v, v[-1:]]) for v in sa])
     return common.fit_model("pm", model, init, x, ((y - mean) / std).astype(np.float32), args.model_epochs)
 
-
 def train_gm(args, states, mean, std):
     """theta_g, the generative baseline of (7): s_{t+1} -> s_{t+1}."""
     common.seed_everything(0)
@@ -433,7 +414,6 @@ def train_gm(args, states, mean, std):
     x = common.make_windows([s[1:] for s in states], 1)[0]
     y = (x[:, -1] - mean) / std
     return common.fit_model("gm", model, init, x, y.astype(np.float32), args.model_epochs)
-
 
 def train_bc(args, states, actions, seed):
     """Behaviour cloning: the actor's network trained on the expert's (state, action) pairs."""
@@ -444,44 +424,14 @@ def train_bc(args, states, actions, seed):
     y = np.concatenate(actions)
     return common.fit_model("bc", model, init, x, y.astype(np.float32), args.model_epochs, seed=seed)
 
-
 def model_windows(args, episodes):
     """(inputs, s_{t+1}) of every transition, as theta reads them (--model-input)."""
     if args.model_input == "history":
         return common.make_windows(episodes, args.model_window)
     return common.make_windows(episodes, 1, inputs=[s[:, POSITION] for s in episodes])
 
-
-def train_contrast_pair(args, cache, states, demo_key, mean, std):
-    """The contrast curve's theta (90 % of the expert episodes) and theta_0 (as many episodes of
-    uniformly random actions, no expert): the same input, target, network and training.
-    sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2)."""
-    held_out = max(1, len(states) // 10)
-    train = states[:-held_out] or states
-    test = states[-held_out:]
-    random_key = runner.config_hash("random", len(train), args.episode_len)
-    random_path = runner.cached(cache / f"random_states_{random_key}.npz",
-                                lambda: dict(states=generate_random_play(args, len(train), seed=54321)))
-    random_play = common.load_demos(random_path, "states", dim=7)
-    files = []
-    for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
-        key = runner.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
-                                 args.model_epochs)
-        file = cache / f"contrast_{name}_{key}.pt"
-        files.append(runner.cached(file, lambda: train_theta(args, episodes, mean, std, f"contrast {name}")))
-    x, y = model_windows(args, test)
-    theta = load_model("contrast", files[0])
-    sigma2 = common.contrast_sigma2(prediction_error(theta, x, y, args.standardize))
-    print(
-        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
-        "episodes)"
-    )
-    return dict(model=files[0], reference=files[1], sigma2=sigma2)
-
-
 MODELS = {"proposed": InternalModel, "contrast": InternalModel, "pm": InternalModel, "gm": GenerativeModel,
           "bc": BCPolicy}  # each curve's model class
-
 
 def load_model(name, path, fast=False):
     """Curve `name`'s model from its file (common.model_file). fast: for a reward's one window a step,
@@ -500,7 +450,7 @@ class ShapedReward(gym.Wrapper):
     info["model_error"]: e.
     """
 
-    def __init__(self, env, name, args, model=None, c=1.0, reference=None, sigma2=1.0):
+    def __init__(self, env, name, args, model=None, reference=None, c=1.0, sigma2=1.0):
         super().__init__(env)
         self.name = name
         self.args = args
@@ -566,18 +516,17 @@ class ShapedReward(gym.Wrapper):
         return e, e0
 
 
-def make_env(args, run=None, gaifo=None):
+def make_env(args, run=None, learnt=None):
     """The arm; for a training run, with the run's reward r_t in place of the env's (ShapedReward, its
-    model(s) loaded, or GAIfO's D) and the episode returns in info["episode"] (RecordEpisodeStatistics)."""
+    model(s) loaded, or the reward `learnt` during the run: GAIfO's D) and the episode returns in
+    info["episode"] (RecordEpisodeStatistics)."""
     env = gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    model = gaifo  # GAIfO's D, trained during the run; the other curves' models are fixed
-    if run.model and gaifo is None:
-        model = load_model(run.reward, run.model, args.job.fast)
-    reference = load_model(run.reward, run.reference, args.job.fast) if run.reference else None
-    env = ShapedReward(env, run.reward, args, model, reference=reference, **run.constants())
-    return runner.ResetRNG(gym.wrappers.RecordEpisodeStatistics(env))  # ResetRNG: for resume
+    load = functools.partial(load_model, run.reward, fast=args.job.fast)
+    model, reference = runner.reward_models(run, load, learnt)
+    env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
 
 def calibrate(name, model, args, episodes=10, seed=20_000):
@@ -593,106 +542,39 @@ def calibrate(name, model, args, episodes=10, seed=20_000):
     return float(np.median(errors))
 
 
-def calibrated(args, models):
-    """models (train_models) with c of tanh for the model-based curves (--calibrate): the median error of
+def calibrated(args, run_inputs):
+    """run_inputs (train_models) with c of tanh for the model-based curves (--calibrate): the median error of
     uniformly random actions."""
     for name in ("pm", "gm", "proposed"):
-        if name in models and args.calibrate:
-            models[name]["c"] = calibrate(name, load_model(name, models[name]["model"], args.job.fast), args)
-    return models
-
-
-def analyse_rewards(args, models, exp_dir, episodes=20, seed=30_000):
-    """What each internal-model reward of this command pays on fresh episodes that no model saw:
-    the analytic expert, uniformly random actions, and doing nothing (a = 0). Model terms only
-    (r_env is the same for every curve). Writes reward_analysis.md; returns its rows' numbers."""
-    sets = {"expert": generate_demos(args, seed=seed, episodes=episodes)[0],
-            "random": generate_random_play(args, episodes, seed + 1000),
-            "still": generate_random_play(args, episodes, seed + 2000, still=True)}
-
-    def errors(model):
-        out = []
-        for states in sets.values():
-            x, y = model_windows(args, list(states))
-            out.append(prediction_error(model, x, y, args.standardize))
-        return out
-
-    rewards = {}
-    if "proposed" in models:
-        c = models["proposed"].get("c", 1.0)
-        e = errors(load_model("proposed", models["proposed"]["model"]))
-        rewards[f"proposed (8), as trained: -10 tanh(e / c), c = {c:.3f}"] = [-10 * np.tanh(v / c) for v in e]
-        if args.calibrate:
-            rewards["proposed (8), paper's psi: -10 tanh(e)"] = [-10 * np.tanh(v) for v in e]
-    if "contrast" in models:
-        contrast = models["contrast"]
-        e = errors(load_model("contrast", contrast["model"]))
-        e0 = errors(load_model("contrast", contrast["reference"]))
-        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
-    if not rewards:
-        return {}
-    text = (
-        f"# Reacher: what each internal-model reward pays\n\nModel input: {args.model_input}; "
-        f"{episodes} fresh episodes of {args.episode_len} steps each of the analytic expert, uniformly "
-        "random "
-        "actions and doing nothing (a = 0); reward per transition, model term only (r_env left out).\n\n"
-        + common.ranking_table(rewards, nothing="doing nothing")
-        + "\n"
-    )
-    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
-    print(text)
-    return rewards
-
-
-def reward_maps(args, models, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed=30_000, n=21):
-    """What each reward pays for every action a of an n x n grid over [-1, 1]^2, in the states of fresh
-    expert episodes (the analysis's first ones) given as (episode, step): moving to the target, and resting
-    on it; the expert's action marked: reward_maps.png. Model terms only, as in the analysis (the dense
-    reward for comparison). Returns {label: (maps (states, n, n), the expert's actions (states, 2), their
-    rewards (states,))}."""
-    grid = np.linspace(-1, 1, n)
-    actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: a_2, column: a_1
-    envs = {"dense (4), the task's reward": ShapedReward(ReacherEnv(), "dense", args)}
-    if "proposed" in models:
-        model = load_model("proposed", models["proposed"]["model"], args.job.fast)
-        c = models["proposed"].get("c", 1.0)
-        as_trained = ShapedReward(ReacherEnv(), "proposed", args, model, c=c)
-        envs[f"proposed (8), as trained: c = {c:.3f}"] = as_trained
-        if args.calibrate:
-            envs["proposed (8), paper's psi: c = 1"] = ShapedReward(ReacherEnv(), "proposed", args, model)
-    if "contrast" in models:
-        contrast = models["contrast"]
-        theta, theta0 = (load_model("contrast", contrast[k], args.job.fast) for k in ("model", "reference"))
-        envs["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
-            ReacherEnv(), "contrast", args, theta, reference=theta0, sigma2=contrast["sigma2"]
-        )
-
-    def model_term(env, action):  # the reward of `action` in env's state, r_env taken out
-        return env.branch().step(action)[1] + args.action_cost * float(np.linalg.norm(action))
-
-    maps = {}
-    for label, env in envs.items():
-        rewards = np.zeros((len(points), n, n))
-        experts = np.zeros((len(points), 2))
-        expert_rewards = np.zeros(len(points))
-        for i, (episode, step) in enumerate(points):
-            env.reset(seed=seed + episode)
-            for _ in range(step):
-                env.step(expert_action(env.unwrapped, args.expert_gain).astype(np.float32))
-            experts[i] = expert_action(env.unwrapped, args.expert_gain)
-            rewards[i] = np.reshape([model_term(env, a) for a in actions], (n, n))
-            expert_rewards[i] = model_term(env, experts[i].astype(np.float32))
-        maps[label] = (rewards, experts, expert_rewards)
-    titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
-    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
-                            "a_2 (elbow)", "Reacher: the reward of every action in states of fresh expert "
-                            "episodes")
-    return maps
+        if name in run_inputs and args.calibrate:
+            model = load_model(name, run_inputs[name]["model_file"], args.job.fast)
+            run_inputs[name]["c"] = calibrate(name, model, args)
+    return run_inputs
 
 
 # ---------------------------------------------------------------------------
 # RL: DDPG (Lillicrap et al. 2016) with Ornstein-Uhlenbeck exploration
 # ---------------------------------------------------------------------------
+class Actor(nn.Module):
+    """DDPG actor 400-300 ReLU, tanh output (paper); also the BC policy."""
+
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim, 400), nn.ReLU(), nn.Linear(400, 300), nn.ReLU(),
+                                 nn.Linear(300, act_dim), nn.Tanh())
+
+    def forward(self, x):
+        return self.net(x)
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, 400), nn.ReLU(), nn.Linear(400, 300), nn.ReLU(),
+                                 nn.Linear(300, 1))
+
+    def forward(self, x, a):
+        return self.net(torch.cat([x, a], 1))
+
 class OUNoise:
     def __init__(self, size, theta, sigma, rng):
         self.size = size
@@ -707,7 +589,6 @@ class OUNoise:
     def __call__(self):
         self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal(self.size)
         return self.x
-
 
 class ReplayBuffer:
     def __init__(self, size, obs_dim, act_dim):
@@ -738,9 +619,277 @@ class ReplayBuffer:
                                                                    self.next_obs, self.dones)]
 
 
+METRICS = ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
+           "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
+
+
+def train_run(args, run, learnt_reward=None):
+    """Step 2 of Algorithm 1 for one (reward, seed) run: DDPG on the run's reward r_t (make_env), a greedy
+    evaluation every eval_every steps. learnt_reward(args, run, device): for a reward that is learnt during
+    the run (gaifo_for, Beyond the paper), that reward: the env pays it, each replayed batch is paid anew."""
+    device = runner.pick_device(args.job.device)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    learnt = learnt_reward(args, run, device) if learnt_reward else None
+    env = make_env(args, run, learnt)
+    env.action_space.seed(run.seed)
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    actor = Actor(obs_dim, act_dim).to(device)
+    critic = Critic(obs_dim, act_dim).to(device)
+    actor_target = Actor(obs_dim, act_dim).to(device)
+    critic_target = Critic(obs_dim, act_dim).to(device)
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    fused = True if args.job.fast else None  # one pass over each tensor a step; None: torch's default
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
+    noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
+    # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
+    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every, env, rb,
+                        actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
+                        actor_target=actor_target, critic_target=critic_target, rng=rng,
+                        **(learnt.modules() if learnt else {}))
+
+    obs, _ = env.reset(seed=run.seed)
+    obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint
+    for global_step in range(start, args.total_timesteps):
+        if global_step < args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
+            action = np.clip(action + noise(), -1, 1).astype(np.float32)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        # truncation bootstraps: only terminations are "done"
+        rb.add(obs, next_obs, action, reward, terminated)
+        log.step(reward, info)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = log.reset(env)  # env.reset()
+            noise.reset()
+
+        if global_step >= args.learning_starts:
+            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
+            if learnt:  # the batch paid by the current learnt reward, + r_env; it then learns from the batch
+                b_rew = learnt.relabel(b_obs, b_next, rng=rng) - args.action_cost * b_act.norm(dim=1)
+            with torch.no_grad():
+                next_q = critic_target(b_next, actor_target(b_next)).view(-1)
+                target_q = b_rew + args.gamma * (1 - b_done) * next_q
+            q = critic(b_obs, b_act).view(-1)
+            critic_loss = F.mse_loss(q, target_q)
+            critic_opt.zero_grad()
+            critic_loss.backward()
+            critic_opt.step()
+            actor_loss = -critic(b_obs, actor(b_obs)).mean()
+            actor_opt.zero_grad()
+            actor_loss.backward()
+            actor_opt.step()
+            with torch.no_grad():
+                for net, target in ((actor, actor_target), (critic, critic_target)):
+                    for p, tp in zip(net.parameters(), target.parameters()):
+                        tp.lerp_(p, args.tau)
+            log.update(critic_loss, actor_loss, q.mean())
+
+        if (global_step + 1) % args.eval_every == 0:
+            score, dense_return = evaluate(actor, args, device)
+            log.log(global_step + 1, score=score, dense_return=dense_return)
+        log.save_if_due(global_step + 1)  # run plumbing: a checkpoint at the first episode start after a row
+    if args.job.gif:
+        save_gif(actor, args, device, Path(run.out) / "policy.gif")
+    log.finish()
+
+
+EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
+
+def evaluate(actor, args, device):
+    """Greedy policy on fixed-seed episodes: mean final distance and mean dense return."""
+    envs = [ReacherEnv() for _ in range(args.eval_episodes)]
+    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
+    dense_return = np.zeros(len(envs))
+    for _ in range(args.episode_len):
+        with torch.no_grad():
+            actions = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
+        for i, env in enumerate(envs):
+            obs[i], r, *_ = env.step(actions[i])
+            dense_return[i] += r - args.action_cost * np.linalg.norm(actions[i])
+    return float(np.mean([env.distance() for env in envs])), float(dense_return.mean())
+
+
 # ---------------------------------------------------------------------------
-# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with DDPG, and BCO
+# The figure, and main
 # ---------------------------------------------------------------------------
+def reference_levels(args):
+    """Scores of the analytic expert and of doing nothing, on the evaluation seeds."""
+    levels = {}
+    for label, act in (
+        ("expert", lambda env: expert_action(env, args.expert_gain)),
+        ("no action", lambda env: np.zeros(2)),
+    ):
+        envs = [ReacherEnv() for _ in range(args.eval_episodes)]
+        for i, env in enumerate(envs):
+            env.reset(seed=EVAL_SEED + i)
+            for _ in range(args.episode_len):
+                env.step(act(env))
+        levels[label] = float(np.mean([env.distance() for env in envs]))
+    return levels
+
+
+def train_curve(args, run):
+    """One (reward, seed) run of the figure: behaviour cloning and BCO learn without RL; every other curve
+    is train_run's DDPG, GAIfO's with its discriminator learnt alongside (both peers: Beyond the paper)."""
+    if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
+        policy = load_model("bc", run.model_file)
+        score, dense_return = evaluate(policy, args, runner.pick_device(args.job.device))
+        return runner.log_once(run.out, METRICS, step=0, score=score, dense_return=dense_return)
+    if run.reward == "bco":
+        return train_bco(args, run)
+    return train_run(args, run, gaifo_for if run.reward == "gaifo" else None)
+
+
+def main(args):
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields); --plot-only: none
+    if not args.job.plot_only:
+        # one thread: the small LSTMs fit as fast as on two idle, far faster beside other work, and to the
+        # same bytes (benchmarks/README.md, "Threads")
+        torch.set_num_threads(1)
+        run_inputs = train_models(args, Path(args.job.run_dir) / "cache" / "reacher", set(args.rewards))
+        run_inputs = calibrated(args, run_inputs)
+        analyse_rewards(args, run_inputs, exp_dir)
+        if args.job.plot_reward:
+            reward_maps(args, run_inputs, exp_dir)
+            print(f"wrote {exp_dir / 'reward_maps.png'}")
+            return
+    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve)
+    if finished is None:
+        return  # submitted to SLURM
+    levels = reference_levels(args)
+    text = runner.plot_and_summarise(
+        exp_dir, finished, LABELS, levels, "final distance to target",
+        "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
+        compare=("dense", STATE_ONLY, levels["no action"]),
+        note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
+             f"evaluation episodes of {args.episode_len} steps, after {args.total_timesteps} training steps.")
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+# ---------------------------------------------------------------------------
+# Beyond the paper: the contrast curve's models (ours), the reward analysis and maps, the state-only
+# peers GAIfO and BCO (Torabi, Warnell, Stone 2018), the policy's GIF
+# ---------------------------------------------------------------------------
+def train_contrast_pair(args, cache, states, demo_key, mean, std):
+    """The contrast curve's theta (90 % of the expert episodes) and theta_0 (as many episodes of
+    uniformly random actions, no expert): the same input, target, network and training.
+    sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2)."""
+    held_out = max(1, len(states) // 10)
+    train = states[:-held_out] or states
+    test = states[-held_out:]
+    random_key = runner.config_hash("random", len(train), args.episode_len)
+    random_path = runner.cached(cache / f"random_states_{random_key}.npz",
+                                lambda: dict(states=generate_random_play(args, len(train), seed=54321)))
+    random_play = common.load_demos(random_path, "states", dim=7)
+    files = []
+    for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
+        key = runner.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
+                                 args.model_epochs)
+        file = cache / f"contrast_{name}_{key}.pt"
+        files.append(runner.cached(file, lambda: train_theta(args, episodes, mean, std, f"contrast {name}")))
+    x, y = model_windows(args, test)
+    theta = load_model("contrast", files[0])
+    sigma2 = common.contrast_sigma2(prediction_error(theta, x, y, args.standardize))
+    print(
+        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
+        "episodes)"
+    )
+    return dict(model_file=files[0], reference_file=files[1], sigma2=sigma2)
+
+
+def analyse_rewards(args, run_inputs, exp_dir, episodes=20, seed=30_000):
+    """What each internal-model reward of this command pays on fresh episodes that no model saw:
+    the analytic expert, uniformly random actions, and doing nothing (a = 0). Model terms only
+    (r_env is the same for every curve). Writes reward_analysis.md; returns its rows' numbers."""
+    sets = {"expert": generate_demos(args, seed=seed, episodes=episodes)[0],
+            "random": generate_random_play(args, episodes, seed + 1000),
+            "still": generate_random_play(args, episodes, seed + 2000, still=True)}
+
+    def errors(model):
+        out = []
+        for states in sets.values():
+            x, y = model_windows(args, list(states))
+            out.append(prediction_error(model, x, y, args.standardize))
+        return out
+
+    rewards = {}
+    if "proposed" in run_inputs:
+        c = run_inputs["proposed"].get("c", 1.0)
+        e = errors(load_model("proposed", run_inputs["proposed"]["model_file"]))
+        rewards[f"proposed (8), as trained: -10 tanh(e / c), c = {c:.3f}"] = [-10 * np.tanh(v / c) for v in e]
+        if args.calibrate:
+            rewards["proposed (8), paper's psi: -10 tanh(e)"] = [-10 * np.tanh(v) for v in e]
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        e = errors(load_model("contrast", contrast["model_file"]))
+        e0 = errors(load_model("contrast", contrast["reference_file"]))
+        rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
+    if not rewards:
+        return {}
+    setting = (f"Model input: {args.model_input}; {episodes} fresh episodes of {args.episode_len} steps "
+               "each of the analytic expert, uniformly random actions and doing nothing (a = 0); reward per "
+               "transition, model term only (r_env left out).")
+    return runner.write_reward_analysis(exp_dir, "Reacher", setting, rewards, nothing="doing nothing")
+
+
+def reward_maps(args, run_inputs, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed=30_000, n=21):
+    """What each reward pays for every action a of an n x n grid over [-1, 1]^2, in the states of fresh
+    expert episodes (the analysis's first ones) given as (episode, step): moving to the target, and resting
+    on it; the expert's action marked: reward_maps.png. Model terms only, as in the analysis (the dense
+    reward for comparison). Returns {label: (maps (states, n, n), the expert's actions (states, 2), their
+    rewards (states,))}."""
+    grid = np.linspace(-1, 1, n)
+    actions = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2).astype(np.float32)  # row: a_2, column: a_1
+    envs = {"dense (4), the task's reward": ShapedReward(ReacherEnv(), "dense", args)}
+    if "proposed" in run_inputs:
+        model = load_model("proposed", run_inputs["proposed"]["model_file"], args.job.fast)
+        c = run_inputs["proposed"].get("c", 1.0)
+        as_trained = ShapedReward(ReacherEnv(), "proposed", args, model, c=c)
+        envs[f"proposed (8), as trained: c = {c:.3f}"] = as_trained
+        if args.calibrate:
+            envs["proposed (8), paper's psi: c = 1"] = ShapedReward(ReacherEnv(), "proposed", args, model)
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        theta = load_model("contrast", contrast["model_file"], args.job.fast)
+        theta0 = load_model("contrast", contrast["reference_file"], args.job.fast)
+        envs["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
+            ReacherEnv(), "contrast", args, theta, reference=theta0, sigma2=contrast["sigma2"]
+        )
+
+    def model_term(env, action):  # the reward of `action` in env's state, r_env taken out
+        return env.branch().step(action)[1] + args.action_cost * float(np.linalg.norm(action))
+
+    maps = {}
+    for label, env in envs.items():
+        rewards = np.zeros((len(points), n, n))
+        experts = np.zeros((len(points), 2))
+        expert_rewards = np.zeros(len(points))
+        for i, (episode, step) in enumerate(points):
+            env.reset(seed=seed + episode)
+            for _ in range(step):
+                env.step(expert_action(env.unwrapped, args.expert_gain).astype(np.float32))
+            experts[i] = expert_action(env.unwrapped, args.expert_gain)
+            rewards[i] = np.reshape([model_term(env, a) for a in actions], (n, n))
+            expert_rewards[i] = model_term(env, experts[i].astype(np.float32))
+        maps[label] = (rewards, experts, expert_rewards)
+    titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
+    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
+                            "a_2 (elbow)", "Reacher: the reward of every action in states of fresh expert "
+                            "episodes")
+    return maps
+
+
 class Discriminator(nn.Module):
     """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition", from both states in expert-std units;
     two 100-unit tanh layers (DAC's)."""
@@ -757,13 +906,14 @@ class Discriminator(nn.Module):
         return self.net(pair)[..., 0]
 
 
-def gaifo_for(expert_states, device, gp_weight):
-    """GAIfO (common.GAIfO) with this D and the expert's transitions (s_t, s_{t+1})."""
+def gaifo_for(args, run, device):
+    """GAIfO's reward for train_run (common.GAIfO): this D and the expert's transitions (s_t, s_{t+1})."""
+    expert_states = common.load_demos(run.model_file, "states", dim=7)
     obs = np.concatenate([s[:-1] for s in expert_states])
     next_obs = np.concatenate([s[1:] for s in expert_states])
     d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
     expert = (torch.as_tensor(obs, device=device), torch.as_tensor(next_obs, device=device))
-    return common.GAIfO(d, expert, gp_weight)
+    return common.GAIfO(d, expert, args.gaifo_gp)
 
 
 class InverseModel(nn.Module):
@@ -783,13 +933,15 @@ class InverseModel(nn.Module):
 BCO_NOISE = 0.1  # std of the Gaussian noise on the cloned policy's actions in its own play
 
 
-def train_bco(args, run, rng):
+def train_bco(args, run):
     """BCO(alpha): eval_every steps of uniformly random play, then at each evaluation M is fitted on all the
     agent's own transitions so far, labels the expert's transitions with actions, and the policy (the BC
     curve's network) is cloned from them and evaluated; the next eval_every steps are its own play. Both
     networks go on from their last fit, model_epochs epochs each (as BC's). total_timesteps counts the steps
     played."""
-    expert = common.load_demos(run.model, "states", dim=7)
+    common.seed_everything(run.seed)
+    rng = np.random.default_rng(run.seed)
+    expert = common.load_demos(run.model_file, "states", dim=7)
     expert_obs = np.concatenate([s[:-1] for s in expert])
     expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
     inverse = InverseModel(expert_obs.mean(0), expert_obs.std(0) + 1e-6)
@@ -824,130 +976,6 @@ def train_bco(args, run, rng):
     log.finish()
 
 
-METRICS = ["step", "score", "dense_return", "train_return", "reward_mean", "critic_loss", "actor_loss",
-           "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
-
-
-def train_run(args, run):
-    """One (reward, seed) run: DDPG on the curve's reward, greedy evaluation every eval_every steps."""
-    device = runner.pick_device(args.job.device)
-    common.seed_everything(run.seed)
-    rng = np.random.default_rng(run.seed)
-    if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        score, dense_return = evaluate(load_model("bc", run.model), args, device)
-        return runner.log_once(run.out, METRICS, step=0, score=score, dense_return=dense_return)
-    if run.reward == "bco":  # BCO learns by cloning, not by RL
-        return train_bco(args, run, rng)
-
-    gaifo = None
-    if run.reward == "gaifo":  # GAIfO learns its reward, D, during the run
-        gaifo = gaifo_for(common.load_demos(run.model, "states", dim=7), device, args.gaifo_gp)
-    env = make_env(args, run, gaifo)
-    env.action_space.seed(run.seed)
-    obs_dim = env.observation_space.shape[0]
-    act_dim = env.action_space.shape[0]
-    actor = Actor(obs_dim, act_dim).to(device)
-    critic = Critic(obs_dim, act_dim).to(device)
-    actor_target = Actor(obs_dim, act_dim).to(device)
-    critic_target = Critic(obs_dim, act_dim).to(device)
-    actor_target.load_state_dict(actor.state_dict())
-    critic_target.load_state_dict(critic.state_dict())
-    fused = True if args.job.fast else None  # one pass over each tensor a step; None: torch's default
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=fused)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, fused=fused)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
-    noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
-    stats = runner.LoopStats(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every)
-    peer = dict(d=gaifo.d, d_opt=gaifo.opt) if gaifo else {}  # GAIfO's D resumes with the rest
-    checkpoint = runner.Checkpointer(stats, env, rb, actor=actor, critic=critic, actor_opt=actor_opt,
-                                     critic_opt=critic_opt, actor_target=actor_target,
-                                     critic_target=critic_target, rng=rng, **peer)
-
-    obs, _ = env.reset(seed=run.seed)
-    obs, first_step = checkpoint.resume(obs)  # a stopped run goes on from its last checkpoint
-    for global_step in checkpoint.steps(first_step, args.total_timesteps):  # checkpoints at episode starts
-        if global_step < args.learning_starts:
-            action = env.action_space.sample()
-        else:
-            with torch.no_grad():
-                action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
-            action = np.clip(action + noise(), -1, 1).astype(np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        # truncation bootstraps: only terminations are "done"
-        rb.add(obs, next_obs, action, reward, terminated)
-        stats.step(reward, info)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-            noise.reset()
-
-        if global_step >= args.learning_starts:
-            b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size, rng, device)
-            if gaifo:  # the batch's reward from the current D, + r_env; then D's own step
-                b_rew = gaifo.reward(b_obs, b_next) - args.action_cost * b_act.norm(dim=1)
-                gaifo.update((b_obs, b_next), rng)
-            with torch.no_grad():
-                next_q = critic_target(b_next, actor_target(b_next)).view(-1)
-                target_q = b_rew + args.gamma * (1 - b_done) * next_q
-            q = critic(b_obs, b_act).view(-1)
-            critic_loss = F.mse_loss(q, target_q)
-            critic_opt.zero_grad()
-            critic_loss.backward()
-            critic_opt.step()
-            actor_loss = -critic(b_obs, actor(b_obs)).mean()
-            actor_opt.zero_grad()
-            actor_loss.backward()
-            actor_opt.step()
-            with torch.no_grad():
-                for net, target in ((actor, actor_target), (critic, critic_target)):
-                    for p, tp in zip(net.parameters(), target.parameters()):
-                        tp.lerp_(p, args.tau)
-            stats.update(critic_loss, actor_loss, q.mean())
-
-        if (global_step + 1) % args.eval_every == 0:
-            score, dense_return = evaluate(actor, args, device)
-            stats.log(global_step + 1, score=score, dense_return=dense_return)
-    if args.job.gif:
-        save_gif(actor, args, device, Path(run.out) / "policy.gif")
-    stats.finish()
-
-
-# ---------------------------------------------------------------------------
-# Evaluation and figure
-# ---------------------------------------------------------------------------
-EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
-
-
-def evaluate(actor, args, device):
-    """Greedy policy on fixed-seed episodes: mean final distance and mean dense return."""
-    envs = [ReacherEnv() for _ in range(args.eval_episodes)]
-    obs = np.stack([env.reset(seed=EVAL_SEED + i)[0] for i, env in enumerate(envs)])
-    dense_return = np.zeros(len(envs))
-    for _ in range(args.episode_len):
-        with torch.no_grad():
-            actions = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
-        for i, env in enumerate(envs):
-            obs[i], r, *_ = env.step(actions[i])
-            dense_return[i] += r - args.action_cost * np.linalg.norm(actions[i])
-    return float(np.mean([env.distance() for env in envs])), float(dense_return.mean())
-
-
-def reference_levels(args):
-    """Scores of the analytic expert and of doing nothing, on the evaluation seeds."""
-    levels = {}
-    for label, act in (
-        ("expert", lambda env: expert_action(env, args.expert_gain)),
-        ("no action", lambda env: np.zeros(2)),
-    ):
-        envs = [ReacherEnv() for _ in range(args.eval_episodes)]
-        for i, env in enumerate(envs):
-            env.reset(seed=EVAL_SEED + i)
-            for _ in range(args.episode_len):
-                env.step(act(env))
-        levels[label] = float(np.mean([env.distance() for env in envs]))
-    return levels
-
-
 def save_gif(actor, args, device, path):
     """The greedy policy on the first evaluation episode, every other step, in real time (15 frames/s)."""
     env = ReacherEnv()
@@ -960,36 +988,6 @@ def save_gif(actor, args, device, path):
             obs, *_ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
     runner.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
-
-# ---------------------------------------------------------------------------
-# main
-# ---------------------------------------------------------------------------
-def main(args):
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
-    if not args.job.plot_only:
-        # one thread: the small LSTMs fit as fast as on two idle, far faster beside other work, and to the
-        # same bytes (benchmarks/README.md, "Threads")
-        torch.set_num_threads(1)
-        paths = train_models(args, Path(args.job.run_dir) / "cache" / "reacher", set(args.rewards))
-        models = calibrated(args, paths)
-        analyse_rewards(args, models, exp_dir)
-        if args.job.plot_reward:
-            reward_maps(args, models, exp_dir)
-            print(f"wrote {exp_dir / 'reward_maps.png'}")
-            return
-    finished = runner.run_curves(exp_dir, args, models, train_run)
-    if finished is None:
-        return  # submitted to SLURM
-    levels = reference_levels(args)
-    text = runner.plot_and_summarise(
-        exp_dir, finished, LABELS, levels, "final distance to target",
-        "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
-        compare=("dense", STATE_ONLY, levels["no action"]),
-        note=f"Score: mean final end-effector distance to the target over {args.eval_episodes} greedy "
-             f"evaluation episodes of {args.episode_len} steps, after {args.total_timesteps} training steps.")
-    print(text)
-    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
 
 if __name__ == "__main__":

@@ -170,14 +170,15 @@ def check_args(args, curves):
 @dataclasses.dataclass(frozen=True)
 class Run:
     """One (reward, seed) training run: where it writes, and what its reward reads, fixed before RL: the
-    model's file (theta, or behaviour cloning's policy), the contrast curve's theta_0 file (reference), and
-    the constants of psi measured from data (c, sigma, sigma2, zeta: whichever the curve has)."""
+    model's file (theta's, behaviour cloning's policy, or the demonstrations that GAIfO and BCO learn from),
+    the contrast curve's theta_0 file (reference_file), and the constants of psi measured from data (c,
+    sigma, sigma2, zeta: whichever the curve has)."""
 
     reward: str
     seed: int
     out: str
-    model: str | None = None
-    reference: str | None = None
+    model_file: str | None = None
+    reference_file: str | None = None
     c: float | None = None
     sigma: float | None = None
     sigma2: float | None = None
@@ -331,6 +332,27 @@ class MetricsLog:
         remove_checkpoint(self.dir)  # a finished run does not resume
 
 
+def reward_models(run, load, learnt=None):
+    """(model, reference): what a run's reward wrapper reads. The model is `learnt` where the reward is
+    learnt during the run (GAIfO's D), else load(file) of the run's model file; the reference is that of
+    its reference file (the contrast's theta_0). None where the run has none."""
+    model = learnt
+    if learnt is None and run.model_file:
+        model = load(run.model_file)
+    reference = load(run.reference_file) if run.reference_file else None
+    return model, reference
+
+
+def write_reward_analysis(exp_dir, title, setting, rewards, nothing):
+    """reward_analysis.md, printed too: what was played (`setting`), then the ranking table of what each
+    reward pays (common.ranking_table; `nothing`: the name of the do-nothing play). Returns `rewards`."""
+    text = (f"# {title}: what each internal-model reward pays\n\n{setting}\n\n"
+            + common.ranking_table(rewards, nothing=nothing) + "\n")
+    common.atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    return rewards
+
+
 def _number_row(row, columns):
     """Whether a csv row is whole: one number per column (a kill may leave a last row half written)."""
     try:
@@ -453,27 +475,51 @@ def load_checkpoint(out, modules, rngs, replay=None):
     return state["step"], state["values"]
 
 
-class LoopStats:
-    """A DDPG or DQN run's metrics.csv: a row at each evaluation, with what the training did since the row
-    before: the return of the last finished episode, the mean training reward a step, the mean of each
-    update's `losses` (named) and steps a second. The loop gives it each step's reward and info, each
-    update's losses, and each evaluation's scores (log)."""
+class RunLog:
+    """A DDPG or DQN run's metrics.csv and its checkpoints, the one object its loop calls (run plumbing,
+    none of the algorithm): step() with each step's reward and info, update() with each update's `losses`
+    (named), reset(env) at an episode's end, log() at each evaluation, and save_if_due() at the end of
+    every step. A row holds the evaluation's scores and what the training did since the row before: the
+    return of the last finished episode, the mean training reward a step, the mean of each loss and steps
+    a second. A checkpoint (save_checkpoint) is written at the first episode start after a row: the
+    `named` networks, optimizers and numpy Generators, the env's action-space RNG and its RNG before that
+    reset, the replay memory's new slots and these sums; the same command resumes from there, with the
+    metrics.csv of a run that was never stopped (docs/engineering.md, "Resume")."""
 
-    def __init__(self, out, columns, losses, every):
+    def __init__(self, out, columns, losses, every, env, replay, **named):
         self.out = out
         self.columns = columns
         self.losses = list(losses)
         self.every = every  # steps between rows
+        self.env = env
+        self.replay = replay
+        self.modules = {k: v for k, v in named.items() if not isinstance(v, np.random.Generator)}
+        self.rngs = {k: v for k, v in named.items() if isinstance(v, np.random.Generator)}
+        self.rngs["action_space"] = env.action_space.np_random
         self.train_return = float("nan")
         self.reward_sum = 0.0
         self.updates = []
         self.start = time.time()
-        self.rows = 0  # rows written so far: a Checkpointer saves at the first episode start after one
+        self.rows = 0  # rows written so far
+        self.saved_rows = 0  # the rows at the last checkpoint
+        self.reset_rng = None  # the env's RNG before the reset of this step, if it had one
         self.metrics = None
 
-    def open(self, resume_step=None):
-        """Start metrics.partial.csv, keeping its rows up to `resume_step` (Checkpointer.resume)."""
-        self.metrics = MetricsLog(self.out, self.columns, resume_step=resume_step)
+    def resume(self, obs):
+        """(obs, first step): the episode that started at the last checkpoint, started again, and its step,
+        or (obs, 0) where there is no usable checkpoint. Opens metrics.partial.csv, keeping its rows up to
+        the checkpoint's step."""
+        resumed = load_checkpoint(self.out, self.modules, self.rngs, self.replay)
+        self.metrics = MetricsLog(self.out, self.columns, resume_step=resumed[0] if resumed else None)
+        if not resumed:
+            return obs, 0
+        step, values = resumed
+        self.train_return = values["train_return"]
+        self.reward_sum = values["reward_sum"]
+        self.updates = list(values["updates"])
+        self.start = time.time() - values["seconds"]  # sps counts the training before this process
+        self.env.unwrapped.np_random.bit_generator.state = values["reset_rng"]
+        return self.env.reset()[0], step
 
     def step(self, reward, info):
         self.reward_sum += reward
@@ -482,6 +528,11 @@ class LoopStats:
 
     def update(self, *losses):
         self.updates.append(torch.stack(losses).detach())
+
+    def reset(self, env):
+        """env.reset(), its RNG state before it kept: a resume from the checkpoint of this step does it again."""
+        self.reset_rng = rng_state(env.unwrapped.np_random)
+        return env.reset()
 
     def log(self, step, **evaluation):
         """The row of the evaluation at `step`; the next interval starts."""
@@ -495,78 +546,19 @@ class LoopStats:
         self.rows += 1
         report_progress(self.every)
 
+    def save_if_due(self, step):
+        """A checkpoint to resume from at `step`, the next one, if this step ended an episode (reset) and a
+        row was written since the last checkpoint."""
+        if self.reset_rng is not None and self.rows > self.saved_rows:
+            updates = torch.stack(self.updates) if self.updates else torch.zeros(0, len(self.losses))
+            save_checkpoint(self.out, step, self.modules, self.rngs, self.replay, reset_rng=self.reset_rng,
+                            train_return=self.train_return, reward_sum=self.reward_sum, updates=updates,
+                            seconds=time.time() - self.start)
+            self.saved_rows = self.rows
+        self.reset_rng = None
+
     def finish(self):
         self.metrics.finish()
-
-    def state(self):
-        updates = torch.stack(self.updates) if self.updates else torch.zeros(0, len(self.losses))
-        return dict(train_return=self.train_return, reward_sum=self.reward_sum, updates=updates,
-                    seconds=time.time() - self.start)
-
-    def load(self, values):
-        self.train_return = values["train_return"]
-        self.reward_sum = values["reward_sum"]
-        self.updates = list(values["updates"])
-        self.start = time.time() - values["seconds"]  # sps counts the training before this process
-
-
-class ResetRNG(gym.Wrapper):
-    """Counts the env's resets and keeps its RNG state from before the last one without a seed: a run
-    checkpointed at an episode start resumes by doing that reset again (Checkpointer)."""
-
-    def __init__(self, env):
-        super().__init__(env)
-        self.resets = 0
-        self.rng_before_reset = None
-
-    def reset(self, *, seed=None, options=None):
-        if seed is None:
-            self.rng_before_reset = rng_state(self.unwrapped.np_random)
-        self.resets += 1
-        return self.env.reset(seed=seed, options=options)
-
-
-class Checkpointer:
-    """A DDPG or DQN run's resume (docs/engineering.md, "Resume"). The loop runs over its steps(); before
-    the first episode start after a metrics row, it saves the run (save_checkpoint): the `named` networks,
-    optimizers and numpy Generators, the env's action-space RNG and its RNG before that reset, the replay
-    memory's new slots and the LoopStats. The same command resumes from there, with the metrics.csv of a
-    run that was never stopped."""
-
-    def __init__(self, stats, env, replay, **named):
-        self.out = stats.out
-        self.stats = stats
-        self.env = env  # made with ResetRNG outermost
-        self.replay = replay
-        self.modules = {k: v for k, v in named.items() if not isinstance(v, np.random.Generator)}
-        self.rngs = {k: v for k, v in named.items() if isinstance(v, np.random.Generator)}
-        self.rngs["action_space"] = env.action_space.np_random
-        self.rows = 0  # the stats' rows at the last checkpoint
-
-    def resume(self, obs):
-        """(obs, first step): the episode that started at the checkpoint, started again, and its step, or
-        (obs, 0) where there is no usable checkpoint. Opens the stats' metrics file."""
-        resumed = load_checkpoint(self.out, self.modules, self.rngs, self.replay)
-        self.stats.open(resumed[0] if resumed else None)
-        if not resumed:
-            return obs, 0
-        step, values = resumed
-        self.stats.load(values)
-        self.env.unwrapped.np_random.bit_generator.state = values["reset_rng"]
-        return self.env.reset()[0], step
-
-    def steps(self, first, last):
-        """range(first, last), saving a checkpoint before the step that starts an episode, the first one
-        after a metrics row."""
-        resets = self.env.resets
-        for step in range(first, last):
-            if self.env.resets != resets:  # the step before ended an episode: this one is the next's first
-                resets = self.env.resets
-                if self.stats.rows > self.rows:
-                    save_checkpoint(self.out, step, self.modules, self.rngs, self.replay,
-                                    reset_rng=self.env.rng_before_reset, **self.stats.state())
-                    self.rows = self.stats.rows
-            yield step
 
 
 def _read_replay(path, replay):
@@ -640,7 +632,7 @@ def plan_runs(exp_dir, args, model_for):
                       "again when that one has ended to plot it)")
                 continue
             run = Run(name, seed, str(out), **model_for(name, seed))
-            files = run.model if run.reference is None else (run.model, run.reference)
+            files = run.model_file if run.reference_file is None else (run.model_file, run.reference_file)
             config = dict(settings(args), reward=name, seed=seed, model=_model_id(files),
                           calibration=run.constants())
             cfg = json.dumps(config, indent=1)
@@ -739,40 +731,49 @@ def one_blas_thread_per_child():
 
 
 def report_progress(steps):
-    """Called by a running run every few steps; drives the parent's progress bar."""
+    """Called by a running run every few steps; drives the progress bar (the parent's, through the queue)."""
     if _progress_queue is not None:
         _progress_queue.put(steps)
+    elif _progress_bar is not None:
+        _progress_bar.update(steps)
 
 
-def run_curves(exp_dir, args, models, train_run, one_at_a_time=False):
+_progress_bar = None  # run_curves' bar, for runs one after another in this process
+
+
+def run_curves(exp_dir, args, run_inputs, train_curve, one_at_a_time=False):
     """Step 2 of Algorithm 1 for each (curve, seed) of args not finished yet with these settings:
-    train_run(args, run), the run reading its curve's model file(s) and constants. `models`: {curve or
-    (curve, seed): Run's fields (model, reference, c, sigma, sigma2, zeta)}; a curve that reads no model
-    is not in it. In parallel processes here (one_at_a_time: one after another, for runs that start
+    train_curve(args, run), the run reading its curve's model file(s) and constants. `run_inputs`: {curve
+    or (curve, seed): Run's fields (model_file, reference_file, c, sigma, sigma2, zeta)}; a curve that reads
+    no model is not in it. In parallel processes here (one_at_a_time: one after another, for runs that start
     processes of their own, Mario's A3C), or as one SLURM job array. Returns {curve: (steps, scores)} of
     the finished runs, or None when they were submitted to SLURM (--plot-only draws the figure once the
     jobs have finished). With --plot-only, only the finished runs are gathered."""
+    global _progress_bar
     if not args.job.plot_only:
-        def model_for(name, seed):
-            return models.get((name, seed), models.get(name, {}))
+        def inputs_of(name, seed):
+            return run_inputs.get((name, seed), run_inputs.get(name, {}))
 
-        runs = plan_runs(exp_dir, args, model_for)
+        runs = plan_runs(exp_dir, args, inputs_of)
         script = Path(sys.modules[type(args).__module__].__file__).stem
         if args.job.launcher == "slurm":  # a job's CPUs: its run's A3C workers, or --slurm.cpus (1)
             cpus = args.job.workers if one_at_a_time else args.job.slurm.cpus or 1
             if not run_on_cluster(args, runs, script, cpus):
                 return None
         elif one_at_a_time:
-            bar = tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} runs", unit="step",
-                       mininterval=2 if sys.stderr.isatty() else 30)
-            for run in runs:
-                bar.set_postfix_str(f"{run.reward} seed {run.seed}")
-                train_run(args, run, bar)
-            bar.close()
+            _progress_bar = tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} runs", unit="step",
+                                 mininterval=2 if sys.stderr.isatty() else 30)
+            try:
+                for run in runs:
+                    _progress_bar.set_postfix_str(f"{run.reward} seed {run.seed}")
+                    train_curve(args, run)
+            finally:
+                _progress_bar.close()
+                _progress_bar = None
         elif runs:
             evaluated = args.total_timesteps // args.eval_every * args.eval_every  # the steps the bar counts
             total = evaluated * sum(run.reward != "bc" for run in runs)  # behaviour cloning: no steps
-            run_parallel(train_run, args, runs, min(args.job.workers, len(runs)), total)
+            run_parallel(train_curve, args, runs, min(args.job.workers, len(runs)), total)
     finished = gather_runs(exp_dir, args.rewards, settings(args))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
@@ -890,7 +891,7 @@ Job = Annotated[RunOptions, tyro.conf.arg(name="")]
 
 
 class ClusterRun:
-    """One run as a submitit job: run(train_run) of `script` in a fresh process, under the run's lock.
+    """One run as a submitit job: the train_curve of `script` in a fresh process, under the run's lock.
     Preempted or at its time limit, submitit calls checkpoint(): the job is requeued and the run resumes
     from its own checkpoint. `fields`: the script's Args as a dict (a class of __main__ is not importable
     in the job)."""
@@ -907,8 +908,8 @@ class ClusterRun:
         if not _lock(Path(self.run.out)):
             print(f"{self.run.reward} seed {self.run.seed}: another command is running it now, skipped")
             return "skipped"
-        init_worker()  # one thread, as a local run's worker (mario's train_run starts its own processes)
-        module.train_run(args, self.run)
+        init_worker()  # one thread, as a local run's worker (mario's A3C starts its own processes)
+        module.train_curve(args, self.run)
         return "finished"
 
     def checkpoint(self, *args, **kwargs):

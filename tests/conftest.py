@@ -74,8 +74,8 @@ def assert_resumes_identically(monkeypatch, capsys):
     import runner
 
     def check(train_run, args, reward, tmp_path, seed=3, stop_at=2, model=None):
-        whole = runner.Run(reward, seed, str(tmp_path / "whole"), model=model)
-        stopped = runner.Run(reward, seed, str(tmp_path / "stopped"), model=model)
+        whole = runner.Run(reward, seed, str(tmp_path / "whole"), model_file=model)
+        stopped = runner.Run(reward, seed, str(tmp_path / "stopped"), model_file=model)
         train_run(args, whole)
         save_torch = common.save_torch
         checkpoints = []

@@ -197,7 +197,7 @@ def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_
     model = Path("cache") / "model_0123abcd.pt"
 
     def plan(model, sigma, args=_PlanArgs()):
-        return runner.plan_runs(tmp_path / "exp", args, lambda name, seed: dict(model=model, sigma=sigma))
+        return runner.plan_runs(tmp_path / "exp", args, lambda name, seed: dict(model_file=model, sigma=sigma))
 
     first = plan(model, 0.5)
     out = str(tmp_path / "exp" / "proposed" / "seed1")
@@ -233,7 +233,7 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     """An interrupted rerun (a changed setting, --force) leaves the previous finished result whole, and a
     second command planning a run that the first one holds skips it with one line."""
     model = Path("cache") / "model_0123abcd.pt"
-    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), lambda name, seed: dict(model=model))
+    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), lambda name, seed: dict(model_file=model))
     log = runner.MetricsLog(run.out, ["step", "score", "sps"])
     log.log(step=1, score=0.5, sps=100.0)
     log.finish()
@@ -246,7 +246,7 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
     os.close(runner._locks.pop(out.resolve()))  # the first command ends
     changed = _PlanArgs(learning_rate=0.2)
-    (rerun,) = runner.plan_runs(tmp_path / "exp", changed, lambda name, seed: dict(model=model))
+    (rerun,) = runner.plan_runs(tmp_path / "exp", changed, lambda name, seed: dict(model_file=model))
     runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
     assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n"  # the old result, whole
     assert (out / "config.json").read_text() == first_config
@@ -263,7 +263,7 @@ from pathlib import Path
 import runner
 from tests.test_common import _PlanArgs
 model = Path("cache") / "model_0123abcd.pt"
-runs = runner.plan_runs(sys.argv[1], _PlanArgs(), lambda name, seed: dict(model=model))
+runs = runner.plan_runs(sys.argv[1], _PlanArgs(), lambda name, seed: dict(model_file=model))
 assert runs == []
 """
 

@@ -192,7 +192,7 @@ def small_model(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     args = replace(flappy.Args(), n_demos=5, episode_len=400, model_epochs=5)
     demos, key = flappy.expert_data(args, cache)
-    path = flappy.train_models(args, cache, demos, key, {"proposed"})["proposed"]["model"]
+    path = flappy.train_models(args, cache, demos, key, {"proposed"})["proposed"]["model_file"]
     return args, demos, flappy.load_internal_model(path), cache, path
 
 
@@ -220,7 +220,7 @@ def test_proposed_reward_ranks_the_experts_move_above_the_other(small_model, tmp
     assert good.mean() > bad.mean() + 0.1  # rewards lie in [0, 1]
     assert (good > bad).mean() > 0.7
     # the same as a picture, along one fresh expert episode
-    series = flappy.reward_series(args, {"proposed": dict(model=path)}, tmp_path)
+    series = flappy.reward_series(args, {"proposed": dict(model_file=path)}, tmp_path)
     flap, no_flap, actions = series["proposed, next bird position (13), as trained"]
     chosen = np.where(actions == 1, flap, no_flap)
     assert len(actions) == 300 and (chosen >= np.where(actions == 1, no_flap, flap)).mean() > 0.7
@@ -406,13 +406,14 @@ def random_flapping(episodes, seed, steps=300):
 
 
 @pytest.mark.slow
-def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(small_model):
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(small_model, tmp_path):
     """D, trained as a GAIfO run trains it against the agent's early (random) play, pays the held-out
     expert video's transitions more than fresh random flapping."""
     args, demos, *_ = small_model
-    train = {name: v[:-1] for name, v in demos.items()}
+    train = tmp_path / "demos.npz"
+    common.save_npz(train, **flappy.video_file(demos["frames"][:-1], demos["heights"][:-1]))
     common.seed_everything(0)
-    gaifo = flappy.gaifo_for(train, "cpu", args.gaifo_gp)
+    gaifo = flappy.gaifo_for(args, runner.Run("gaifo", 1, str(tmp_path), model_file=str(train)), "cpu")
     agent, *_ = random_flapping(20, seed=1)
     rng = np.random.default_rng(0)
     for _ in range(150):

@@ -127,7 +127,7 @@ def test_recorder_saves_a_valid_demo_file_from_synthetic_mouse_events(tmp_path):
 def test_position_model_reward_ranks_expert_above_random(tmp_path):
     args = replace(mover.Args(), n_demos=200, model_epochs=5)
     (theta,) = mover.train_models(args, tmp_path, {"proposed_pos"}).values()
-    model = mover.load_model(theta["model"])
+    model = mover.load_model(theta["model_file"])
     env = mover.ShapedReward(mover.MoverEnv(), "proposed_pos", args, model, sigma=theta["sigma"])
     rng = np.random.default_rng(0)
 
@@ -256,19 +256,22 @@ def demonstrations(n, seed):
 
 
 @pytest.mark.slow
-def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw():
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(tmp_path):
     """D, trained as a GAIfO run trains it against the agent's early (random) play, pays fresh
     demonstrator transitions more than fresh random ones: a little with the gradient penalty of the
     runs (DAC's weight, 10), nearly always without it."""
     args = mover.Args()
-    demos = demonstrations(100, 1)
+    demos = tmp_path / "demos.npz"
+    states, lengths = mover.pad(demonstrations(100, 1))
+    common.save_npz(demos, states=states, lengths=lengths)
     agent = [torch.as_tensor(v) for v in transitions(mover.random_play(args, 100, seed=1))]
     expert = transitions(demonstrations(10, 777))
     random_play = transitions(mover.random_play(args, 10, seed=888))
     auc = {}
     for gp_weight in (args.gaifo_gp, 0.0):
         common.seed_everything(0)
-        gaifo = mover.gaifo_for(demos, "cpu", gp_weight)
+        run = runner.Run("gaifo", 1, str(tmp_path), model_file=str(demos))
+        gaifo = mover.gaifo_for(replace(args, gaifo_gp=gp_weight), run, "cpu")
         rng = np.random.default_rng(0)
         for _ in range(1500):
             idx = rng.integers(0, len(agent[0]), 64)
@@ -319,7 +322,7 @@ def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
     args = replace(mover.Args(), total_timesteps=6000, eval_every=2000, eval_episodes=20)
     states, lengths = mover.pad(demonstrations(200, 1))
     common.save_npz(tmp_path / "demos.npz", states=states, lengths=lengths)
-    mover.train_run(args, runner.Run("bco", 1, str(tmp_path / "bco"), model=str(tmp_path / "demos.npz")))
+    mover.train_curve(args, runner.Run("bco", 1, str(tmp_path / "bco"), model_file=str(tmp_path / "demos.npz")))
     metrics = runner.read_metrics(tmp_path / "bco" / "metrics.csv")
     rng = np.random.default_rng(0)
 

@@ -82,7 +82,7 @@ def model_errors(args, name, model, policy, seeds, steps=60):
 @pytest.mark.parametrize("model_input", ["position", "history"])
 def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     args, paths = small_models[model_input]
-    model = reacher.load_model("proposed", paths["proposed"]["model"])
+    model = reacher.load_model("proposed", paths["proposed"]["model_file"])
     c = reacher.calibrate("proposed", model, args, episodes=2)
     rng = np.random.default_rng(0)
     seeds = range(50_000, 50_020)  # held out: the demos use seeds from 12345 on
@@ -101,7 +101,7 @@ def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
     """--fast runs the per-step reward's LSTM on ATen's kernel, not oneDNN's: the same errors, rounded
     otherwise (the figures' runs are without it)."""
     args, paths = small_models["history"]
-    model = reacher.load_model("proposed", paths["proposed"]["model"])
+    model = reacher.load_model("proposed", paths["proposed"]["model_file"])
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (200, 2))
     errors = []
@@ -116,7 +116,7 @@ def test_fast_gives_the_same_model_errors_to_float_rounding(small_models):
 def test_models_are_cached_and_a_changed_setting_retrains(tmp_path):
     args = replace(reacher.Args(), n_demos=5, model_epochs=1)
     def gm_file(args):
-        return reacher.train_models(args, tmp_path, {"gm"})["gm"]["model"]
+        return reacher.train_models(args, tmp_path, {"gm"})["gm"]["model_file"]
 
     first = gm_file(args)
     stamp = first.stat().st_mtime_ns
@@ -211,7 +211,7 @@ def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_pa
     paths = reacher.train_models(
         replace(args, demos=str(tmp_path / "demos.npz"), model_epochs=1), tmp_path, {"bc"}
     )
-    assert paths[("bc", 1)]["model"].exists()
+    assert paths[("bc", 1)]["model_file"].exists()
     common.save_npz(tmp_path / "nan.npz", states=states, actions=np.full_like(actions, np.nan))
     with pytest.raises(common.DemoError, match="NaN"):
         reacher.train_models(replace(args, demos=str(tmp_path / "nan.npz")), tmp_path, {"bc"})
@@ -256,12 +256,14 @@ def transitions(states):
 
 
 @pytest.mark.slow
-def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw():
+def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(tmp_path):
     """D, trained as a GAIfO run trains it against the agent's early (random) play, pays fresh expert
     transitions more than fresh random ones."""
     args = replace(reacher.Args(), episode_len=60)
+    demos = tmp_path / "demos.npz"
+    common.save_npz(demos, states=reacher.generate_demos(args, episodes=200)[0])
     common.seed_everything(0)
-    gaifo = reacher.gaifo_for(list(reacher.generate_demos(args, episodes=200)[0]), "cpu", args.gaifo_gp)
+    gaifo = reacher.gaifo_for(args, runner.Run("gaifo", 1, str(tmp_path), model_file=str(demos)), "cpu")
     agent = [torch.as_tensor(v) for v in transitions(reacher.generate_random_play(args, 200, seed=1))]
     rng = np.random.default_rng(0)
     for _ in range(2000):
@@ -297,7 +299,7 @@ def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
     args = replace(reacher.Args(), episode_len=60, total_timesteps=1200, eval_every=600, eval_episodes=10)
     states, _, _ = reacher.generate_demos(args, episodes=100)
     common.save_npz(tmp_path / "demos.npz", states=states)
-    reacher.train_run(args, runner.Run("bco", 1, str(tmp_path / "bco"), model=str(tmp_path / "demos.npz")))
+    reacher.train_curve(args, runner.Run("bco", 1, str(tmp_path / "bco"), model_file=str(tmp_path / "demos.npz")))
     score = runner.read_metrics(tmp_path / "bco" / "metrics.csv")["score"]
     rng = np.random.default_rng(0)
     def random_policy(obs):

@@ -46,7 +46,7 @@ def test_a_stopped_gaifo_run_resumes_to_the_same_metrics(tmp_path, assert_resume
                    episode_len=120)
     common.save_npz(tmp_path / "demos.npz", states=reacher.generate_demos(args, episodes=5)[0])
     demos = str(tmp_path / "demos.npz")
-    assert assert_resumes_identically(reacher.train_run, args, "gaifo", tmp_path, model=demos) == [360, 600]
+    assert assert_resumes_identically(reacher.train_curve, args, "gaifo", tmp_path, model=demos) == [360, 600]
 
 
 DAMAGE_ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
