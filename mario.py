@@ -7,6 +7,13 @@ standing still, analyses the reward (reward_analysis.md), then trains A3C with e
 (Δposition, Δscore, curiosity, proposed; our contrast; GAIfO's learned one), clones BCO's policy, and
 draws the paper's Mario figure with them. The real NES game
 comes from gym-super-mario-bros (Python 3.13 or newer). docs/mario.md explains the choices.
+
+How this file runs (its sections are in this order): 1. `main` -> `prepare_reward`: the
+expert videos, frames only (`expert_data`); Algorithm 1, step 1, theta' (`train_internal_model`)
+and zeta from standing still; 2. `runner.run_curves` -> `train_curve` for each (curve, seed)
+-> `train_run`: step 2, Hogwild A3C, its workers paid by `rollout_rewards` (equations
+(15)-(17)); 3. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the
+reward analysis, GAIfO, BCO and the GIF.
 """
 
 import json
@@ -14,7 +21,6 @@ import os
 import signal
 import sys
 import time
-import traceback
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -378,7 +384,6 @@ class InternalModel(nn.Module):
     def forward(self, obs):  # (N, 4, 42, 42) uint8 -> (N, 42, 42) in [0, 1]
         return self.net(obs[:, None].float() / 255.0)[:, 0, 0]
 
-
 def prediction_error(model, obs, next_frame):
     """e = ||s'_{t+1} - theta'(s_t)|| as a root mean square over the 42x42 pixels (intensity 0-1)."""
     device = next(model.parameters()).device
@@ -386,7 +391,6 @@ def prediction_error(model, obs, next_frame):
         pred = model(torch.as_tensor(obs, device=device))
         target = torch.as_tensor(next_frame, device=device).float() / 255.0
         return ((pred - target) ** 2).mean((-2, -1)).sqrt().cpu().numpy()
-
 
 def train_theta(args, episodes, name):
     """theta' (and the contrast curve's theta_0): the 3D-CNN on the transitions of these frame sequences,
@@ -398,7 +402,6 @@ def train_theta(args, episodes, name):
     model = InternalModel(**init)
     return common.fit_model(name, model, init, x, y, args.model_epochs, batch_size=32)
 
-
 def train_internal_model(args, cache, demos, demo_key):
     """theta' (or loaded from the cache), on every video but the last, which measures its error."""
     key = runner.config_hash("internal_model", demo_key, args.demo_skip, args.model_filters,
@@ -406,41 +409,6 @@ def train_internal_model(args, cache, demos, demo_key):
     train = demos[:-1] if len(demos) > 1 else demos
     return runner.cached(cache / f"internal_model_{key}.pt",
                          lambda: train_theta(args, train, "internal model"))
-
-
-def train_reference(args, cache, demos):
-    """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
-    on random play from the start, as many transitions as theta had."""
-    n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
-    key = runner.config_hash("contrast_theta0", args.model_filters, args.model_epochs, n_transitions,
-                             args.action_repeat, args.episode_len, args.demo_skip)
-    return runner.cached(cache / f"contrast_theta0_{key}.pt",
-                         lambda: train_theta0(args, cache, n_transitions))
-
-
-def train_theta0(args, cache, n_transitions):
-    """theta_0 on frames of random play (random_play_frames, cached like the videos)."""
-    key = runner.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
-                             args.demo_skip)
-    path = runner.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
-    frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
-    episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
-    return train_theta(args, episodes, "contrast theta_0")
-
-
-def random_play_frames(args, n_transitions, seed=54321):
-    """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
-    into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions:
-    the arrays of a cache file, as the videos are cached."""
-    env = make_env(args, stack=False)
-    rng = np.random.default_rng(seed)
-    episodes = []
-    while sum(len(e) - 1 for e in episodes) < n_transitions:
-        frames, _ = record(env, rng.integers(len(ACTIONS), size=args.episode_len))
-        episodes.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in frames[::args.demo_skip]]))
-    env.close()
-    return dict(lengths=np.array([len(e) for e in episodes]), frames=common.pad_episodes(episodes))
-
 
 def load_internal_model(path):
     """theta' (or theta_0) from its file (common.model_file); one line if it does not read."""
@@ -460,7 +428,7 @@ class VideoReward:
     """The internal-model reward of a rollout, one per transition: proposed (17) max(0, zeta - e), or
     ours, the contrast k(e) - k(e_0) of theta' and theta_0 (common.contrast_reward)."""
 
-    def __init__(self, name, theta, zeta=None, reference=None, sigma2=None, bfloat16=False):
+    def __init__(self, name, theta, reference=None, zeta=None, sigma2=None, bfloat16=False):
         self.name = name
         self.bfloat16 = bfloat16  # --fast
         self.device_type = next(theta.parameters()).device.type  # autocast's
@@ -487,6 +455,356 @@ def game_reward(name, info, prev):
     return float(np.clip(info[key] - prev[key], -1.0, 1.0))
 
 
+def rollout_rewards(args, name, local, rollout, reward_model=None, rng=None):
+    """The run's reward r_t of every transition of one rollout, all curves made here; with the ICM loss
+    for curiosity (its forward model's error is the reward). `reward_model`: a VideoReward, or GAIfO's
+    (common.GAIfO), which then takes its step on the rollout; rng: the worker's numpy Generator."""
+    obs = torch.as_tensor(np.stack(rollout["obs"]))
+    if name in ("position", "score"):  # (15) Δposition, (16) Δscore, from the emulator's info
+        infos = rollout["infos"]
+        return np.array([game_reward(name, info, prev) for prev, info in zip(infos, infos[1:])]), 0.0
+    if name == "curiosity":  # r = eta * 0.5 ||phi_hat(s_t, a_t) - phi(s_{t+1})||^2 (ICM)
+        inverse, forward = local.icm.losses(obs[:-1], obs[1:], torch.as_tensor(rollout["actions"]))
+        icm_loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
+        return args.icm_eta * forward.detach().numpy(), icm_loss
+    if name == "gaifo":  # r = log D - log(1 - D) of the current shared D, then D's step on this rollout
+        # (GAIfO: Beyond the paper)
+        return reward_model.relabel(transition(obs), rng=rng).numpy(), 0.0
+    return reward_model(obs[:-1].numpy(), obs[1:, -1].numpy()), 0.0  # (17) proposed, or the contrast
+
+
+def rollout_reward_model(args, run, nets, expert, device):
+    """What a worker's rollout_rewards reads: the internal model(s) as a VideoReward (proposed: zeta;
+    contrast: theta_0 and sigma^2), GAIfO's shared D with an Adam whose state is shared too (Hogwild),
+    or None (the game's rewards, curiosity)."""
+    if run.reward in ("proposed", "contrast"):
+        model, reference = runner.reward_models(run, lambda path: load_internal_model(path).to(device))
+        return VideoReward(run.reward, model, reference, **run.constants(), bfloat16=args.job.fast)
+    if run.reward == "gaifo":
+        d, d_state = nets["d"]
+        return common.GAIfO(d, (expert,), args.gaifo_gp, opt=shared_adam(d, d_state, common.GAIFO_LR))
+    return None
+
+
+# ---------------------------------------------------------------------------
+# RL: A3C (Hogwild) with an LSTM actor-critic, and the curiosity module (ICM)
+# ---------------------------------------------------------------------------
+def conv_head(channels=STACK):
+    """noreward-rl's "universe" head: four 3x3 convs, stride 2, 32 filters, ELU; 42x42 -> 3x3x32 = 288."""
+    layers = []
+    for c in (channels, 32, 32, 32):
+        layers += [nn.Conv2d(c, 32, 3, 2, 1), nn.ELU()]
+    return nn.Sequential(*layers, nn.Flatten())
+
+class ICM(nn.Module):
+    """Pathak et al. (2017): features phi (conv head), an inverse model (phi_t, phi_t+1) -> a_t
+    and a forward model (phi_t, a_t) -> phi_t+1; the forward error is the curiosity."""
+
+    def __init__(self):
+        super().__init__()
+        n = len(ACTIONS)
+        self.phi = conv_head()
+        self.inverse = nn.Sequential(nn.Linear(2 * 288, 256), nn.ReLU(), nn.Linear(256, n))
+        self.forward_model = nn.Sequential(nn.Linear(288 + n, 256), nn.ReLU(), nn.Linear(256, 288))
+
+    def losses(self, obs, next_obs, actions):
+        """Inverse loss (cross-entropy, mean) and forward loss 0.5 ||phi_hat - phi||^2 per transition."""
+        f1 = self.phi(obs.float() / 255.0)
+        f2 = self.phi(next_obs.float() / 255.0)
+        inverse = F.cross_entropy(self.inverse(torch.cat([f1, f2], 1)), actions)
+        pred = self.forward_model(torch.cat([f1, F.one_hot(actions, len(ACTIONS)).float()], 1))
+        return inverse, 0.5 * ((pred - f2) ** 2).sum(1)
+
+class ActorCritic(nn.Module):
+    """Conv head, an LSTM core of 256 cells, policy logits over the 14 actions and a value; for
+    the curiosity curve also the ICM, trained with it."""
+
+    def __init__(self, curiosity=False):
+        super().__init__()
+        self.head = conv_head()
+        self.lstm = nn.LSTMCell(288, 256)
+        self.pi = nn.Linear(256, len(ACTIONS))
+        self.v = nn.Linear(256, 1)
+        self.icm = ICM() if curiosity else None
+
+    def forward(self, obs, hc=None):  # obs (1, 4, 42, 42) uint8
+        h, c = self.lstm(self.head(obs.float() / 255.0), hc)
+        return self.pi(h), self.v(h)[:, 0], (h, c)
+
+def shared_adam_state(model):
+    """Adam's state for every parameter, its step counter included, in shared memory."""
+    return [{"step": torch.zeros(()).share_memory_(), "exp_avg": torch.zeros_like(p).share_memory_(),
+             "exp_avg_sq": torch.zeros_like(p).share_memory_()} for p in model.parameters()]
+
+def shared_adam(model, state, lr):
+    """An Adam over the shared model whose moments and step counter are the shared tensors:
+    every worker's step advances the same state (Hogwild, no lock)."""
+    optimizer = torch.optim.Adam(model.parameters(), lr, foreach=False)
+    for p, s in zip(model.parameters(), state):
+        optimizer.state[p] = s
+    return optimizer
+
+def a3c_loss(args, rollout, rewards, bootstrap):
+    """The A3C loss of one rollout: n-step returns R_t = r_t + gamma R_{t+1} (R_n = the bootstrap value),
+    advantage R_t - V(s_t), policy gradient, value regression and entropy bonus. Returns the loss and
+    the sums of its terms (policy_loss, value_loss, entropy) for metrics.csv."""
+    logps = torch.stack(rollout["logp"])
+    values = torch.stack(rollout["value"])
+    entropy = torch.stack(rollout["entropy"])
+    returns = []
+    R = bootstrap
+    for r in rewards[::-1]:
+        R = float(r) + args.gamma * R
+        returns.append(R)
+    advantage = torch.tensor(returns[::-1], dtype=torch.float32) - values
+    policy_loss = -(logps * advantage.detach()).sum()
+    value_loss = 0.5 * (advantage ** 2).sum()
+    loss = policy_loss + value_loss - args.entropy_coef * entropy.sum()
+    return loss, tuple(torch.stack([policy_loss, value_loss, entropy.sum()]).detach().tolist())
+
+
+def a3c_worker(rank, args, run, nets, expert, counter, stats, stop):
+    """One Hogwild worker: rollouts on its own emulator, gradients applied to the shared model; the
+    sums of each interval's rewards and loss terms go to `stats` for the evaluator's metrics.csv. `nets`:
+    {"model": (the shared ActorCritic, its Adam's shared state)}, and GAIfO's D as "d"; `expert`: GAIfO's
+    expert transitions."""
+    common.seed_everything(run.seed * 1000 + rank)
+    env = make_env(args)
+    local = ActorCritic(run.reward == "curiosity")
+    shared, adam_state = nets["model"]
+    optimizer = shared_adam(shared, adam_state, args.learning_rate)
+    reward_model = rollout_reward_model(args, run, nets, expert, runner.pick_device(args.job.device))
+    rng = np.random.default_rng(run.seed * 1000 + rank)  # the expert transitions D is shown
+    obs, info = env.reset()
+    hc = None
+    done = False
+    while not stop.is_set() and counter.value < args.total_timesteps:
+        local.load_state_dict(shared.state_dict())
+        hc = None if hc is None else (hc[0].detach(), hc[1].detach())
+        rollout = {"obs": [obs], "infos": [info], "actions": [], "logp": [], "value": [], "entropy": []}
+        for _ in range(args.rollout_len):
+            logits, value, hc = local(torch.as_tensor(obs[None]), hc)
+            dist = torch.distributions.Categorical(logits=logits[0])
+            action = dist.sample()
+            obs, _, terminated, truncated, info = env.step(int(action))
+            done = terminated or truncated
+            for key, v in (("obs", obs), ("infos", info), ("actions", int(action)),
+                           ("logp", dist.log_prob(action)), ("value", value[0]), ("entropy", dist.entropy())):
+                rollout[key].append(v)
+            if done:
+                break
+        with torch.no_grad():  # a lost life ends the return; a cut episode (time limit) is bootstrapped
+            bootstrap = 0.0 if done and not truncated else float(local(torch.as_tensor(obs[None]), hc)[1])
+        rewards, icm_loss = rollout_rewards(args, run.reward, local, rollout, reward_model, rng)
+        loss, terms = a3c_loss(args, rollout, rewards, bootstrap)
+        loss = icm_loss + loss
+        local.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(local.parameters(), 40.0)  # noreward-rl: 40
+        for lp, sp in zip(local.parameters(), shared.parameters()):
+            sp.grad = lp.grad
+        optimizer.step()
+        with counter.get_lock():
+            counter.value += len(rollout["actions"])
+        with stats.get_lock():  # run plumbing: the interval's sums, for the evaluator's metrics.csv
+            for i, v in enumerate((len(rollout["actions"]), float(np.sum(rewards)), *terms)):
+                stats[i] += v
+        if done:
+            obs, info = env.reset()
+            hc = None
+            done = False
+    env.close()
+
+
+# what the workers sum over each evaluation interval, for the evaluator's metrics.csv
+STATS = ["steps", "reward", "policy_loss", "value_loss", "entropy"]
+EVALUATIONS = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
+               "entropy", "seconds", "sps"]  # metrics.csv's columns (seconds, sps: in timing.csv)
+
+
+def greedy_episode(env, ac, stuck_limit=200, frames=None):
+    """Score: the furthest x Mario reaches with greedy actions. Game and policy are deterministic: one
+    episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x. `frames`: a list
+    that gets the NES screen at half size after every step."""
+    obs, info = env.reset()
+    hc = None
+    since = 0
+    best = info["x_pos"]
+    with torch.no_grad():
+        while True:
+            logits, _, hc = ac(torch.as_tensor(obs[None]), hc)
+            obs, _, terminated, truncated, info = env.step(int(logits.argmax()))
+            if frames is not None:
+                frames.append(env.unwrapped.screen[::2, ::2].copy())
+            best, since = (info["x_pos"], 0) if info["x_pos"] > best else (best, since + 1)
+            if terminated or truncated or since >= stuck_limit:
+                return best, bool(info["flag_get"])
+
+
+def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
+    """A3C's test(): each time the workers pass eval-every steps, a greedy episode of a snapshot of the
+    shared policy, its row in metrics.csv and a checkpoint (runner.Evaluations). `resumed`: (step, values)
+    of the checkpoint the run resumes from, or None."""
+    env = make_env(args)
+    local = {"model": ActorCritic(run.reward == "curiosity")}  # the shared nets' copies, to snapshot into
+    if "d" in nets:
+        local["d"] = TransitionNet(1)
+    evaluations = runner.Evaluations(args, run.out, EVALUATIONS, counter, stats, STATS, resumed)
+    for step in evaluations.steps():
+        if not evaluations.wait_for(step, stop):
+            return  # stopped: the rows so far and the last checkpoint stay
+        evaluations.snapshot(local, nets)  # local["model"]: the shared policy now
+        x, flag = greedy_episode(env, local["model"])
+        evaluations.log(step, score=float(x), flag=int(flag))
+    evaluations.finish()
+    env.close()
+
+
+def a3c_context():
+    """New processes fork from one server process that imported torch and the game once, not from this
+    process, whose threads a fork would copy in a bad state: one starts in 0.02 s, not the 2-4 s of
+    importing torch again. (Its own imports are quick then.)"""
+    ctx = torch.multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["torch", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
+    return ctx
+
+
+def train_run(args, run):
+    """Step 2 of Algorithm 1 for one (reward, seed) run: Hogwild A3C, `workers` processes (a3c_worker) that
+    share one actor-critic and its Adam, and the evaluator (a3c_evaluator). Ctrl-C or an error in any of
+    them stops them all (runner.run_processes); the evaluated rows stay on disk."""
+    ctx = a3c_context()
+    common.seed_everything(run.seed)
+    shared = ActorCritic(run.reward == "curiosity").share_memory()
+    nets = {"model": (shared, shared_adam_state(shared))}  # name -> (net, its Adam's state), all shared
+    expert = None
+    if run.reward == "gaifo":  # GAIfO's D (Beyond the paper) is shared as the model is, and what it reads
+        d = TransitionNet(1).share_memory()
+        nets["d"] = (d, shared_adam_state(d))
+        expert = expert_transitions(args).share_memory_()
+    counter = ctx.Value("l", 0)
+    # a stopped run resumes from the shared nets and Adams of its last evaluation (docs/engineering.md,
+    # "Resume"); the workers' emulators start the level again
+    resumed = runner.resume_shared(run.out, nets, counter)
+    stats = ctx.Array("d", len(STATS))
+    stop = ctx.Event()
+    jobs = {f"worker {rank}": (a3c_worker, rank, args, run, nets, expert, counter, stats, stop)
+            for rank in range(args.job.workers)}
+    jobs["evaluator"] = (a3c_evaluator, args, run, nets, counter, stats, stop, resumed)
+    runner.run_processes(ctx, jobs, stop, f"{run.reward} seed {run.seed}", counter, args.total_timesteps)
+    if args.job.gif:
+        save_gif(shared, args, Path(run.out) / "policy.gif")
+
+
+# ---------------------------------------------------------------------------
+# The figure, and main: videos -> internal model -> its reward analysed -> every curve -> the figure
+# ---------------------------------------------------------------------------
+def prepare_reward(args, cache, exp_dir):
+    """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
+    and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the models each curve reads
+    with their constants, and the videos' report. Without a curve that reads theta' (proposed, contrast),
+    neither it nor the analysis is made: GAIfO and BCO read the videos alone."""
+    demos, demo_key, report, demo_file = expert_data(args, cache)
+    inputs = {name: dict(model_file=demo_file) for name in ("gaifo", "bco")}  # the videos, for config.json
+    if not {"proposed", "contrast"} & set(args.rewards) and not args.job.plot_reward:
+        return inputs, report
+    path = train_internal_model(args, cache, demos, demo_key)
+    reference = train_reference(args, cache, demos) if "contrast" in args.rewards else None  # ours
+    names = [path.name, reference.name if reference else ""]
+    analysis = exp_dir / "reward_analysis.json"
+    results = json.loads(analysis.read_text()) if analysis.exists() else {}
+    if results.get("models") != names or args.job.plot_reward:
+        device = runner.pick_device(args.job.device)
+        model = load_internal_model(path).to(device)
+        theta0 = load_internal_model(reference).to(device) if reference else None
+        picture = exp_dir / "reward_series.png"
+        results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
+        print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
+    inputs["proposed"] = dict(model_file=path, zeta=results["zeta"])  # what each curve's reward reads
+    if reference:
+        inputs["contrast"] = dict(model_file=path, reference_file=reference, sigma2=results["sigma2"])
+    return inputs, report
+
+
+def train_curve(args, run):
+    """One (reward, seed) run of the figure: BCO learns by cloning (Beyond the paper); every other curve
+    by train_run's A3C."""
+    if run.reward == "bco":
+        return train_bco(args, run)
+    return train_run(args, run)
+
+
+def main(args):
+    if not args.job.plot_only:
+        require_mario()  # on an older Python: one line, before anything is written
+    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields)
+    if not args.job.plot_only:
+        torch.set_num_threads(runner.cpus())
+        signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
+        run_inputs, report = prepare_reward(args, Path(args.job.run_dir) / "cache" / "mario", exp_dir)
+        if args.job.plot_reward:
+            print(f"wrote {exp_dir / 'reward_series.png'}")
+            return
+        common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
+    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve, one_at_a_time=True)
+    if finished is None:
+        return  # submitted to SLURM
+    videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
+    levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
+    text = runner.plot_and_summarise(
+        exp_dir, finished, LABELS, levels, "x position reached",
+        "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
+        bounds=(0.0, np.inf), compare=("position", STATE_ONLY, START_X),
+        note=f"Score: the furthest x of one greedy episode (deterministic), after {args.total_timesteps} "
+             f"agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the internal model's "
+             "reward on expert and random play.")
+    rows = [f"| {LABELS[name]} | {scores.mean():.0f} | {scores[:, :len(steps) // 2 + 1].mean():.0f} |"
+            for name, (steps, scores) in finished.items()]
+    text += (
+        "\nHow fast each curve learns: x reached, averaged over the evaluations (and seeds)\n\n| curve | all "
+        "evaluations | the first half of the run |\n|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
+    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
+
+
+# ---------------------------------------------------------------------------
+# Beyond the paper: the contrast curve's theta_0 (ours), the reward analysis, the state-only peers
+# GAIfO and BCO (Torabi, Warnell, Stone 2018), the policy's GIF
+# ---------------------------------------------------------------------------
+def train_reference(args, cache, demos):
+    """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
+    on random play from the start, as many transitions as theta had."""
+    n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
+    key = runner.config_hash("contrast_theta0", args.model_filters, args.model_epochs, n_transitions,
+                             args.action_repeat, args.episode_len, args.demo_skip)
+    return runner.cached(cache / f"contrast_theta0_{key}.pt",
+                         lambda: train_theta0(args, cache, n_transitions))
+
+def train_theta0(args, cache, n_transitions):
+    """theta_0 on frames of random play (random_play_frames, cached like the videos)."""
+    key = runner.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
+                             args.demo_skip)
+    path = runner.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
+    frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
+    episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
+    return train_theta(args, episodes, "contrast theta_0")
+
+def random_play_frames(args, n_transitions, seed=54321):
+    """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
+    into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions:
+    the arrays of a cache file, as the videos are cached."""
+    env = make_env(args, stack=False)
+    rng = np.random.default_rng(seed)
+    episodes = []
+    while sum(len(e) - 1 for e in episodes) < n_transitions:
+        frames, _ = record(env, rng.integers(len(ACTIONS), size=args.episode_len))
+        episodes.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in frames[::args.demo_skip]]))
+    env.close()
+    return dict(lengths=np.array([len(e) for e in episodes]), frames=common.pad_episodes(episodes))
+
 def play(env, policy, episodes=1, steps=None, seed=0):
     """The transitions (s_t, next frame) of episodes of `policy` (obs, rng -> action), and the x reached."""
     rng = np.random.default_rng(seed)
@@ -505,13 +823,11 @@ def play(env, policy, episodes=1, steps=None, seed=0):
         xs.append(info["x_pos"])
     return (np.concatenate(obs_t), np.concatenate(next_frames)), xs
 
-
 def errors_of(model, transitions):
     """prediction_error over many transitions, 256 at a time."""
     obs, next_frames = transitions
     return np.concatenate([prediction_error(model, obs[i:i + 256], next_frames[i:i + 256])
                            for i in range(0, len(obs), 256)])
-
 
 def analyse_reward(args, model, demos, reference=None, picture=None):
     """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
@@ -568,7 +884,6 @@ def analyse_reward(args, model, demos, reference=None, picture=None):
                                      if k in per_step})
     return out
 
-
 def plot_reward_series(path, per_step):
     """per_step: {reward: (per-step rewards of the held-out expert video, of random play, of standing
     still)}, one panel a reward, the three on one time axis (random play's first steps as many as the
@@ -589,7 +904,6 @@ def plot_reward_series(path, per_step):
     common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
     plt.close(fig)
 
-
 RANKED = {
     "proposed": "proposed (17) max(0, -e + zeta)",
     "naive": "naive -e + 1",
@@ -598,7 +912,6 @@ RANKED = {
     "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
     "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio",
 }
-
 
 def write_analysis(exp_dir, args, report, r, train_frames):
     lines = [
@@ -653,300 +966,16 @@ def write_analysis(exp_dir, args, report, r, train_frames):
     )
     return text
 
-
-# ---------------------------------------------------------------------------
-# A3C (Hogwild) with an LSTM actor-critic, and the curiosity module (ICM)
-# ---------------------------------------------------------------------------
-def conv_head(channels=STACK):
-    """noreward-rl's "universe" head: four 3x3 convs, stride 2, 32 filters, ELU; 42x42 -> 3x3x32 = 288."""
-    layers = []
-    for c in (channels, 32, 32, 32):
-        layers += [nn.Conv2d(c, 32, 3, 2, 1), nn.ELU()]
-    return nn.Sequential(*layers, nn.Flatten())
-
-
-class ICM(nn.Module):
-    """Pathak et al. (2017): features phi (conv head), an inverse model (phi_t, phi_t+1) -> a_t
-    and a forward model (phi_t, a_t) -> phi_t+1; the forward error is the curiosity."""
-
-    def __init__(self):
-        super().__init__()
-        n = len(ACTIONS)
-        self.phi = conv_head()
-        self.inverse = nn.Sequential(nn.Linear(2 * 288, 256), nn.ReLU(), nn.Linear(256, n))
-        self.forward_model = nn.Sequential(nn.Linear(288 + n, 256), nn.ReLU(), nn.Linear(256, 288))
-
-    def losses(self, obs, next_obs, actions):
-        """Inverse loss (cross-entropy, mean) and forward loss 0.5 ||phi_hat - phi||^2 per transition."""
-        f1 = self.phi(obs.float() / 255.0)
-        f2 = self.phi(next_obs.float() / 255.0)
-        inverse = F.cross_entropy(self.inverse(torch.cat([f1, f2], 1)), actions)
-        pred = self.forward_model(torch.cat([f1, F.one_hot(actions, len(ACTIONS)).float()], 1))
-        return inverse, 0.5 * ((pred - f2) ** 2).sum(1)
-
-
-class ActorCritic(nn.Module):
-    """Conv head, an LSTM core of 256 cells, policy logits over the 14 actions and a value; for
-    the curiosity curve also the ICM, trained with it."""
-
-    def __init__(self, curiosity=False):
-        super().__init__()
-        self.head = conv_head()
-        self.lstm = nn.LSTMCell(288, 256)
-        self.pi = nn.Linear(256, len(ACTIONS))
-        self.v = nn.Linear(256, 1)
-        self.icm = ICM() if curiosity else None
-
-    def forward(self, obs, hc=None):  # obs (1, 4, 42, 42) uint8
-        h, c = self.lstm(self.head(obs.float() / 255.0), hc)
-        return self.pi(h), self.v(h)[:, 0], (h, c)
-
-
-def shared_adam_state(model):
-    """Adam's state for every parameter, its step counter included, in shared memory."""
-    return [{"step": torch.zeros(()).share_memory_(), "exp_avg": torch.zeros_like(p).share_memory_(),
-             "exp_avg_sq": torch.zeros_like(p).share_memory_()} for p in model.parameters()]
-
-
-def shared_adam(model, state, lr):
-    """An Adam over the shared model whose moments and step counter are the shared tensors:
-    every worker's step advances the same state (Hogwild, no lock)."""
-    optimizer = torch.optim.Adam(model.parameters(), lr, foreach=False)
-    for p, s in zip(model.parameters(), state):
-        optimizer.state[p] = s
-    return optimizer
-
-
-def rollout_rewards(args, name, local, rollout, reward_model=None, rng=None):
-    """The run's reward r_t of every transition of one rollout, all curves made here; with the ICM loss
-    for curiosity (its forward model's error is the reward). `reward_model`: a VideoReward, or GAIfO's
-    (common.GAIfO), which then takes its step on the rollout; rng: the worker's numpy Generator."""
-    obs = torch.as_tensor(np.stack(rollout["obs"]))
-    if name in ("position", "score"):  # (15) Δposition, (16) Δscore, from the emulator's info
-        infos = rollout["infos"]
-        return np.array([game_reward(name, info, prev) for prev, info in zip(infos, infos[1:])]), 0.0
-    if name == "curiosity":  # r = eta * 0.5 ||phi_hat(s_t, a_t) - phi(s_{t+1})||^2 (ICM)
-        inverse, forward = local.icm.losses(obs[:-1], obs[1:], torch.as_tensor(rollout["actions"]))
-        icm_loss = args.icm_loss_scale * ((1 - args.icm_beta) * inverse + args.icm_beta * forward.mean())
-        return args.icm_eta * forward.detach().numpy(), icm_loss
-    if name == "gaifo":  # r = log D - log(1 - D) of the current shared D, then D's step on this rollout
-        rewards = reward_model.reward(transition(obs)).numpy()
-        reward_model.update((transition(obs),), rng)
-        return rewards, 0.0
-    return reward_model(obs[:-1].numpy(), obs[1:, -1].numpy()), 0.0  # (17) proposed, or the contrast
-
-
-def a3c_loss(args, rollout, rewards, bootstrap):
-    """The A3C loss of one rollout: n-step returns R_t = r_t + gamma R_{t+1} (R_n = the bootstrap value),
-    advantage R_t - V(s_t), policy gradient, value regression and entropy bonus. Returns the loss and
-    the sums of its terms (policy_loss, value_loss, entropy) for metrics.csv."""
-    logps = torch.stack(rollout["logp"])
-    values = torch.stack(rollout["value"])
-    entropy = torch.stack(rollout["entropy"])
-    returns = []
-    R = bootstrap
-    for r in rewards[::-1]:
-        R = float(r) + args.gamma * R
-        returns.append(R)
-    advantage = torch.tensor(returns[::-1], dtype=torch.float32) - values
-    policy_loss = -(logps * advantage.detach()).sum()
-    value_loss = 0.5 * (advantage ** 2).sum()
-    loss = policy_loss + value_loss - args.entropy_coef * entropy.sum()
-    return loss, tuple(torch.stack([policy_loss, value_loss, entropy.sum()]).detach().tolist())
-
-
-def a3c_worker(rank, args, run, nets, expert, counter, stats, stop, errors):
-    """One Hogwild worker: rollouts on its own emulator, gradients applied to the shared model; the
-    sums of each interval's rewards and loss terms go to `stats` for the evaluator's metrics.csv. `nets`:
-    {"model": (the shared ActorCritic, its Adam's shared state)}, and GAIfO's D as "d"; `expert`: GAIfO's
-    expert transitions."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us through `stop`
-    try:
-        runner.init_worker()
-        common.seed_everything(run.seed * 1000 + rank)
-        env = make_env(args)
-        local = ActorCritic(run.reward == "curiosity")
-        shared, adam_state = nets["model"]
-        optimizer = shared_adam(shared, adam_state, args.learning_rate)
-        device = runner.pick_device(args.job.device)
-        reward_model = None  # what the reward reads: the internal model(s), or GAIfO's D
-        if run.reward in ("proposed", "contrast"):  # proposed: zeta; contrast: theta_0 and sigma^2
-            theta = load_internal_model(run.model).to(device)
-            reference = load_internal_model(run.reference).to(device) if run.reference else None
-            reward_model = VideoReward(run.reward, theta, reference=reference, **run.constants(),
-                                       bfloat16=args.job.fast)
-        if run.reward == "gaifo":  # the shared D and an Adam over it whose state is shared too (Hogwild)
-            d, d_state = nets["d"]
-            reward_model = common.GAIfO(d, (expert,), args.gaifo_gp,
-                                        opt=shared_adam(d, d_state, common.GAIFO_LR))
-        rng = np.random.default_rng(run.seed * 1000 + rank)  # the expert transitions D is shown
-        obs, info = env.reset()
-        hc = None
-        done = False
-        while not stop.is_set() and counter.value < args.total_timesteps:
-            local.load_state_dict(shared.state_dict())
-            hc = None if hc is None else (hc[0].detach(), hc[1].detach())
-            rollout = {"obs": [obs], "infos": [info], "actions": [], "logp": [], "value": [], "entropy": []}
-            for _ in range(args.rollout_len):
-                logits, value, hc = local(torch.as_tensor(obs[None]), hc)
-                dist = torch.distributions.Categorical(logits=logits[0])
-                action = dist.sample()
-                obs, _, terminated, truncated, info = env.step(int(action))
-                done = terminated or truncated
-                for key, v in (("obs", obs), ("infos", info), ("actions", int(action)),
-                               ("logp", dist.log_prob(action)), ("value", value[0]),
-                               ("entropy", dist.entropy())):
-                    rollout[key].append(v)
-                if done:
-                    break
-            with torch.no_grad():  # a lost life ends the return; a cut episode (time limit) is bootstrapped
-                bootstrap = 0.0 if done and not truncated else float(local(torch.as_tensor(obs[None]), hc)[1])
-            rewards, icm_loss = rollout_rewards(args, run.reward, local, rollout, reward_model, rng)
-            loss, terms = a3c_loss(args, rollout, rewards, bootstrap)
-            loss = icm_loss + loss
-            local.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(local.parameters(), 40.0)  # noreward-rl: 40
-            for lp, sp in zip(local.parameters(), shared.parameters()):
-                sp.grad = lp.grad
-            optimizer.step()
-            with counter.get_lock():
-                counter.value += len(rollout["actions"])
-            with stats.get_lock():
-                for i, v in enumerate((len(rollout["actions"]), float(np.sum(rewards)), *terms)):
-                    stats[i] += v
-            if done:
-                obs, info = env.reset()
-                hc = None
-                done = False
-        env.close()
-    except BaseException:
-        errors.put(f"worker {rank}: {traceback.format_exc()}")
-        stop.set()
-
-
-# what the workers sum over each evaluation interval, for the evaluator's metrics.csv
-STATS = ["steps", "reward", "policy_loss", "value_loss", "entropy"]
-
-
-def greedy_episode(env, ac, stuck_limit=200, frames=None):
-    """Score: the furthest x Mario reaches with greedy actions. Game and policy are deterministic: one
-    episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x. `frames`: a list
-    that gets the NES screen at half size after every step."""
-    obs, info = env.reset()
-    hc = None
-    since = 0
-    best = info["x_pos"]
-    with torch.no_grad():
-        while True:
-            logits, _, hc = ac(torch.as_tensor(obs[None]), hc)
-            obs, _, terminated, truncated, info = env.step(int(logits.argmax()))
-            if frames is not None:
-                frames.append(env.unwrapped.screen[::2, ::2].copy())
-            best, since = (info["x_pos"], 0) if info["x_pos"] > best else (best, since + 1)
-            if terminated or truncated or since >= stuck_limit:
-                return best, bool(info["flag_get"])
-
-
-def a3c_evaluator(args, run, nets, counter, stats, stop, errors, resumed):
-    """A3C's test(): each time the workers pass eval-every steps, a greedy episode of a snapshot of the
-    shared policy, its row in metrics.csv and a checkpoint (Evaluations). `resumed`: (step, values) of
-    the checkpoint the run resumes from, or None."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        runner.init_worker()
-        env = make_env(args)
-        local = {"model": ActorCritic(run.reward == "curiosity")}  # the shared nets' copies, to snapshot into
-        if "d" in nets:
-            local["d"] = TransitionNet(1)
-        evaluations = Evaluations(args, run, counter, stats, resumed)
-        for step in evaluations.steps():
-            while counter.value < step and not stop.is_set():
-                time.sleep(0.05)
-            if counter.value < step:
-                return  # stopped: the rows so far stay in metrics.partial.csv, the last checkpoint too
-            evaluations.snapshot(local, nets)  # local["model"]: the shared policy now
-            x, flag = greedy_episode(env, local["model"])
-            evaluations.log(step, score=float(x), flag=int(flag))
-        evaluations.finish()
-        env.close()
-    except BaseException:
-        errors.put(f"evaluator: {traceback.format_exc()}")
-        stop.set()
-
-
-class Evaluations:
-    """The evaluator's files: a row of metrics.csv per evaluation, with the interval's mean reward and
-    loss terms per agent step from the workers' `stats`, and a checkpoint of each snapshot (the policy
-    and Adam's state) but the last."""
-
-    COLUMNS = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
-               "entropy", "seconds", "sps"]
-
-    def __init__(self, args, run, counter, stats, resumed):
-        self.args = args
-        self.out = run.out
-        self.counter = counter
-        self.stats = stats
-        self.first_step, saved = resumed or (-1, {"seconds": 0.0})
-        self.log_file = runner.MetricsLog(run.out, self.COLUMNS, timing=("seconds", "sps"),
-                                          resume_step=self.first_step if resumed else None)
-        self.start = time.time() - saved["seconds"]
-        self.last_step = counter.value
-        self.last_time = time.time()
-
-    def steps(self):
-        """The evaluation steps this run has not logged yet: every eval-every steps, and the last."""
-        args = self.args
-        every = sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps})
-        return [step for step in every if step > self.first_step]
-
-    def snapshot(self, local, nets):
-        """local[name] <- each shared net (nets: name -> (net, its Adam's state)); the Adams' states, the
-        agent steps and the interval's sums at this moment."""
-        self.snapshot_step = self.counter.value
-        self.now = time.time()
-        self.modules = local
-        self.adam = {}
-        for name, (net, state) in nets.items():
-            local[name].load_state_dict(net.state_dict())
-            self.adam[name] = [{k: v.clone() for k, v in s.items()} for s in state]
-        with self.stats.get_lock():
-            sums = dict(zip(STATS, self.stats[:]))
-            self.stats[:] = [0.0] * len(STATS)
-        steps = sums.pop("steps") or float("nan")
-        self.means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
-
-    def log(self, step, **scores):
-        seconds = self.now - self.start
-        sps = (self.snapshot_step - self.last_step) / max(self.now - self.last_time, 1e-9)
-        self.log_file.log(step=step, **scores, snapshot_step=self.snapshot_step, **self.means,
-                          seconds=round(seconds, 1), sps=sps)
-        if step < self.args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
-            runner.save_checkpoint(self.out, step, self.modules, {}, adam=self.adam,
-                                   counter=self.snapshot_step, seconds=seconds)
-        self.last_step = self.snapshot_step
-        self.last_time = self.now
-
-    def finish(self):
-        self.log_file.finish()
-
-
-# ---------------------------------------------------------------------------
-# State-only peers (Torabi, Warnell, Stone 2018): GAIfO's discriminator with A3C, and BCO
-# ---------------------------------------------------------------------------
 def transition(states):
     """(T + 1, 4, 42, 42) uint8 states -> the T transitions (T, 5, 42, 42): the 4 frames of s_t and the
     newest of s_{t+1}, what D and M read (the internal model's input and target)."""
     states = torch.as_tensor(states)
     return torch.cat([states[:-1], states[1:, -1:]], 1)
 
-
 def expert_transitions(args):
     """Every transition of the expert videos (expert_data, from the cache), as D and M read them."""
     demos = expert_data(args, Path(args.job.run_dir) / "cache" / "mario")[0]
     return torch.cat([transition(stack(d)) for d in demos])
-
 
 class TransitionNet(nn.Module):
     """The conv head over a transition's 5 frames as channels (or a state's 4), 256 ReLU units: GAIfO's D
@@ -960,11 +989,10 @@ class TransitionNet(nn.Module):
         out = self.net(frames.float() / 255.0)
         return out[:, 0] if out.shape[1] == 1 else out
 
-
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 8.8 kB each) for M
 
 
-def train_bco(args, run, bar=None):
+def train_bco(args, run):
     """BCO(alpha), in one process: eval_every steps of random actions; at each evaluation M, fitted on the
     agent's recent transitions (model_epochs epochs, then 2), labels the expert's, the policy is cloned from
     them and scored (greedy_episode); then eval_every steps of its own play, drawn from its softmax."""
@@ -1008,83 +1036,11 @@ def train_bco(args, run, bar=None):
         next_obs, _, terminated, truncated, _ = env.step(action)
         own.append((transition(np.stack([obs, next_obs]))[0], action))
         obs = env.reset()[0] if terminated or truncated else next_obs
-        if bar is not None:
-            bar.update(1)
+        runner.report_progress(1)
     env.close()
     if args.job.gif:
         save_gif(player, args, Path(run.out) / "policy.gif")
     log.finish()
-
-
-def a3c_context():
-    """New processes fork from one server process that imported torch and the game once, not from this
-    process, whose threads a fork would copy in a bad state: one starts in 0.02 s, not the 2-4 s of
-    importing torch again. (Its own imports are quick then.)"""
-    ctx = torch.multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["torch", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
-    return ctx
-
-
-def train_run(args, run, bar=None):
-    """One (reward, seed) A3C run: `workers` Hogwild processes and the evaluator. Ctrl-C or an
-    error in any of them stops them all (no orphans); the evaluated rows stay on disk."""
-    if run.reward == "bco":  # BCO learns by cloning, not by A3C
-        return train_bco(args, run, bar)
-    ctx = a3c_context()
-    runner.one_blas_thread_per_child()
-    common.seed_everything(run.seed)
-    shared = ActorCritic(run.reward == "curiosity").share_memory()
-    nets = {"model": (shared, shared_adam_state(shared))}  # name -> (net, its Adam's state), all shared
-    expert = None
-    if run.reward == "gaifo":  # GAIfO's D is shared as the model is, and the expert transitions it reads
-        d = TransitionNet(1).share_memory()
-        nets["d"] = (d, shared_adam_state(d))
-        expert = expert_transitions(args).share_memory_()
-    counter = ctx.Value("l", 0)
-    # a stopped run resumes from the shared nets and Adams of its last evaluation (docs/engineering.md,
-    # "Resume"); the workers' emulators start the level again
-    resumed = runner.load_checkpoint(run.out, {name: net for name, (net, _) in nets.items()}, {})
-    if resumed:
-        for name, (_, state) in nets.items():
-            for s, saved in zip(state, resumed[1]["adam"][name]):
-                for k, v in saved.items():
-                    s[k].copy_(v)
-        counter.value = resumed[1]["counter"]
-    stats = ctx.Array("d", len(STATS))
-    stop = ctx.Event()
-    errors = ctx.Queue()
-    procs = [ctx.Process(target=a3c_worker, args=(r, args, run, nets, expert, counter, stats, stop, errors),
-                         daemon=True) for r in range(args.job.workers)]
-    procs.append(ctx.Process(target=a3c_evaluator, daemon=True,
-                             args=(args, run, nets, counter, stats, stop, errors, resumed)))
-    for p in procs:
-        p.start()
-    seen = 0
-    try:
-        while True:
-            running = any(p.is_alive() for p in procs)  # then one more look at their errors and exit codes
-            time.sleep(0.2)
-            if bar is not None:
-                bar.update(min(counter.value, args.total_timesteps) - seen)
-                seen = min(counter.value, args.total_timesteps)
-            if not errors.empty():
-                raise RuntimeError(f"{run.reward} seed {run.seed}: {errors.get()}")
-            died = [p.exitcode for p in procs if p.exitcode not in (None, 0)]  # killed: it said nothing
-            if died:  # the others would wait for it for good (the evaluator, for steps that never come)
-                raise SystemExit(f"error: {run.reward} seed {run.seed}: an A3C process died (exit code "
-                                 f"{died[0]}: killed, or out of memory?); finished runs are kept, the same "
-                                 "command resumes this one from its last checkpoint")
-            if not running and errors.empty():
-                break
-    finally:
-        stop.set()
-        for p in procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
-                p.join()
-    if args.job.gif:
-        save_gif(shared, args, Path(run.out) / "policy.gif")
 
 
 def save_gif(ac, args, path, seconds=60):
@@ -1097,71 +1053,6 @@ def save_gif(ac, args, path, seconds=60):
     fps = 60 / args.action_repeat
     runner.save_gif(path, frames[:int(seconds * fps)], fps)
 
-
-# ---------------------------------------------------------------------------
-# main: videos -> internal model -> its reward analysed -> every curve (A3C, and BCO) -> the figure
-# ---------------------------------------------------------------------------
-def prepare_reward(args, cache, exp_dir):
-    """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
-    and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the models each curve reads
-    with their constants, and the videos' report. Without a curve that reads theta' (proposed, contrast),
-    neither it nor the analysis is made: GAIfO and BCO read the videos alone."""
-    demos, demo_key, report, demo_file = expert_data(args, cache)
-    models = {name: dict(model=demo_file) for name in ("gaifo", "bco")}  # the videos, for config.json
-    if not {"proposed", "contrast"} & set(args.rewards) and not args.job.plot_reward:
-        return models, report
-    path = train_internal_model(args, cache, demos, demo_key)
-    reference = train_reference(args, cache, demos) if "contrast" in args.rewards else None
-    names = [path.name, reference.name if reference else ""]
-    analysis = exp_dir / "reward_analysis.json"
-    results = json.loads(analysis.read_text()) if analysis.exists() else {}
-    if results.get("models") != names or args.job.plot_reward:
-        device = runner.pick_device(args.job.device)
-        model = load_internal_model(path).to(device)
-        theta0 = load_internal_model(reference).to(device) if reference else None
-        picture = exp_dir / "reward_series.png"
-        results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
-        print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
-    models["proposed"] = dict(model=path, zeta=results["zeta"])  # what each curve's reward reads
-    if reference:
-        models["contrast"] = dict(model=path, reference=reference, sigma2=results["sigma2"])
-    return models, report
-
-
-def main(args):
-    if not args.job.plot_only:
-        require_mario()  # on an older Python: one line, before anything is written
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    models = {}  # curve -> what its reward reads (runner.Run's fields); --plot-only trains none
-    if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
-        signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
-        models, report = prepare_reward(args, Path(args.job.run_dir) / "cache" / "mario", exp_dir)
-        if args.job.plot_reward:
-            print(f"wrote {exp_dir / 'reward_series.png'}")
-            return
-        common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
-    finished = runner.run_curves(exp_dir, args, models, train_run, one_at_a_time=True)
-    if finished is None:
-        return  # submitted to SLURM
-    videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
-    levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
-    text = runner.plot_and_summarise(
-        exp_dir, finished, LABELS, levels, "x position reached",
-        "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
-        bounds=(0.0, np.inf), compare=("position", STATE_ONLY, START_X),
-        note=f"Score: the furthest x of one greedy episode (deterministic), after {args.total_timesteps} "
-             f"agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the internal model's "
-             "reward on expert and random play.")
-    rows = [f"| {LABELS[name]} | {scores.mean():.0f} | {scores[:, :len(steps) // 2 + 1].mean():.0f} |"
-            for name, (steps, scores) in finished.items()]
-    text += (
-        "\nHow fast each curve learns: x reached, averaged over the evaluations (and seeds)\n\n| curve | all "
-        "evaluations | the first half of the run |\n|---|---|---|\n" + "\n".join(rows) + "\n"
-    )
-    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
-    print(text)
-    print(f"wrote {exp_dir / 'figure.png'} and {exp_dir / 'summary.md'}")
 
 
 if __name__ == "__main__":

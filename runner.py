@@ -23,6 +23,7 @@ import shutil
 import signal
 import sys
 import time
+import traceback
 import warnings
 import zipfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -31,7 +32,6 @@ from pathlib import Path
 from queue import Empty
 from typing import Annotated, Literal, get_args
 
-import gymnasium as gym
 import numpy as np
 import torch
 import tyro
@@ -830,6 +830,136 @@ def _stop(pool):
     for p in list(pool._processes.values()):
         p.terminate()
     pool.shutdown(wait=False, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------
+# Runs whose training is several processes (mario.py's Hogwild A3C): starting and watching them, and the
+# evaluator's rows and checkpoints
+# ---------------------------------------------------------------------------
+def run_processes(ctx, jobs, stop, name, counter, total_steps):
+    """One process of the context `ctx` for each of `jobs` ({name: (function, its arguments)}), each with
+    one BLAS thread; then wait for them all (minimalRL's `for p in processes: p.join()`), the progress bar
+    following `counter` (their steps, up to total_steps). An error in one of them (in_child), or a process
+    that died without a word (killed), sets `stop`, stops them all (no orphans) and ends the command in one
+    line; Ctrl-C too."""
+    one_blas_thread_per_child()
+    errors = ctx.Queue()
+    procs = [ctx.Process(target=in_child, args=(job, errors, stop, *fn_args), daemon=True)
+             for job, fn_args in jobs.items()]
+    for p in procs:
+        p.start()
+    seen = 0
+    try:
+        while True:
+            running = any(p.is_alive() for p in procs)  # then one more look at their errors and exit codes
+            time.sleep(0.2)
+            report_progress(min(counter.value, total_steps) - seen)
+            seen = min(counter.value, total_steps)
+            if not errors.empty():
+                raise RuntimeError(f"{name}: {errors.get()}")
+            died = [p.exitcode for p in procs if p.exitcode not in (None, 0)]  # killed: it said nothing
+            if died:  # the others would wait for it for good (the evaluator, for steps that never come)
+                raise SystemExit(f"error: {name}: an A3C process died (exit code {died[0]}: killed, or out "
+                                 "of memory?); finished runs are kept, the same command resumes this one from "
+                                 "its last checkpoint")
+            if not running and errors.empty():
+                break
+    finally:
+        stop.set()
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+
+
+def in_child(name, errors, stop, fn, *args):
+    """fn(*args) in a child process of run_processes: Ctrl-C is the parent's, which stops the child
+    through `stop`; an error goes to `errors` with its traceback, and sets `stop` for the others."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        init_worker()
+        fn(*args)
+    except BaseException:
+        errors.put(f"{name}: {traceback.format_exc()}")
+        stop.set()
+
+
+def resume_shared(out, nets, counter):
+    """A stopped run of shared networks resumes from the nets and Adams of its last evaluation's checkpoint
+    (Evaluations): `nets` {name: (net, its Adam's shared state)} and the step counter, restored in place.
+    Returns (step, values) of that checkpoint, or None."""
+    resumed = load_checkpoint(out, {name: net for name, (net, _) in nets.items()}, {})
+    if resumed:
+        for name, (_, state) in nets.items():
+            for s, saved in zip(state, resumed[1]["adam"][name]):
+                for k, v in saved.items():
+                    s[k].copy_(v)
+        counter.value = resumed[1]["counter"]
+    return resumed
+
+
+class Evaluations:
+    """An evaluator process's files: a row of metrics.csv per evaluation, with the interval's mean of each
+    of the workers' summed `stats` (named `stat_names`, the first the steps they count) per agent step, and
+    a checkpoint of each snapshot (the nets and their Adams' states) but the last. `resumed`: (step,
+    values) of the checkpoint the run resumes from, or None."""
+
+    def __init__(self, args, out, columns, counter, stats, stat_names, resumed):
+        self.args = args
+        self.out = out
+        self.counter = counter
+        self.stats = stats
+        self.stat_names = stat_names
+        self.first_step, saved = resumed or (-1, {"seconds": 0.0})
+        self.log_file = MetricsLog(out, columns, timing=("seconds", "sps"),
+                                   resume_step=self.first_step if resumed else None)
+        self.start = time.time() - saved["seconds"]
+        self.last_step = counter.value
+        self.last_time = time.time()
+
+    def steps(self):
+        """The evaluation steps this run has not logged yet: every eval-every steps, and the last."""
+        args = self.args
+        every = sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps})
+        return [step for step in every if step > self.first_step]
+
+    def wait_for(self, step, stop):
+        """Wait until the workers have passed `step`; False if they were stopped first (the rows so far stay
+        in metrics.partial.csv, the last checkpoint too)."""
+        while self.counter.value < step and not stop.is_set():
+            time.sleep(0.05)
+        return self.counter.value >= step
+
+    def snapshot(self, local, nets):
+        """local[name] <- each shared net (nets: name -> (net, its Adam's state)); the Adams' states, the
+        agent steps and the interval's sums at this moment."""
+        self.snapshot_step = self.counter.value
+        self.now = time.time()
+        self.modules = local
+        self.adam = {}
+        for name, (net, state) in nets.items():
+            local[name].load_state_dict(net.state_dict())
+            self.adam[name] = [{k: v.clone() for k, v in s.items()} for s in state]
+        with self.stats.get_lock():
+            sums = dict(zip(self.stat_names, self.stats[:]))
+            self.stats[:] = [0.0] * len(self.stat_names)
+        steps = sums.pop(self.stat_names[0]) or float("nan")
+        self.means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
+
+    def log(self, step, **scores):
+        seconds = self.now - self.start
+        sps = (self.snapshot_step - self.last_step) / max(self.now - self.last_time, 1e-9)
+        self.log_file.log(step=step, **scores, snapshot_step=self.snapshot_step, **self.means,
+                          seconds=round(seconds, 1), sps=sps)
+        if step < self.args.total_timesteps:  # Hogwild is not deterministic: resume from this snapshot
+            save_checkpoint(self.out, step, self.modules, {}, adam=self.adam, counter=self.snapshot_step,
+                            seconds=seconds)
+        self.last_step = self.snapshot_step
+        self.last_time = self.now
+
+    def finish(self):
+        self.log_file.finish()
 
 
 # ---------------------------------------------------------------------------

@@ -2,8 +2,8 @@
 
     python benchmarks/code_shape.py [FOLDER]   # FOLDER: another checkout (default: this one)
 
-A line of a run function (train_run; Mario's a3c_worker and a3c_evaluator) is *plumbing* when its statement
-only serves the run's files: the metrics rows and their statistics, checkpoints and resume, the GIF, the
+A line of a run function (train_run; Mario's train_run, a3c_worker and a3c_evaluator) is *plumbing* when its
+statement only serves the run's files: the metrics rows and their statistics, checkpoints and resume, the GIF, the
 progress bar, and the error and stop handling of processes. The rest (the networks, the environment,
 acting, the replay memory, the updates, the evaluation call) is the *algorithm*. Counted in non-blank,
 non-comment lines of the function's body, the docstring left out; a compound statement (if, for, with,
@@ -19,16 +19,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ["reacher.py", "mover.py", "flappy.py", "mario.py"]
 RUN_FUNCTIONS = {"reacher.py": ["train_run"], "mover.py": ["train_run"], "flappy.py": ["train_run"],
-                 "mario.py": ["a3c_worker", "a3c_evaluator"]}
+                 "mario.py": ["train_run", "a3c_worker", "a3c_evaluator"]}
 # names whose use makes a statement plumbing
 PLUMBING = {
     "stats", "checkpoint", "log", "METRICS", "columns", "log_once", "LoopStats", "Checkpointer", "MetricsLog",
+    "RunLog", "Evaluations", "evaluations",
     "save_gif", "gif", "report_progress", "bar",  # what a row logs, the GIF, the progress bar
     "train_return", "reward_sum", "updates", "losses", "sums", "means", "sps", "seconds", "start", "time",
     "now", "last_step", "last_time", "snapshot",  # the interval's statistics, kept by hand
     "nets", "rngs", "load_checkpoint", "save_checkpoint", "rng_state", "reset_rng", "checkpoint_due",
-    "resumed", "first_step", "saved", "out",  # checkpoints and resume
-    "errors", "traceback", "init_worker", "SIGINT", "SIG_IGN",  # a process's error and stop handling
+    "resumed", "first_step", "saved", "out", "resume_shared", "wait_for",  # checkpoints and resume
+    "errors", "traceback", "init_worker", "SIGINT", "SIG_IGN", "run_processes", "in_child",  # processes
 }
 
 
