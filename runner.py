@@ -530,7 +530,7 @@ class RunLog:
         self.updates.append(torch.stack(losses).detach())
 
     def reset(self, env):
-        """env.reset(), its RNG state before it kept: a resume from the checkpoint of this step does it again."""
+        """env.reset(), its RNG state before it kept: a resume from this step's checkpoint does it again."""
         self.reset_rng = rng_state(env.unwrapped.np_random)
         return env.reset()
 
@@ -761,8 +761,8 @@ def run_curves(exp_dir, args, run_inputs, train_curve, one_at_a_time=False):
             if not run_on_cluster(args, runs, script, cpus):
                 return None
         elif one_at_a_time:
-            _progress_bar = tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} runs", unit="step",
-                                 mininterval=2 if sys.stderr.isatty() else 30)
+            _progress_bar = tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} runs",
+                                 unit="step", mininterval=2 if sys.stderr.isatty() else 30)
             try:
                 for run in runs:
                     _progress_bar.set_postfix_str(f"{run.reward} seed {run.seed}")
@@ -859,9 +859,9 @@ def run_processes(ctx, jobs, stop, name, counter, total_steps):
                 raise RuntimeError(f"{name}: {errors.get()}")
             died = [p.exitcode for p in procs if p.exitcode not in (None, 0)]  # killed: it said nothing
             if died:  # the others would wait for it for good (the evaluator, for steps that never come)
-                raise SystemExit(f"error: {name}: an A3C process died (exit code {died[0]}: killed, or out "
-                                 "of memory?); finished runs are kept, the same command resumes this one from "
-                                 "its last checkpoint")
+                raise SystemExit(f"error: {name}: an A3C process died (exit code {died[0]}: killed, or "
+                                 "out of memory?); finished runs are kept, the same command resumes this one "
+                                 "from its last checkpoint")
             if not running and errors.empty():
                 break
     finally:
@@ -1207,45 +1207,79 @@ def state_only_table(runs, labels, reference, methods, start, lower_is_better, f
 def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
                        bounds=(-np.inf, np.inf), compare=None):
     """figure.png: mean learning curve and 95 % band per reward (with fewer than 3 seeds, where a
-    t-interval means nothing, each seed's curve thinly instead), dashed levels; summary.md: final
+    t-interval means nothing, each seed's curve thinly instead), dotted levels; summary.md: final
     score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`.
     compare: (reference curve, state-only curves, doing nothing's score) for summary.md's
-    state_only_table, where the reference curve was run."""
+    state_only_table, where the reference curve was run; the figure then has two panels, the paper's
+    curves and the state-only methods beside the reference curve. The legend sits below the panels, and
+    a level far outside the curves (Mario's expert) is named at the panel's edge, not drawn to scale."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     exp_dir = Path(exp_dir)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    palette = [f"C{k}" for k in range(10) if k != 7] + ["black"]  # C7 is gray, the levels' colour
+    colors = {name: palette[k % len(palette)] for k, name in enumerate(runs)}
+    panels = [(title, list(runs))]
+    if compare and compare[0] in runs and any(m in runs for m in compare[1]):
+        reference, methods = compare[0], [m for m in compare[1] if m in runs]
+        paper = [name for name in runs if name not in methods or name.startswith("proposed")]
+        peers = [reference, *[m for m in methods if m != reference]]
+        peers_title = "state-only methods, " + labels.get(reference, reference)
+        panels = [("the paper's curves", paper), (peers_title, peers)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.6), squeeze=False)
     rows = ["| curve | final score (mean ± 95 % CI) | seeds | per seed |", "|---|---|---|---|"]
-    for k, (name, (steps, scores)) in enumerate(runs.items()):
+    for name, (steps, scores) in runs.items():
         mean, ci = mean_ci(scores)
-        if len(steps) == 1:  # a level (no learning curve): behaviour cloning
-            line = ax.axhline(mean[0], ls="--", lw=1.5, color=f"C{k}", label=labels.get(name, name))
-            if ci[0] > 0:
-                ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=line.get_color(), alpha=0.1)
-        else:
-            (line,) = ax.plot(steps, mean, lw=1.8, color=f"C{k}", label=labels.get(name, name))
-            if len(scores) >= 3:
-                ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
-                                color=line.get_color(), alpha=0.2)
-            elif len(scores) == 2:
-                for seed_scores in scores:
-                    ax.plot(steps, seed_scores, lw=0.7, alpha=0.6, color=line.get_color())
         per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
         interval = f"{ci[-1]:.4f}" if len(scores) > 1 else "—"  # one seed has no interval
         label = labels.get(name, name)
         rows.append(f"| {label} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
-    for label, value in levels.items():
-        ax.axhline(value, color="gray", ls=":", lw=1)
-        ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
-                    ha="left", va="bottom")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best", framealpha=0.8)
-    fig.tight_layout()
+    handles = {}
+    for ax, (panel_title, names) in zip(axes[0], panels):
+        shown = []
+        for name in names:
+            steps, scores = runs[name]
+            mean, ci = mean_ci(scores)
+            color = colors[name]
+            if len(steps) == 1:  # a level (no learning curve): behaviour cloning
+                handles[name] = ax.axhline(mean[0], ls="--", lw=1.5, color=color)
+                if ci[0] > 0:
+                    ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=color, alpha=0.08)
+            else:
+                (handles[name],) = ax.plot(steps, mean, lw=1.8, color=color)
+                if len(scores) >= 3:
+                    ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
+                                    color=color, alpha=0.15 if len(names) <= 4 else 0.07, lw=0)
+                elif len(scores) == 2:
+                    for seed_scores in scores:
+                        ax.plot(steps, seed_scores, lw=0.7, alpha=0.5, color=color)
+            shown += [scores.min(), scores.max()]
+        low, high = min(shown), max(shown)
+        span = max(high - low, 1e-9)
+        for label, value in levels.items():
+            if low - 0.5 * span <= value <= high + 0.5 * span:  # near the curves: drawn to scale
+                ax.axhline(value, color="gray", ls=":", lw=1)
+                ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8,
+                            color="gray", ha="left", va="bottom")
+                shown.append(value)
+            else:  # far away: named at the edge it lies beyond
+                above = value > high
+                ax.annotate(f"{label}: {value:.4g} ({'above' if above else 'below'} this axis)",
+                            (0.01, 0.98 if above else 0.02), xycoords="axes fraction", fontsize=8,
+                            color="gray", ha="left", va="top" if above else "bottom")
+        low, high = min(shown), max(shown)
+        pad = 0.06 * max(high - low, 1e-9)
+        ax.set_ylim(low - pad, high + pad)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
+        ax.set_title(panel_title if len(panels) > 1 else title, fontsize=10)
+        ax.grid(alpha=0.3)
+    if len(panels) > 1:
+        fig.suptitle(title)
+    fig.legend([handles[name] for name in runs], [labels.get(name, name) for name in runs], fontsize=8,
+               loc="lower center", ncol=min(len(runs), 3), frameon=False)
+    fig.tight_layout(rect=(0, 0.045 * ((len(runs) + 2) // 3), 1, 1))
     common.atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
     levels_md = "".join(f"\n- {k}: {v:.4f}" for k, v in levels.items())

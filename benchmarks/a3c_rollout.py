@@ -32,14 +32,18 @@ def rollout(run_dir, folder):
 
     analysis = json.loads((Path(run_dir) / "mario_smoke" / "reward_analysis.json").read_text())
     theta, theta0 = (str(Path(run_dir) / "cache" / "mario" / name) for name in analysis["models"])
-    named = "reference" in {f.name for f in dataclasses.fields(runner.Run)}
+    run_fields = {f.name for f in dataclasses.fields(runner.Run)}
+    named = bool({"reference", "reference_file"} & run_fields)
+    model, reference = ("model", "reference")
+    if "model_file" in run_fields:  # since the fields name files
+        model, reference = ("model_file", "reference_file")
     args = dataclasses.replace(mario.Args(), rollout_len=20, total_timesteps=20, eval_every=20,
                                model_filters=4, job=runner.RunOptions(workers=1))
     results = {}
     for reward in CURVES:
         if named:
-            fields = {"proposed": dict(model=theta, zeta=analysis["zeta"]),
-                      "contrast": dict(model=theta, reference=theta0, sigma2=analysis["sigma2"])}
+            fields = {"proposed": {model: theta, "zeta": analysis["zeta"]},
+                      "contrast": {model: theta, reference: theta0, "sigma2": analysis["sigma2"]}}
             run = runner.Run(reward, 1, str(Path(run_dir) / "rollout"), **fields.get(reward, {}))
         else:
             fields = {"proposed": (theta, {"zeta": analysis["zeta"]}),
@@ -50,7 +54,10 @@ def rollout(run_dir, folder):
         state = mario.shared_adam_state(shared)
         ctx = mp.get_context("fork")
         counter, stats, stop, errors = ctx.Value("l", 0), ctx.Array("d", 5), ctx.Event(), ctx.Queue()
-        if "nets" in inspect.signature(mario.a3c_worker).parameters:  # since GAIfO: {name: (net, Adam state)}
+        worker = inspect.signature(mario.a3c_worker).parameters
+        if "errors" not in worker:  # since runner.run_processes: errors are the caller's
+            mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop)
+        elif "nets" in worker:  # since GAIfO: {name: (net, Adam state)}
             mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop, errors)
         else:
             mario.a3c_worker(0, args, run, shared, state, counter, stats, stop, errors)

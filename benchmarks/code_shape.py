@@ -2,9 +2,9 @@
 
     python benchmarks/code_shape.py [FOLDER]   # FOLDER: another checkout (default: this one)
 
-A line of a run function (train_run; Mario's train_run, a3c_worker and a3c_evaluator) is *plumbing* when its
-statement only serves the run's files: the metrics rows and their statistics, checkpoints and resume, the GIF, the
-progress bar, and the error and stop handling of processes. The rest (the networks, the environment,
+A line of a run function (train_run; Mario's train_run, a3c_worker and a3c_evaluator) is *plumbing* when
+its statement only serves the run's files: the metrics rows and their statistics, checkpoints and resume, the
+GIF, the progress bar, and the error and stop handling of processes. The rest (the networks, the environment,
 acting, the replay memory, the updates, the evaluation call) is the *algorithm*. Counted in non-blank,
 non-comment lines of the function's body, the docstring left out; a compound statement (if, for, with,
 try) whose body is all plumbing is plumbing, its first line included.

@@ -61,3 +61,32 @@ def test_a_docs_figure_is_redrawn_from_its_runs_without_training(tmp_path, scrip
     made = (tmp_path / script / "summary.md").read_text()
     assert made == (ROOT / "docs" / "runs" / script / "summary.md").read_text()
     assert "trained on" not in out.stdout and not (tmp_path / "cache").exists()
+
+
+SUMMARIES = sorted((ROOT / "docs").glob("runs/*/summary.md")) + sorted((ROOT / "docs").glob("*summary*.md"))
+SUMMARY_ROW = re.compile(r"^\| ([^|]+) \| (-?\d+\.\d+) ± (\d+\.\d+) \|", flags=re.M)
+QUOTED = re.compile(r"(?<![\d.])(-?\d+(?:\.\d+)?) ± (\d+(?:\.\d+)?)(?![\d.])")
+
+
+def at_precision(printed, like):
+    """A summary's printed number rounded (half to even) to the decimals of a page's quote of it."""
+    from decimal import ROUND_HALF_EVEN, Decimal
+
+    decimals = len(like.partition(".")[2])
+    return str(Decimal(printed).quantize(Decimal(1).scaleb(-decimals), rounding=ROUND_HALF_EVEN))
+
+
+def test_every_result_a_page_quotes_is_a_row_of_a_committed_summary():
+    """Each 'mean ± interval' in the README and docs/ is the final score of a curve in a committed summary.md,
+    at the precision the page prints it: a changed result fails here until the pages say the new one."""
+    rows = [(m, c) for path in SUMMARIES for _, m, c in SUMMARY_ROW.findall(path.read_text())]
+    assert len(rows) > 30
+    stray = []
+    for page in PAGES:
+        if page in SUMMARIES:
+            continue
+        for n, line in enumerate(page.read_text().splitlines(), 1):
+            for mean, ci in QUOTED.findall(line):
+                if not any(at_precision(m, mean) == mean and at_precision(c, ci) == ci for m, c in rows):
+                    stray.append(f"{page.relative_to(ROOT)}:{n}: {mean} ± {ci}")
+    assert not stray, stray

@@ -221,7 +221,7 @@ def test_each_reward_on_a_scripted_transition(env):
     e = float(mario.prediction_error(theta, obs1[None], obs2[-1][None])[0])
     for zeta, want in ((e + 0.01, 0.01), (e - 0.01, 0.0)):  # the hinge: only an error below zeta pays
         proposed, _ = mario.rollout_rewards(
-            args, "proposed", agent, rollout, mario.VideoReward("proposed", theta, zeta)
+            args, "proposed", agent, rollout, mario.VideoReward("proposed", theta, zeta=zeta)
         )
         assert proposed.sum() == pytest.approx(want, abs=1e-6)
 
