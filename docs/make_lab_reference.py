@@ -1,0 +1,111 @@
+"""The lab's reference outputs, docs/runs/<experiment>_lab*/, that docs/lab_answers.md quotes.
+
+    python docs/make_lab_reference.py [--python313 PATH] [--only EXERCISE ...]
+
+Each command of docs/lab.md's exercises (and of its teacher's notes) runs from nothing in a scratch copy of the
+scripts, with the exercise's edit applied where it has one; then the files a student compares theirs with are
+copied into docs/runs/<experiment>/: figure.png, summary.md, reward_analysis.md and its picture, each run's
+metrics.csv and config.json, and command.txt (the commands, which tests/test_docs.py replays with
+--plot-only). Mario's exercise needs Python 3.13 (--python313; without it, it is left as it is).
+"""
+
+import argparse
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+HANDOUT = ROOT / "docs" / "lab.md"
+SCRIPTS = ("reacher.py", "mover.py", "flappy.py", "mario.py", "common.py", "runner.py")
+KEPT = ("figure.png", "summary.md", "reward_analysis.md", "reward_maps.png", "reward_series.png", "script.txt")
+
+
+def exercises(text=None):
+    """(title, commands, files to look at, (script, old line, new line) or None) of each '## Exercise' of
+    the handout, and of its teacher's notes (title 'teacher'). A command is a line 'python X.py ...'."""
+    text = text if text is not None else HANDOUT.read_text()
+    found = []
+    for part in text.split("\n## Exercise ")[1:]:
+        title = part.splitlines()[0]
+        body = part.split("\n## ")[0]
+        commands = re.findall(r"^python (\S+\.py .*)$", body, flags=re.M)
+        files = re.findall(r"`(runs/[^`]+\.(?:png|md|csv))`", body)
+        edit = re.search(r"In `(\w+\.py)`, replace\n+```python\n(.*?)\n```\n+with\n+```python\n(.*?)\n```", body,
+                         flags=re.S)
+        found.append((title, commands, files, edit.groups() if edit else None))
+    teacher = text.split("\n## For the teacher")[1] if "\n## For the teacher" in text else ""
+    commands = re.findall(r"`python (\S+\.py --preset lab[^`]*)`", teacher)
+    if commands:
+        found.append(("teacher", commands, [], None))
+    return found
+
+
+def experiment(command):
+    """The experiment folder a lab command writes: its --exp-name, or <script>_lab."""
+    argv = command.split("#")[0].split()
+    if "--exp-name" in argv:
+        return argv[argv.index("--exp-name") + 1]
+    return argv[0].removesuffix(".py") + "_lab"
+
+
+def scratch_tree(folder, edit):
+    folder.mkdir(parents=True)
+    for name in SCRIPTS:
+        shutil.copy(ROOT / name, folder / name)
+    if edit:
+        script, old, new = edit
+        text = (folder / script).read_text()
+        if text.count(old) != 1:
+            raise SystemExit(f"error: the line to replace is not in {script} once: {old!r}")
+        (folder / script).write_text(text.replace(old, new))
+
+
+def keep(run_dir, name, commands):
+    """Copy an experiment's reference files into docs/runs/<name>/ (anew)."""
+    source = run_dir / name
+    dest = ROOT / "docs" / "runs" / name
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    for kept in KEPT:
+        if (source / kept).exists():
+            shutil.copy(source / kept, dest / kept)
+    for path in source.glob("*/seed*/"):
+        for kept in ("metrics.csv", "config.json"):
+            if (path / kept).exists():
+                (dest / path.relative_to(source)).mkdir(parents=True, exist_ok=True)
+                shutil.copy(path / kept, dest / path.relative_to(source) / kept)
+    (dest / "command.txt").write_text("".join(f"python {c}\n" for c in commands))
+    print(f"wrote {dest.relative_to(ROOT)}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--python313", default=None, help="a Python 3.13 with the game, for mario.py")
+    parser.add_argument("--only", nargs="*", default=None, help="exercise titles' first words (default: all)")
+    opts = parser.parse_args()
+    written = {}  # experiment -> the commands that wrote it, in order
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / "runs"  # one for every exercise, as a student's checkout: the cache is shared
+        for k, (title, commands, _, edit) in enumerate(exercises()):
+            if opts.only and not any(title.startswith(word) for word in opts.only):
+                continue
+            python = opts.python313 if any(c.startswith("mario.py") for c in commands) else sys.executable
+            if python is None:
+                print(f"{title}: no --python313, left as it is")
+                continue
+            tree = Path(tmp) / f"tree{k}"
+            scratch_tree(tree, edit)
+            for command in commands:
+                argv = command.split("#")[0].split()
+                print(f"python {command}", flush=True)
+                subprocess.run([python, *argv, "--run-dir", str(run_dir)], cwd=tree, check=True)
+                written.setdefault(experiment(command), []).append(command)
+        for name, commands in written.items():
+            keep(run_dir, name, commands)
+
+if __name__ == "__main__":
+    main()
