@@ -663,7 +663,10 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
 def a3c_context():
     """New processes fork from one server process that imported torch and the game once, not from this
     process, whose threads a fork would copy in a bad state: one starts in 0.02 s, not the 2-4 s of
-    importing torch again. (Its own imports are quick then.)"""
+    importing torch again. (Its own imports are quick then.) Windows has no fork server: there each
+    process starts anew (spawn) and imports them itself."""
+    if "forkserver" not in torch.multiprocessing.get_all_start_methods():
+        return torch.multiprocessing.get_context("spawn")
     ctx = torch.multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["torch", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
     return ctx

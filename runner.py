@@ -10,13 +10,11 @@ import contextlib
 import csv
 import ctypes
 import dataclasses
-import fcntl
 import hashlib
 import importlib
 import json
 import math
 import multiprocessing as mp
-import multiprocessing.forkserver  # noqa: F401 (mp.forkserver, init_worker)
 import os
 import shlex
 import shutil
@@ -38,6 +36,12 @@ import tyro
 from tqdm import tqdm
 
 import common
+
+try:  # Linux and macOS; Windows has neither (_lock and init_worker say what it does instead)
+    import fcntl
+    import multiprocessing.forkserver  # noqa: F401 (mp.forkserver, init_worker)
+except ImportError:
+    fcntl = None
 
 
 # ---------------------------------------------------------------------------
@@ -287,13 +291,15 @@ class MetricsLog:
     """One run's evaluations. Rows go to metrics.partial.csv as they come, and the wall-clock
     columns (`timing`) to timing.partial.csv, so that one seed gives a byte-identical metrics.csv;
     finish() renames both, and the run's config.partial.json, into place: until then the
-    previous result of the run, if any, stays whole."""
+    previous result of the run, if any, stays whole. Each row goes to the run's TensorBoard
+    events too (tensorboard/ beside metrics.csv, TensorBoard), with the same steps."""
 
     def __init__(self, run_dir, columns, timing=("sps",), resume_step=None):
         self.dir = Path(run_dir)
         self.columns = [c for c in columns if c not in timing]
         self.timing = ["step", *timing]
         self.dir.mkdir(parents=True, exist_ok=True)
+        kept = []
         for name, cols in (("metrics", self.columns), ("timing", self.timing)):
             path = self.dir / f"{name}.partial.csv"
             rows = [cols]
@@ -303,7 +309,9 @@ class MetricsLog:
                 rows += [r for r in old[1:] if old[0] == cols and _number_row(r, cols) and
                          float(r[0]) <= resume_step]
             common.atomic_write(path, lambda tmp: _write_rows(tmp, rows))
+            kept += [dict(zip(cols, map(float, r))) for r in rows[1:]]
         self.folder = os.stat(self.dir).st_ino
+        self.board = TensorBoard(self.dir, kept)
 
     def log(self, **row):
         """One evaluation's row; a column the row leaves out is NaN (a BC run has no losses)."""
@@ -311,6 +319,7 @@ class MetricsLog:
         for name, cols in (("metrics", self.columns), ("timing", self.timing)):
             with open(self.dir / f"{name}.partial.csv", "a", newline="") as fh:
                 csv.writer(fh).writerow([_fmt(row.get(c, float("nan"))) for c in cols])
+        self.board.log(row)
 
     def _still_there(self):
         """A run stops, in one line, when its folder or its rows were removed or replaced while it went (a
@@ -325,11 +334,52 @@ class MetricsLog:
 
     def finish(self):
         self._still_there()
+        self.board.close()
         os.replace(self.dir / "timing.partial.csv", self.dir / "timing.csv")
         os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
         if (self.dir / "config.partial.json").exists():
             os.replace(self.dir / "config.partial.json", self.dir / "config.json")
         remove_checkpoint(self.dir)  # a finished run does not resume
+
+
+# a metrics column's TensorBoard tag, CleanRL's names where CleanRL has the column
+BOARD_TAGS = {"score": "charts/score", "train_return": "charts/episodic_return", "sps": "charts/SPS",
+              "epsilon": "charts/epsilon", "reward_mean": "charts/reward_mean", "q_mean": "losses/q_values",
+              "entropy": "losses/entropy"}
+
+
+class TensorBoard:
+    """A run's TensorBoard events (`tensorboard --logdir runs`), in <run>/tensorboard/, written anew when
+    the run starts: its settings (config.partial.json) as a text table, then the `rows` it keeps (a
+    resumed run's, from its metrics.partial.csv), so that a resumed run's curves have each step once.
+    A row's columns are scalars at its step: charts/score and the other evaluation columns, losses/* for
+    the losses, charts/SPS; NaN (a column the row does not have) is left out."""
+
+    def __init__(self, run_dir, rows):
+        from torch.utils.tensorboard import SummaryWriter
+
+        folder = Path(run_dir) / "tensorboard"
+        shutil.rmtree(folder, ignore_errors=True)
+        self.writer = SummaryWriter(str(folder), flush_secs=10)
+        config = json.loads(_config_text(run_dir) or "{}")
+        table = "\n".join(f"|{k}|{v}|" for k, v in config.items())
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        for row in rows:
+            self.log(row, flush=False)
+        self.writer.flush()
+
+    def log(self, row, flush=True):
+        step = int(row["step"])
+        for name, value in row.items():
+            if name == "step" or not isinstance(value, (int, float)) or not math.isfinite(value):
+                continue
+            tag = BOARD_TAGS.get(name, f"losses/{name}" if "loss" in name else f"charts/{name}")
+            self.writer.add_scalar(tag, value, step)
+        if flush:
+            self.writer.flush()
+
+    def close(self):
+        self.writer.close()
 
 
 def reward_models(run, load, learnt=None):
@@ -613,7 +663,7 @@ def settings(args):
     return values
 
 
-_locks = {}  # run folder -> its descriptor, locked (fcntl) by the process that planned it, until that ends
+_locks = {}  # run folder -> its lock (_lock), held by the process that planned it, until that ends
 
 
 def plan_runs(exp_dir, args, model_for):
@@ -676,11 +726,23 @@ def experiment_dir(args):
 
 
 def _lock(out):
-    """Hold the run folder's lock for the rest of this process; False if another process holds it. The
-    lock is on the folder itself, not a file in it that a clean-up could remove while it is held."""
+    """Hold the run folder's lock for the rest of this process; False if another process holds it. On Linux
+    and macOS the lock is on the folder itself (flock), not a file in it that a clean-up could remove while
+    it is held; on Windows, which has no flock, it is a file lock (the filelock package) on <folder>/.lock,
+    which Windows does not let anyone remove while it is held open."""
     if out.resolve() in _locks:
         return True
-    folder = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
+    if fcntl is None:
+        import filelock
+
+        held = filelock.FileLock(out / ".lock")
+        try:
+            held.acquire(timeout=0)
+        except filelock.Timeout:
+            return False
+        _locks[out.resolve()] = held
+        return True
+    folder = os.open(out, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
         fcntl.flock(folder, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -688,6 +750,15 @@ def _lock(out):
         return False
     _locks[out.resolve()] = folder
     return True
+
+
+def release_lock(out):
+    """Let go of a run folder's lock that this process holds (a command's end does it for every lock)."""
+    held = _locks.pop(Path(out).resolve())
+    if isinstance(held, int):
+        os.close(held)
+    else:
+        held.release()
 
 
 def _model_id(model):
@@ -712,10 +783,11 @@ def init_worker(queue=None):
     # started by a forkserver (mario.py), the parent is that server, which lives while any process holds
     # its "alive" pipe, and each child is given one: closed here, the server ends with the script that
     # started it, and this process with the server
-    alive = getattr(mp.forkserver._forkserver, "_forkserver_alive_fd", None)
+    forkserver = getattr(getattr(mp, "forkserver", None), "_forkserver", None)
+    alive = getattr(forkserver, "_forkserver_alive_fd", None)
     if alive is not None:
         os.close(alive)
-        mp.forkserver._forkserver._forkserver_alive_fd = None
+        forkserver._forkserver_alive_fd = None
 
 
 def sigterm_as_interrupt(*_):
@@ -1078,9 +1150,8 @@ def run_on_cluster(args, runs, script, cpus):
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(args)}
     fields["job"] = dataclasses.replace(args.job, launcher="local", wait=False)
-    for folder in _locks.values():  # each job takes its run's lock
-        os.close(folder)
-    _locks.clear()
+    for out in list(_locks):  # each job takes its run's lock
+        release_lock(out)
     with executor.batch():
         jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]
     ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array: one id; the local stand-in: many

@@ -90,6 +90,8 @@ def main():
     written = {}  # experiment -> the commands that wrote it, in order
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "runs"  # one for every exercise, as a student's checkout: the cache is shared
+        for k, (_, _, _, edit) in enumerate(exercises()):  # every copy first: the scripts as they are now
+            scratch_tree(Path(tmp) / f"tree{k}", edit)
         for k, (title, commands, _, edit) in enumerate(exercises()):
             if opts.only and not any(title.startswith(word) for word in opts.only):
                 continue
@@ -98,7 +100,6 @@ def main():
                 print(f"{title}: no --python313, left as it is")
                 continue
             tree = Path(tmp) / f"tree{k}"
-            scratch_tree(tree, edit)
             for command in commands:
                 argv = command.split("#")[0].split()
                 print(f"python {command}", flush=True)

@@ -9,6 +9,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
@@ -30,6 +31,16 @@ def gif_frames(path):
     with Image.open(path) as gif:
         assert gif.format == "GIF"
         return gif.n_frames, gif.size
+
+
+def board_scalars(run_dir):
+    """{tag: [(step, value), ...]} of a run's TensorBoard events (tensorboard/), read back with
+    TensorBoard's own event reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(Path(run_dir) / "tensorboard"))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
 @pytest.fixture(autouse=True)
@@ -59,7 +70,12 @@ def smoke_run(repo_root, tmp_path):
                               str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
         exp = tmp_path / f"{Path(script).stem}_smoke"
-        return exp, {name: runner.read_metrics(exp / name / "seed1" / "metrics.csv") for name in module.CURVES}
+        curves = {name: runner.read_metrics(exp / name / "seed1" / "metrics.csv") for name in module.CURVES}
+        for name, metrics in curves.items():  # TensorBoard has each evaluation, at the CSV's steps
+            board = board_scalars(exp / name / "seed1")
+            assert [step for step, _ in board["charts/score"]] == [int(s) for s in metrics["step"]], name
+            assert np.allclose([v for _, v in board["charts/score"]], metrics["score"], rtol=1e-5), name
+        return exp, curves
 
     return run
 
@@ -99,6 +115,8 @@ def assert_resumes_identically(monkeypatch, capsys):
         train_run(args, stopped)
         assert f"resumed from step {checkpoints[-2]}" in capsys.readouterr().out
         assert (out / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
+        steps = [int(s) for s in runner.read_metrics(out / "metrics.csv")["step"]]
+        assert [step for step, _ in board_scalars(out)["charts/score"]] == steps  # each step once
         assert not (out / "checkpoint.pt").exists() and not (out / "replay").exists()  # finished: removed
         return checkpoints
 

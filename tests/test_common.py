@@ -244,7 +244,7 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     other = subprocess.run([sys.executable, "-c", PLAN_AGAIN, str(tmp_path / "exp")], capture_output=True,
                            text=True, cwd=Path(__file__).parent.parent, timeout=60)
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
-    os.close(runner._locks.pop(out.resolve()))  # the first command ends
+    runner.release_lock(out)  # the first command ends
     changed = _PlanArgs(learning_rate=0.2)
     (rerun,) = runner.plan_runs(tmp_path / "exp", changed, lambda name, seed: dict(model_file=model))
     runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
@@ -254,7 +254,7 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     wanted = runner.settings(changed)
     assert runner.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
     assert "made with other settings (learning_rate)" in capsys.readouterr().out
-    os.close(runner._locks.pop(out.resolve()))
+    runner.release_lock(out)
 
 
 PLAN_AGAIN = """
@@ -353,7 +353,7 @@ print(len(runner.plan_runs({str(tmp_path / "exp")!r}, _PlanArgs(), lambda name, 
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent)
     assert out.stdout.split()[-1] == "0" and "another command is running it now" in out.stdout
-    os.close(runner._locks.pop(Path(run.out).resolve()))
+    runner.release_lock(run.out)
 
 
 @pytest.mark.parametrize("suffix", [".pt", ".npz"])
@@ -483,3 +483,25 @@ def test_the_state_only_table_finds_the_first_step_at_the_goal():
     # lower is better: the goal lies below doing nothing's score
     low = {"dense": (steps, np.array([[0.2, 0.1, 0.0]])), "a": (steps, np.array([[0.3, 0.05, 0.2]]))}
     assert "| 2000 | —" in runner.state_only_table(low, {}, "dense", ["a"], 0.2, True, 0.5)
+
+
+def test_a_runs_tensorboard_events_hold_its_rows_and_a_resume_writes_no_step_twice(tmp_path):
+    """MetricsLog writes each row to TensorBoard (CleanRL's tags) beside the CSV; a resumed run (rows kept
+    up to its checkpoint's step) rewrites its events from those rows, so no step is there twice or lost."""
+    from conftest import board_scalars
+
+    columns = ["step", "score", "critic_loss", "train_return", "sps"]
+    log = runner.MetricsLog(tmp_path, columns)
+    for step in (100, 200, 300):
+        log.log(step=step, score=step / 1000, critic_loss=1.0 / step, train_return=float("nan"), sps=50.0)
+    board = board_scalars(tmp_path)
+    assert [s for s, _ in board["charts/score"]] == [100, 200, 300]
+    assert board["losses/critic_loss"][0][1] == pytest.approx(0.01) and "charts/episodic_return" not in board
+    assert [s for s, _ in board["charts/SPS"]] == [100, 200, 300]
+    resumed = runner.MetricsLog(tmp_path, columns, resume_step=200)  # the run stopped after row 300
+    resumed.log(step=300, score=0.5, critic_loss=0.1, train_return=2.0, sps=40.0)
+    resumed.finish()
+    board = board_scalars(tmp_path)
+    assert board["charts/score"] == [(100, pytest.approx(0.1)), (200, pytest.approx(0.2)), (300, 0.5)]
+    assert [s for s, _ in board["charts/episodic_return"]] == [300]
+    assert list(runner.read_metrics(tmp_path / "metrics.csv")["step"]) == [100, 200, 300]

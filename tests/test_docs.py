@@ -44,22 +44,35 @@ def test_nothing_in_the_repository_points_outside_it():
     assert not hits, hits
 
 
+FIGURES = sorted(p.parent.name for p in (ROOT / "docs" / "runs").glob("*/summary.md"))
+
+
+def redraw_command(name):
+    """The command that redraws docs/runs/<name>/ with --plot-only: the training command of its command.txt
+    (a lab reference's), or its script with the seeds of its runs (a default figure's)."""
+    folder = ROOT / "docs" / "runs" / name
+    if (folder / "command.txt").exists():
+        lines = (folder / "command.txt").read_text().splitlines()
+        return [c for c in lines if "--plot-reward" not in c][0].split()[1:]
+    seeds = sorted({p.name[4:] for p in folder.glob("*/seed*")}, key=int)
+    return [(folder / "script.txt").read_text(), "--seeds", *seeds]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("script", [p.name for p in sorted((ROOT / "docs" / "runs").glob("*"))])
-def test_a_docs_figure_is_redrawn_from_its_runs_without_training(tmp_path, script):
+@pytest.mark.parametrize("name", FIGURES)
+def test_a_docs_figure_is_redrawn_from_its_runs_without_training(tmp_path, name):
     """docs/runs/<experiment>/ holds each run's metrics.csv and config.json: --plot-only gives the summary
     the docs show, to the byte, and trains nothing."""
     import shutil
     import subprocess
     import sys
 
-    shutil.copytree(ROOT / "docs" / "runs" / script, tmp_path / script)
-    seeds = sorted({p.name[4:] for p in (tmp_path / script).glob("*/seed*")}, key=int)
-    out = subprocess.run([sys.executable, f"{script}.py", "--seeds", *seeds, "--plot-only", "--run-dir",
-                          str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    shutil.copytree(ROOT / "docs" / "runs" / name, tmp_path / name)
+    out = subprocess.run([sys.executable, *redraw_command(name), "--plot-only", "--run-dir", str(tmp_path)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    made = (tmp_path / script / "summary.md").read_text()
-    assert made == (ROOT / "docs" / "runs" / script / "summary.md").read_text()
+    made = (tmp_path / name / "summary.md").read_text()
+    assert made == (ROOT / "docs" / "runs" / name / "summary.md").read_text()
     assert "trained on" not in out.stdout and not (tmp_path / "cache").exists()
 
 

@@ -1,10 +1,11 @@
 """docs/lab.md cannot rot: each exercise's command runs at its smoke size (--preset smoke in place of --preset
 lab, with the lab preset's curves), its edit of a script is applied first where it has one, and the files
-the handout tells the student to look at are written."""
+the handout tells the student to look at are written. docs/lab_answers.md's numbers are those of the
+committed reference outputs (docs/runs/*_lab*/, docs/make_lab_reference.py)."""
 
 import importlib
+import importlib.util
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,47 +14,65 @@ import pytest
 
 from conftest import HAVE_GAME
 
-pytestmark = pytest.mark.slow
-
 ROOT = Path(__file__).resolve().parent.parent
-HANDOUT = (ROOT / "docs" / "lab.md").read_text()
-SCRIPTS = ("reacher.py", "mover.py", "flappy.py", "mario.py", "common.py", "runner.py")
+spec = importlib.util.spec_from_file_location("make_lab_reference", ROOT / "docs" / "make_lab_reference.py")
+make_lab_reference = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(make_lab_reference)
+EXERCISES = make_lab_reference.exercises()
+ANSWERS = (ROOT / "docs" / "lab_answers.md").read_text()
+NUMBER = re.compile(r"[−-]?\d+\.\d{2,}(?:e-?\d+)?")
 
 
-def exercises():
-    """(title, commands, files to look at, (script, old line, new line) or None) for each '## Exercise'."""
-    found = []
-    for part in HANDOUT.split("\n## Exercise ")[1:]:
-        title = part.splitlines()[0]
-        body = part.split("<details>")[0]  # the teacher's answer is not an instruction
-        commands = re.findall(r"^python (\S+\.py .*)$", body, flags=re.M)
-        files = re.findall(r"`(runs/[^`]+\.(?:png|md|csv))`", body)
-        edit = re.search(r"In `(\w+\.py)`, replace\n+```python\n(.*?)\n```\n+with\n+```python\n(.*?)\n```", body,
-                         flags=re.S)
-        found.append((title, commands, files, edit.groups() if edit else None))
+def test_the_handout_has_five_to_seven_exercises_each_with_a_command_a_file_and_an_answer():
+    exercises = [e for e in EXERCISES if e[0] != "teacher"]
+    assert 5 <= len(exercises) <= 7
+    for title, commands, files, _ in exercises:
+        assert commands and files, title
+    assert "<details>" not in (ROOT / "docs" / "lab.md").read_text()  # the answers stand apart
+    assert [f"## Exercise {k}" for k in range(1, len(exercises) + 1)] == re.findall(r"^## Exercise \d+", ANSWERS,
+                                                                                    flags=re.M)
+
+
+def test_every_experiment_the_handout_runs_has_its_reference_outputs():
+    for title, commands, _, _ in EXERCISES:
+        for command in commands:
+            folder = ROOT / "docs" / "runs" / make_lab_reference.experiment(command)
+            assert f"python {command}\n" in (folder / "command.txt").read_text(), (title, command)
+
+
+def reference_numbers():
+    """Every number of the committed runs' summaries, reward analyses and metrics."""
+    found = set()
+    for pattern in ("*/summary.md", "*/reward_analysis.md", "*/*/seed*/metrics.csv"):
+        for path in (ROOT / "docs" / "runs").glob(pattern):
+            found |= {float(v) for v in re.findall(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?", path.read_text())}
     return found
 
 
-def test_the_handout_has_five_or_six_exercises_each_with_a_command_a_file_and_an_answer():
-    assert 5 <= len(exercises()) <= 7
-    for title, commands, files, _ in exercises():
-        assert commands and files, title
-    assert HANDOUT.count("<details><summary>Answer") == len(exercises())
+def test_every_number_of_the_answers_is_one_of_the_reference_outputs_at_its_precision():
+    """A changed reference output (a changed script, another CPU) fails here until the answers say it."""
+    numbers = reference_numbers()
+    answers = ANSWERS.split("\n## Exercise 1")[1]  # the tolerance section quotes another CPU's runs
+    stray = []
+    for token in NUMBER.findall(answers):
+        value = float(token.replace("−", "-"))
+        decimals = len(token.split(".")[1].split("e")[0])
+        if "e" in token:  # in scientific notation: the same digits
+            ok = any(abs(v - value) <= abs(value) * 10 ** -decimals for v in numbers)
+        else:
+            ok = any(abs(v - value) <= 0.5 * 10 ** -decimals + 1e-12 for v in numbers)
+        if not ok:
+            stray.append(token)
+    assert not stray, stray
 
 
-@pytest.mark.parametrize("title, commands, files, edit", exercises(), ids=[e[0][:40] for e in exercises()])
+@pytest.mark.slow
+@pytest.mark.parametrize("title, commands, files, edit", EXERCISES, ids=[e[0][:40] for e in EXERCISES])
 def test_each_exercise_runs_at_its_smoke_size(title, commands, files, edit, tmp_path):
     if any(command.startswith("mario.py") for command in commands) and not HAVE_GAME:
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
     tree = tmp_path / "tree"
-    tree.mkdir()
-    for name in SCRIPTS:
-        shutil.copy(ROOT / name, tree / name)
-    if edit:
-        script, old, new = edit
-        text = (tree / script).read_text()
-        assert text.count(old) == 1, f"{title}: the line to replace is not in {script} once"
-        (tree / script).write_text(text.replace(old, new))
+    make_lab_reference.scratch_tree(tree, edit)
     for command in commands:
         argv = command.split("#")[0].split()
         assert "--preset" in argv and argv[argv.index("--preset") + 1] == "lab", command

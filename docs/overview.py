@@ -1,0 +1,216 @@
+"""One verdict across the four tasks, as the field reports few-seed results (rliable, Agarwal et al. 2021).
+
+    python docs/overview.py [--runs docs/runs] [--out docs]
+
+Reads the committed runs of the four experiments (docs/runs/<experiment>/<curve>/seed<k>/metrics.csv and
+each summary.md's reference levels) and writes overview.png and overview.md: each method's final score
+normalised per task (doing nothing = 0, the expert = 1), the interquartile mean (IQM) across tasks and runs
+with a 95 % stratified-bootstrap interval, the probability that each method beats the paper's reward, and a
+performance profile. Only the methods that every task has are aggregated; the others (PM, GM, BC, the
+next-position model, curiosity, Δscore) are in the per-task table only. The bootstrap's seed is fixed: the
+same runs give the same bytes.
+"""
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import common  # noqa: E402
+import runner  # noqa: E402
+
+# each task: its figure's hand-crafted reward, the paper's internal-model curve, and the names of its levels
+TASKS = {
+    "reacher": dict(title="Reacher", hand_crafted="dense", proposed="proposed", expert="expert"),
+    "mover": dict(title="Mover", hand_crafted="dense", proposed="proposed", expert="demonstrator"),
+    "flappy": dict(title="Flappy Bird", hand_crafted="game", proposed="proposed", expert="expert"),
+    "mario": dict(title="Super Mario Bros.", hand_crafted="position", proposed="proposed",
+                  expert="expert videos (mean x)"),
+}
+METHODS = {"hand-crafted": "the task's hand-crafted reward (dense, dense, game, Δposition)",
+           "proposed": "proposed: the paper's internal-model reward", "contrast": "contrast (ours)",
+           "gaifo": "GAIfO", "bco": "BCO"}
+SHORT = {"hand-crafted": "hand-crafted", "proposed": "proposed (paper)", "contrast": "contrast (ours)",
+         "gaifo": "GAIfO", "bco": "BCO"}  # the figure's labels
+BASELINE = "proposed"  # the probability of improvement is of each method over this one
+SEEDS = (1, 2)  # the seeds every task has (Mario was run with two): the aggregate's runs
+REPS = 2000  # bootstrap replications of the IQM; of the probability of improvement and the profile, a fifth
+
+
+def levels(summary):
+    """(doing nothing, {level: value}) from a figure's summary.md: its state-only table's "from doing
+    nothing (x)" and its reference levels."""
+    text = summary.read_text()
+    nothing = float(re.search(r"from doing nothing \((-?[\d.]+)\)", text).group(1))
+    found = dict(re.findall(r"^- (.+): (-?[\d.]+)$", text, flags=re.M))
+    return nothing, {k: float(v) for k, v in found.items()}
+
+
+def final_scores(exp_dir, curve, seeds):
+    """{seed: the final score} of a curve's finished runs."""
+    out = {}
+    for seed in seeds:
+        path = Path(exp_dir) / curve / f"seed{seed}" / "metrics.csv"
+        if path.exists():
+            out[seed] = float(runner.read_metrics(path)["score"][-1])
+    return out
+
+
+def normalised(runs_dir, tasks=TASKS, methods=METHODS, seeds=SEEDS):
+    """{method: array (runs, tasks)} of normalised final scores, (s - nothing) / (expert - nothing), a run
+    per seed; and {task: {curve: {seed: normalised score}}} of every curve and seed (the per-task table)."""
+    matrix = {m: np.zeros((len(seeds), len(tasks))) for m in methods}
+    per_task = {}
+    for j, (task, spec) in enumerate(tasks.items()):
+        exp = Path(runs_dir) / task
+        nothing, found = levels(exp / "summary.md")
+        expert = found[spec["expert"]]
+        curves = sorted(p.parent.parent.name for p in exp.glob("*/seed*/metrics.csv"))
+        per_task[task] = {}
+        for curve in dict.fromkeys(curves):
+            scores = final_scores(exp, curve, range(1, 10))
+            per_task[task][curve] = {k: (v - nothing) / (expert - nothing) for k, v in scores.items()}
+        for m in methods:
+            curve = spec["hand_crafted"] if m == "hand-crafted" else spec.get(m, m)
+            values = per_task[task].get(curve, {})
+            missing = [k for k in seeds if k not in values]
+            if missing:
+                raise SystemExit(f"error: {exp / curve}: no finished run of seed {missing[0]}")
+            matrix[m][:, j] = [values[k] for k in seeds]
+    return matrix, per_task
+
+
+def verdict(matrix, baseline=BASELINE, reps=REPS, seed=0):
+    """rliable's aggregate of each method (IQM with its 95 % interval), its probability of improvement over
+    `baseline` (with its interval), and its performance profile (the fraction of runs above each tau)."""
+    import warnings
+
+    from rliable import library as rly
+    from rliable import metrics
+
+    def iqm(scores):
+        return np.array([metrics.aggregate_iqm(scores)])
+
+    def improvement(x, y):
+        return np.array([metrics.probability_of_improvement(x, y)])
+
+    pairs = {m: (matrix[m], matrix[baseline]) for m in matrix if m != baseline}
+    taus = np.linspace(-0.1, 1.1, 61)
+    with warnings.catch_warnings():  # arch's notice that rliable's random_state= is an older keyword
+        warnings.simplefilter("ignore", FutureWarning)
+        point, interval = rly.get_interval_estimates(matrix, iqm, reps=reps,
+                                                     random_state=np.random.RandomState(seed))
+        np.random.seed(seed)  # rliable's bootstrap of two independent sets draws from numpy's own generator
+        poi, poi_interval = rly.get_interval_estimates(pairs, improvement, reps=reps // 5,
+                                                       random_state=np.random.RandomState(seed))
+        np.random.seed(seed)  # the profile's bootstrap draws from numpy's global generator
+        profiles, profile_cis = rly.create_performance_profile(matrix, taus, reps=reps // 5)
+    return dict(iqm={m: float(point[m][0]) for m in matrix},
+                iqm_ci={m: interval[m][:, 0].tolist() for m in matrix},
+                poi={m: float(poi[m][0]) for m in pairs},
+                poi_ci={m: poi_interval[m][:, 0].tolist() for m in pairs},
+                taus=taus, profiles=profiles, profile_cis=profile_cis)
+
+
+def plot(path, result, methods=METHODS, baseline=BASELINE):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(14, 4.2))
+    names = list(methods)
+    colors = {m: f"C{k}" for k, m in enumerate(names)}
+    for k, m in enumerate(names):
+        low, high = result["iqm_ci"][m]
+        a.plot([low, high], [k, k], color=colors[m], lw=6, alpha=0.5, solid_capstyle="butt")
+        a.plot(result["iqm"][m], k, "o", color=colors[m])
+    a.set_yticks(range(len(names)), [SHORT.get(m, m) for m in names], fontsize=9)
+    a.set_xlabel("IQM of the normalised final score\n(0: doing nothing, 1: the expert)")
+    a.set_title("interquartile mean, 95 % interval", fontsize=10)
+    others = [m for m in names if m in result["poi"]]
+    for k, m in enumerate(others):
+        low, high = result["poi_ci"][m]
+        b.plot([low, high], [k, k], color=colors[m], lw=6, alpha=0.5, solid_capstyle="butt")
+        b.plot(result["poi"][m], k, "o", color=colors[m])
+    b.axvline(0.5, color="gray", ls=":", lw=1)
+    b.set_yticks(range(len(others)), [SHORT.get(m, m) for m in others], fontsize=9)
+    b.set_xlim(-0.02, 1.02)
+    b.set_xlabel(f"P(method > {baseline}), 0.5: neither")
+    b.set_title("probability of improvement over the paper's reward", fontsize=10)
+    for m in names:
+        c.plot(result["taus"], result["profiles"][m], color=colors[m], label=SHORT.get(m, m))
+        c.fill_between(result["taus"], *result["profile_cis"][m], color=colors[m], alpha=0.15, lw=0)
+    c.set_xlabel("normalised score τ")
+    c.set_ylabel("fraction of runs above τ")
+    c.set_title("performance profile", fontsize=10)
+    c.legend(fontsize=8, loc="upper right")
+    for ax in (a, b, c):
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Across the four tasks: seeds {', '.join(map(str, SEEDS))} of each (rliable)")
+    fig.tight_layout()
+    common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+
+
+def report(result, per_task, methods=METHODS, tasks=TASKS):
+    lines = [
+        "# Across the four tasks: which state-only method is best?",
+        "",
+        "Made by `python docs/overview.py` from the committed runs under docs/runs/ (rliable: Agarwal et "
+        "al. 2021, *Deep Reinforcement Learning at the Edge of the Statistical Precipice*). Each run's final "
+        "score is normalised per task, (score − doing nothing) / (expert − doing nothing), with the "
+        "levels of the task's summary.md: the Reacher's distance of doing nothing and the analytic "
+        "expert's, the Mover's success rate of doing nothing (0) and the demonstrator's, Flappy Bird's "
+        "steps of never flapping and the expert's, Mario's start (x = 40) and the expert videos' mean x. "
+        "The aggregate takes seeds "
+        f"{', '.join(map(str, SEEDS))} of every task (Mario was run with two), so {len(SEEDS) * len(tasks)} "
+        f"runs a method; intervals are 95 % stratified-bootstrap intervals ({REPS} replications, seed 0; "
+        f"{REPS // 5} for the probability of improvement and the profile).",
+        "",
+        "With two runs a task the bootstrap resamples between two values, so these intervals show the spread "
+        "of these runs, narrower than what another pair of seeds could give: a difference inside a few "
+        "hundredths is no finding.",
+        "",
+        "![IQM, probability of improvement and performance profile](overview.png)",
+        "",
+        "| method | IQM of the normalised final score (95 % interval) | P(method > proposed) (95 % "
+        "interval) |",
+        "|---|---|---|",
+    ]
+    for m, label in methods.items():
+        low, high = result["iqm_ci"][m]
+        poi = "—"
+        if m in result["poi"]:
+            p_low, p_high = result["poi_ci"][m]
+            poi = f"{result['poi'][m]:.2f} ({p_low:.2f} to {p_high:.2f})"
+        lines.append(f"| {label} | {result['iqm'][m]:.3f} ({low:.3f} to {high:.3f}) | {poi} |")
+    lines += ["", "Every curve of every task, normalised final score per seed (the aggregate reads only the "
+              "methods above; PM, GM, BC, the next-position model, curiosity and Δscore are here only):", ""]
+    for task, curves in per_task.items():
+        lines.append(f"- {tasks[task]['title']}: " + "; ".join(
+            f"{curve} " + ", ".join(f"{v:.3f}" for _, v in sorted(values.items()))
+            for curve, values in curves.items()))
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", default=str(ROOT / "docs" / "runs"), help="the experiments' folder")
+    parser.add_argument("--out", default=str(ROOT / "docs"), help="where overview.png and overview.md go")
+    opts = parser.parse_args()
+    matrix, per_task = normalised(opts.runs)
+    result = verdict(matrix)
+    out = Path(opts.out)
+    plot(out / "overview.png", result)
+    text = report(result, per_task)
+    common.atomic_write(out / "overview.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

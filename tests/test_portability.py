@@ -1,0 +1,71 @@
+"""The scripts start where Linux's own modules are missing, as on Windows: no fcntl, no fork server, no CPU
+affinity call. Each interpreter of the test (the script's, its worker processes') gets them taken away by a
+sitecustomize.py, which Python imports first; the run must then end as on Linux, with the same files."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import runner
+from conftest import HAVE_GAME
+
+ROOT = Path(__file__).resolve().parent.parent
+AS_ON_WINDOWS = '''
+import multiprocessing, os, sys
+sys.modules["fcntl"] = None  # `import fcntl` raises ImportError, as on Windows
+if hasattr(os, "sched_getaffinity"):
+    del os.sched_getaffinity
+multiprocessing.get_all_start_methods = lambda: ["spawn"]
+'''
+
+
+def as_on_windows(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(AS_ON_WINDOWS)
+    return {"PYTHONPATH": str(site)}
+
+
+def test_without_fcntl_a_run_folder_is_locked_by_a_file_lock_that_a_second_process_respects(tmp_path):
+    """runner's fallback lock (filelock, Windows' way): held by one process, another skips the run."""
+    env = {**__import__("os").environ, **as_on_windows(tmp_path)}
+    code = f"""
+import sys; sys.path.insert(0, {str(ROOT)!r})
+from pathlib import Path
+import runner
+assert runner.fcntl is None
+out = Path({str(tmp_path / "run")!r})
+out.mkdir(exist_ok=True)
+print(runner._lock(out))
+sys.stdout.flush()
+sys.stdin.readline()
+"""
+    first = subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             text=True)
+    assert first.stdout.readline().strip() == "True"
+    second = subprocess.run([sys.executable, "-c", code], env=env, input="\n", capture_output=True, text=True,
+                            timeout=60)
+    assert second.stdout.split()[0] == "False", second.stderr  # held by the first
+    first.communicate("\n", timeout=60)
+    third = subprocess.run([sys.executable, "-c", code], env=env, input="\n", capture_output=True, text=True,
+                           timeout=60)
+    assert third.stdout.split()[0] == "True", third.stderr  # the first has ended: free again
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["reacher", "mover", "flappy", "mario"])
+def test_every_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_path):
+    if script == "mario" and not HAVE_GAME:
+        pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
+    env = {**__import__("os").environ, **as_on_windows(tmp_path)}
+    argv = [sys.executable, f"{script}.py", "--preset", "smoke", "--workers", "2", "--run-dir", str(tmp_path)]
+    if script == "mario":
+        argv += ["--rewards", "position", "proposed"]  # A3C's processes, spawned; the internal model
+    out = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    exp = tmp_path / f"{script}_smoke"
+    assert (exp / "figure.png").stat().st_size > 0 and (exp / "summary.md").exists()
+    for metrics in exp.glob("*/seed1/metrics.csv"):
+        assert len(runner.read_metrics(metrics)["step"]) >= 1
