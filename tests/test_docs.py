@@ -103,3 +103,14 @@ def test_every_result_a_page_quotes_is_a_row_of_a_committed_summary():
                 if not any(at_precision(m, mean) == mean and at_precision(c, ci) == ci for m, c in rows):
                     stray.append(f"{page.relative_to(ROOT)}:{n}: {mean} ± {ci}")
     assert not stray, stray
+
+
+def test_the_readmes_across_task_numbers_are_those_of_docs_overview():
+    """The README's paragraph on the across-task verdict quotes docs/overview.md (docs/overview.py's)."""
+    readme = (ROOT / "README.md").read_text()
+    paragraph = readme.split("**Across the four tasks**")[1].split("\n\n")[0]
+    quoted = re.findall(r"\b\d\.\d{2,3}\b", paragraph)
+    overview = (ROOT / "docs" / "overview.md").read_text()
+    table = re.findall(r"^\| (.+?) \| (\d\.\d{3}) \(.*?\) \| (\d\.\d{2}|—)", overview, flags=re.M)
+    values = {v for _, iqm, poi in table for v in (iqm, poi)}
+    assert len(quoted) >= 5 and set(quoted) <= values, (quoted, values)
