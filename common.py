@@ -125,10 +125,16 @@ def model_file(model, **init):
 
 
 def load_model(path, cls):
-    """The model that a model_file at path holds: cls(**its init arguments), its weights, in eval mode."""
+    """The model that a model_file at path holds: cls(**its init arguments), its weights, in eval mode. A
+    file of another version of the class (other arguments, other weights) is named, with what to do."""
     saved = load_torch(path)
-    model = cls(**saved["init"])
-    model.load_state_dict(saved["state"])
+    try:
+        model = cls(**saved["init"])
+        model.load_state_dict(saved["state"])
+    except (TypeError, KeyError, RuntimeError) as err:
+        why = f"{type(err).__name__}: {str(err).splitlines()[0][:120]}"
+        raise DemoError(f"{path}: not a {cls.__name__} of this version ({why}); delete it and the command "
+                        "builds it again") from None
     return model.eval()
 
 

@@ -727,7 +727,7 @@ def train_run(args, run, learnt_reward=None):
     q_network, target_network, optimizer = q_networks(args, device)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
-    log = runner.RunLog(run.out, METRICS, ["td_loss", "q_mean"], args.eval_every, env, rb,
+    log = runner.RunLog(run.out, METRICS, ["td_loss", "q_mean"], env, rb,
                         q_network=q_network, target_network=target_network, optimizer=optimizer, rng=rng,
                         **(learnt.modules() if learnt else {}))
 
@@ -764,7 +764,7 @@ def train_run(args, run, learnt_reward=None):
         if global_step % args.target_update == 0:
             target_network.load_state_dict(q_network.state_dict())
 
-        if (global_step + 1) % args.eval_every == 0:
+        if (global_step + 1) % args.eval_every == 0 or global_step + 1 == args.total_timesteps:
             score, pipes = evaluate(q_network, args, device)
             log.log(global_step + 1, score=score, pipes=pipes, epsilon=eps)
         log.save_if_due(global_step + 1)  # run plumbing: a checkpoint at the first episode start after a row
@@ -1055,7 +1055,7 @@ def train_bco(args, run):
         next_obs, _, terminated, truncated, _ = env.step(action)
         own.append((transition(obs[None], next_obs[None])[0], action))
         obs = env.reset()[0] if terminated or truncated else next_obs
-        if (step + 1) % args.eval_every == 0:
+        if (step + 1) % args.eval_every == 0 or step + 1 == args.total_timesteps:
             epochs = args.bc_epochs if step < args.eval_every else 2
             x = torch.stack([t for t, _ in own])
             y = torch.as_tensor([a for _, a in own])
@@ -1069,7 +1069,7 @@ def train_bco(args, run):
             score, pipes = evaluate(policy.to(device), args, device)
             policy.cpu()
             log.log(step=step + 1, score=score, pipes=pipes)
-            runner.report_progress(args.eval_every)
+            runner.report_progress((step + 1) % args.eval_every or args.eval_every)
     if args.job.gif:
         save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
     log.finish()

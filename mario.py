@@ -18,7 +18,6 @@ reward analysis, GAIfO, BCO and the GIF.
 
 import json
 import os
-import signal
 import sys
 import time
 from collections import Counter, deque
@@ -744,7 +743,6 @@ def main(args):
     run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields)
     if not args.job.plot_only:
         torch.set_num_threads(runner.cpus())
-        signal.signal(signal.SIGTERM, runner.sigterm_as_interrupt)
         run_inputs, report = prepare_reward(args, Path(args.job.run_dir) / "cache" / "mario", exp_dir)
         if args.job.plot_reward:
             print(f"wrote {exp_dir / 'reward_series.png'}")

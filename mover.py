@@ -696,7 +696,7 @@ def train_run(args, run, learnt_reward=None):
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
-    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every, env, rb,
+    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
                         actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
                         actor_target=actor_target, critic_target=critic_target, rng=rng,
                         **(learnt.modules() if learnt else {}))
@@ -741,7 +741,7 @@ def train_run(args, run, learnt_reward=None):
                         tp.lerp_(p, args.tau)
             log.update(critic_loss, actor_loss, q.mean())
 
-        if (global_step + 1) % args.eval_every == 0:
+        if (global_step + 1) % args.eval_every == 0 or global_step + 1 == args.total_timesteps:
             score, steps, collisions = evaluate(actor, args, device)
             log.log(global_step + 1, score=score, steps_to_target=steps, collisions=collisions)
         log.save_if_due(global_step + 1)  # run plumbing: a checkpoint at the first episode start after a row
@@ -1027,7 +1027,7 @@ def train_bco(args, run):
         pairs.append(np.concatenate([obs, next_obs]))
         actions.append(action)
         obs = env.reset()[0] if terminated or truncated else next_obs
-        if (step + 1) % args.eval_every == 0:
+        if (step + 1) % args.eval_every == 0 or step + 1 == args.total_timesteps:
             common.fit(inverse, np.stack(pairs), np.stack(actions), args.model_epochs, seed=step,
                        desc="BCO inverse model")
             with torch.no_grad():
@@ -1035,7 +1035,7 @@ def train_bco(args, run):
             common.fit(policy, expert_obs, labels, args.model_epochs, seed=step, desc="BCO policy")
             score, steps, collisions = evaluate(policy, args, "cpu")
             log.log(step=step + 1, score=score, steps_to_target=steps, collisions=collisions)
-            runner.report_progress(args.eval_every)
+            runner.report_progress((step + 1) % args.eval_every or args.eval_every)
     if args.job.gif:
         save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
     log.finish()

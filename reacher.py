@@ -647,7 +647,7 @@ def train_run(args, run, learnt_reward=None):
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
-    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], args.eval_every, env, rb,
+    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
                         actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
                         actor_target=actor_target, critic_target=critic_target, rng=rng,
                         **(learnt.modules() if learnt else {}))
@@ -692,7 +692,7 @@ def train_run(args, run, learnt_reward=None):
                         tp.lerp_(p, args.tau)
             log.update(critic_loss, actor_loss, q.mean())
 
-        if (global_step + 1) % args.eval_every == 0:
+        if (global_step + 1) % args.eval_every == 0 or global_step + 1 == args.total_timesteps:
             score, dense_return = evaluate(actor, args, device)
             log.log(global_step + 1, score=score, dense_return=dense_return)
         log.save_if_due(global_step + 1)  # run plumbing: a checkpoint at the first episode start after a row
@@ -962,7 +962,7 @@ def train_bco(args, run):
         pairs.append(np.concatenate([obs, next_obs]))
         actions.append(action)
         obs = next_obs if (step + 1) % args.episode_len else env.reset()[0]
-        if (step + 1) % args.eval_every == 0:
+        if (step + 1) % args.eval_every == 0 or step + 1 == args.total_timesteps:
             common.fit(inverse, np.stack(pairs), np.stack(actions), args.model_epochs, seed=step,
                        desc="BCO inverse model")
             with torch.no_grad():
@@ -970,7 +970,7 @@ def train_bco(args, run):
             common.fit(policy, expert_obs, labels, args.model_epochs, seed=step, desc="BCO policy")
             score, dense_return = evaluate(policy, args, "cpu")
             log.log(step=step + 1, score=score, dense_return=dense_return)
-            runner.report_progress(args.eval_every)
+            runner.report_progress((step + 1) % args.eval_every or args.eval_every)
     if args.job.gif:
         save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
     log.finish()

@@ -87,8 +87,10 @@ def run_main(cls, main, presets):
     one line."""
     args = parse_args(cls, presets, sys.argv[1:])
     sys.stdout.reconfigure(line_buffering=True)  # `python script.py > log`: each status line when printed
-    # a job started in the background of a shell inherits SIGINT ignored: `kill -INT` must still stop it
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # Ctrl-C and `kill` stop the command as one interrupt in every phase (a job started in the background of a
+    # shell inherits SIGINT ignored: `kill -INT` must still stop it)
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
     try:
         main(args)
     except (common.DemoError, OSError) as err:  # a bad file, or a folder that cannot be written
@@ -98,13 +100,13 @@ def run_main(cls, main, presets):
         raise SystemExit(f"error: {message}") from None
     except KeyboardInterrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback from the exit itself
+        restart = " (BCO's runs keep no checkpoint: they start again)" if "bco" in args.rewards else ""
         if args.job.force:  # --force starts every run anew: given again, it would not resume them
             raise SystemExit("interrupted: finished runs are kept; given again without --force, the command "
                              "resumes the others from their checkpoints (a run that had finished before "
                              "keeps that result), with --force it starts them anew") from None
-        raise SystemExit(
-            "interrupted: finished runs are kept; the same command resumes the others from their checkpoints"
-        ) from None
+        raise SystemExit("interrupted: finished runs are kept; the same command resumes the others from "
+                         f"their checkpoints{restart}") from None
 
 
 def _float_options(options, prefix=""):
@@ -196,17 +198,27 @@ class Run:
 def _readable(path):
     """Whether a cache file reads whole: an .npz's members, each a .npy array of numbers (no pickle) whose
     checksum holds, streamed (no array is loaded: Mario's videos are gigabytes), or a model file's init
-    and weights."""
+    and weights, every member's checksum holding."""
     try:
         if path.suffix == ".npz":
             with zipfile.ZipFile(path) as archive:
                 return archive.testzip() is None and all(_numeric_npy(archive, n) for n in archive.namelist())
+        _check_zip(path)
         with warnings.catch_warnings():  # garbage read as a pickle makes torch warn about its protocol
             warnings.simplefilter("ignore")
             saved = common.load_torch(path)
         return isinstance(saved, dict) and {"init", "state"} <= saved.keys()
     except Exception:  # cut short, garbage, another format: torch and numpy raise many kinds
         return False
+
+
+def _check_zip(path):
+    """Raise ValueError unless every member of a zip archive (torch's .pt files are) reads with its checksum:
+    torch.load reads a weight whose bytes changed as it is."""
+    with zipfile.ZipFile(path) as archive:
+        bad = archive.testzip()
+    if bad is not None:
+        raise ValueError(f"{Path(path).name}: {bad} fails its checksum")
 
 
 def _numeric_npy(archive, name):
@@ -292,7 +304,7 @@ class MetricsLog:
     columns (`timing`) to timing.partial.csv, so that one seed gives a byte-identical metrics.csv;
     finish() renames both, and the run's config.partial.json, into place: until then the
     previous result of the run, if any, stays whole. Each row goes to the run's TensorBoard
-    events too (tensorboard/ beside metrics.csv, TensorBoard), with the same steps."""
+    events too (TensorBoard: tensorboard.partial/, tensorboard/ once finished), at the same steps."""
 
     def __init__(self, run_dir, columns, timing=("sps",), resume_step=None):
         self.dir = Path(run_dir)
@@ -310,16 +322,32 @@ class MetricsLog:
                          float(r[0]) <= resume_step]
             common.atomic_write(path, lambda tmp: _write_rows(tmp, rows))
             kept += [dict(zip(cols, map(float, r))) for r in rows[1:]]
+            if name == "metrics":
+                self.rows = len(rows) - 1  # the rows metrics.partial.csv holds: those kept, then each logged
+                self.last_step = float(rows[-1][0]) if len(rows) > 1 else 0.0
         self.folder = os.stat(self.dir).st_ino
         self.board = TensorBoard(self.dir, kept)
 
     def log(self, **row):
         """One evaluation's row; a column the row leaves out is NaN (a BC run has no losses)."""
-        self._still_there()
+        self.check()
         for name, cols in (("metrics", self.columns), ("timing", self.timing)):
             with open(self.dir / f"{name}.partial.csv", "a", newline="") as fh:
                 csv.writer(fh).writerow([_fmt(row.get(c, float("nan"))) for c in cols])
+        self.rows += 1
+        self.last_step = float(row["step"])
         self.board.log(row)
+
+    def check(self):
+        """The run stops, in one line, when metrics.partial.csv no longer holds the rows written (removed,
+        emptied, cut or edited while the run went): it does not go on to a metrics.csv without them, and no
+        checkpoint records them as written."""
+        self._still_there()
+        header, *rows = _metrics_rows(self.dir) or [[]]
+        if header != self.columns or len(rows) != self.rows or not all(_number_row(r, header) for r in rows):
+            raise OSError(f"{self.dir}: its metrics.partial.csv lost rows or was changed while the run went "
+                          f"({len(rows)} of {self.rows} rows are there); it stopped (the same command starts "
+                          "it again)")
 
     def _still_there(self):
         """A run stops, in one line, when its folder or its rows were removed or replaced while it went (a
@@ -333,8 +361,10 @@ class MetricsLog:
                           "stopped (the same command starts it again)")
 
     def finish(self):
-        self._still_there()
+        self.check()
         self.board.close()
+        shutil.rmtree(self.dir / "tensorboard", ignore_errors=True)
+        os.replace(self.dir / "tensorboard.partial", self.dir / "tensorboard")
         os.replace(self.dir / "timing.partial.csv", self.dir / "timing.csv")
         os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
         if (self.dir / "config.partial.json").exists():
@@ -349,8 +379,8 @@ BOARD_TAGS = {"score": "charts/score", "train_return": "charts/episodic_return",
 
 
 class TensorBoard:
-    """A run's TensorBoard events (`tensorboard --logdir runs`), in <run>/tensorboard/, written anew when
-    the run starts: its settings (config.partial.json) as a text table, then the `rows` it keeps (a
+    """A run's TensorBoard events (`tensorboard --logdir runs`), in <run>/tensorboard.partial/ (MetricsLog
+    renames it tensorboard/ when the run has finished), written anew when the run starts: its settings (config.partial.json) as a text table, then the `rows` it keeps (a
     resumed run's, from its metrics.partial.csv), so that a resumed run's curves have each step once.
     A row's columns are scalars at its step: charts/score and the other evaluation columns, losses/* for
     the losses, charts/SPS; NaN (a column the row does not have) is left out."""
@@ -358,7 +388,7 @@ class TensorBoard:
     def __init__(self, run_dir, rows):
         from torch.utils.tensorboard import SummaryWriter
 
-        folder = Path(run_dir) / "tensorboard"
+        folder = Path(run_dir) / "tensorboard.partial"
         shutil.rmtree(folder, ignore_errors=True)
         self.writer = SummaryWriter(str(folder), flush_secs=10)
         config = json.loads(_config_text(run_dir) or "{}")
@@ -472,11 +502,13 @@ def _replay_slots(saved, writes, size):
     return np.arange(max(first, writes - size), writes) % size
 
 
-def load_checkpoint(out, modules, rngs, replay=None):
-    """Restore in place what save_checkpoint wrote, if the run's settings are those of its checkpoint;
-    returns (step, values), or None (no usable checkpoint: its files are removed, the run starts anew)."""
+def load_checkpoint(out, modules, rngs, replay=None, columns=None):
+    """Restore in place what save_checkpoint wrote, if the run's settings are those of its checkpoint and
+    its metrics.partial.csv holds the checkpoint's rows (under the header `columns`, where given); returns
+    (step, values), or None (no usable checkpoint: its files are removed, the run starts anew, in a line)."""
     out = Path(out)
     try:
+        _check_zip(out / "checkpoint.pt")
         state = common.load_torch(out / "checkpoint.pt")
     except FileNotFoundError:
         state = None
@@ -488,6 +520,10 @@ def load_checkpoint(out, modules, rngs, replay=None):
         return None
     header, *rows = _metrics_rows(out) or [[]]
     rows = rows[:state.get("rows", 0)]
+    if columns is not None and header != list(columns):
+        print(f"{out}: its metrics.partial.csv has another header than the run writes, the run starts anew")
+        remove_checkpoint(out)
+        return None
     if len(rows) < state.get("rows", 0) or not all(_number_row(r, header) for r in rows):
         print(f"{out}: its metrics.partial.csv lost rows of its checkpoint or holds a damaged one, the run "
               "starts anew")
@@ -536,11 +572,10 @@ class RunLog:
     reset, the replay memory's new slots and these sums; the same command resumes from there, with the
     metrics.csv of a run that was never stopped (docs/engineering.md, "Resume")."""
 
-    def __init__(self, out, columns, losses, every, env, replay, **named):
+    def __init__(self, out, columns, losses, env, replay, **named):
         self.out = out
         self.columns = columns
         self.losses = list(losses)
-        self.every = every  # steps between rows
         self.env = env
         self.replay = replay
         self.modules = {k: v for k, v in named.items() if not isinstance(v, np.random.Generator)}
@@ -559,7 +594,8 @@ class RunLog:
         """(obs, first step): the episode that started at the last checkpoint, started again, and its step,
         or (obs, 0) where there is no usable checkpoint. Opens metrics.partial.csv, keeping its rows up to
         the checkpoint's step."""
-        resumed = load_checkpoint(self.out, self.modules, self.rngs, self.replay)
+        written = [c for c in self.columns if c != "sps"]  # metrics.csv's columns (sps: in timing.csv)
+        resumed = load_checkpoint(self.out, self.modules, self.rngs, self.replay, columns=written)
         self.metrics = MetricsLog(self.out, self.columns, resume_step=resumed[0] if resumed else None)
         if not resumed:
             return obs, 0
@@ -588,18 +624,20 @@ class RunLog:
         """The row of the evaluation at `step`; the next interval starts."""
         nan = [float("nan")] * len(self.losses)
         means = torch.stack(self.updates).mean(0).tolist() if self.updates else nan
+        interval = step - self.metrics.last_step  # eval_every steps, or the shorter last interval
         self.metrics.log(step=step, **evaluation, train_return=self.train_return,
-                         reward_mean=self.reward_sum / self.every, **dict(zip(self.losses, means)),
+                         reward_mean=self.reward_sum / interval, **dict(zip(self.losses, means)),
                          sps=step / (time.time() - self.start))
         self.reward_sum = 0.0
         self.updates = []
         self.rows += 1
-        report_progress(self.every)
+        report_progress(interval)
 
     def save_if_due(self, step):
         """A checkpoint to resume from at `step`, the next one, if this step ended an episode (reset) and a
         row was written since the last checkpoint."""
         if self.reset_rng is not None and self.rows > self.saved_rows:
+            self.metrics.check()  # a checkpoint records the rows the file holds
             updates = torch.stack(self.updates) if self.updates else torch.zeros(0, len(self.losses))
             save_checkpoint(self.out, step, self.modules, self.rngs, self.replay, reset_rng=self.reset_rng,
                             train_return=self.train_return, reward_sum=self.reward_sum, updates=updates,
@@ -688,17 +726,47 @@ def plan_runs(exp_dir, args, model_for):
             cfg = json.dumps(config, indent=1)
             cfg_path = out / "config.json"
             finished = (out / "metrics.csv").exists() and _same_config(cfg_path, cfg)
+            problem = metrics_problem(out / "metrics.csv", config) if finished else None
+            if problem:
+                print(f"{name} seed {seed}: its metrics.csv {problem}: run again")
+                finished = False
+            if finished and args.job.gif and not (out / "policy.gif").exists():
+                print(f"{name} seed {seed}: finished earlier without a GIF; a finished run keeps no policy "
+                      "to draw one from: --force runs it again with --gif")
             if finished and not args.job.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
                 remove_checkpoint(out)  # what a rerun with --force, stopped, left beside it
                 for leftover in ("metrics.partial.csv", "timing.partial.csv", "config.partial.json"):
                     (out / leftover).unlink(missing_ok=True)
+                shutil.rmtree(out / "tensorboard.partial", ignore_errors=True)
                 continue
             if args.job.force:
                 remove_checkpoint(out)
             common.atomic_write(out / "config.partial.json", lambda tmp: Path(tmp).write_text(cfg))
             runs.append(run)
     return runs
+
+
+def metrics_problem(path, config):
+    """Why a finished run's metrics.csv cannot stand for the run (None where it can): it does not read as
+    numbers under one header, has no row, or does not end at the run's last evaluation, step
+    total_timesteps of its config (behaviour cloning's one row: step 0)."""
+    try:
+        with open(path, newline="") as fh:
+            header, *rows = list(csv.reader(fh)) or [[]]
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        return f"cannot be read ({type(err).__name__})"
+    if header[:2] != ["step", "score"]:
+        return "has no header of step and score"
+    if not rows:
+        return "has no row"
+    if not all(_number_row(r, header) for r in rows):
+        return "holds a row that is not one number a column"
+    last = float(rows[-1][0])
+    want = 0 if config.get("reward") == "bc" else config.get("total_timesteps")
+    if want is not None and last != want:
+        return f"ends at step {last:g}, not at the last evaluation ({want})"
+    return None
 
 
 def _same_config(path, text):
@@ -790,9 +858,13 @@ def init_worker(queue=None):
         forkserver._forkserver_alive_fd = None
 
 
-def sigterm_as_interrupt(*_):
-    """`kill` cleans up like Ctrl-C."""
+def interrupt(*_):
+    """Ctrl-C and `kill` (SIGTERM): one KeyboardInterrupt, and the signals that come while it cleans up
+    (a second Ctrl-C at once) are ignored, so that the clean-up ends and no half-written file stays."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt
+
 
 
 def one_blas_thread_per_child():
@@ -843,8 +915,7 @@ def run_curves(exp_dir, args, run_inputs, train_curve, one_at_a_time=False):
                 _progress_bar.close()
                 _progress_bar = None
         elif runs:
-            evaluated = args.total_timesteps // args.eval_every * args.eval_every  # the steps the bar counts
-            total = evaluated * sum(run.reward != "bc" for run in runs)  # behaviour cloning: no steps
+            total = args.total_timesteps * sum(run.reward != "bc" for run in runs)  # BC has no steps
             run_parallel(train_curve, args, runs, min(args.job.workers, len(runs)), total)
     finished = gather_runs(exp_dir, args.rewards, settings(args))
     if not finished:
@@ -857,15 +928,18 @@ def run_parallel(fn, args, runs, workers, total_steps):
 
     Ctrl-C stops every worker; finished runs keep their files, unfinished ones their checkpoint
     (load_checkpoint), from which the same command resumes them."""
-    signal.signal(signal.SIGTERM, sigterm_as_interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
     one_blas_thread_per_child()
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()  # not a Manager: no server process to outlive a killed parent
     results = [None] * len(runs)
     bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
+    # the workers start with Ctrl-C ignored (a disposition that a new process keeps): the parent stops them
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
     futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}
+    signal.signal(signal.SIGINT, handler)
     try:
         pending = set(futures)
         while pending:
@@ -1230,16 +1304,26 @@ def mean_ci(values, axis=0):
 
 def gather_runs(exp_dir, names, wanted=None, column="score"):
     """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/; with
-    `wanted` (settings()), only the runs made with those settings: the others are named and left out."""
+    `wanted` (settings()), only the runs made with those settings: the others are named and left out, as
+    is a run whose config.json or metrics.csv does not read or does not reach its last evaluation."""
     out = {}
     for name in names:
         curves = []
         for path in sorted(Path(exp_dir, name).glob("seed*/metrics.csv")):
-            config = json.loads(path.with_name("config.json").read_text()) if wanted is not None else {}
+            try:
+                config = json.loads(path.with_name("config.json").read_text()) if wanted is not None else {}
+            except (OSError, ValueError) as err:
+                print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out (the "
+                      "same command without --plot-only runs it again)")
+                continue
             differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
+            problem = metrics_problem(path, config)
             if differ:
                 print(f"{path.parent}: made with other settings ({', '.join(sorted(differ))}), not plotted")
-            elif read_metrics(path):
+            elif problem:
+                print(f"{path.parent}: its metrics.csv {problem}, left out (the same command without "
+                      "--plot-only runs it again)")
+            else:
                 curves.append(read_metrics(path))
         if curves:
             n = min(len(c["step"]) for c in curves)

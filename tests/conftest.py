@@ -34,11 +34,12 @@ def gif_frames(path):
 
 
 def board_scalars(run_dir):
-    """{tag: [(step, value), ...]} of a run's TensorBoard events (tensorboard/), read back with
-    TensorBoard's own event reader."""
+    """{tag: [(step, value), ...]} of a run's TensorBoard events (tensorboard/, or tensorboard.partial/ while
+    it goes), read back with TensorBoard's own event reader."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    events = EventAccumulator(str(Path(run_dir) / "tensorboard"))
+    folder = Path(run_dir) / "tensorboard"
+    events = EventAccumulator(str(folder if folder.exists() else folder.with_name("tensorboard.partial")))
     events.Reload()
     return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 

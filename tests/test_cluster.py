@@ -42,6 +42,7 @@ def test_jobs_through_submitit_killed_mid_run_and_resubmitted_end_as_local_runs_
         proc.wait(timeout=120)  # without --wait it returns once the jobs are submitted
     out = (tmp_path / "submit.log").read_text()
     assert proc.returncode == 0 and "submitted 2 runs" in out and "--plot-only" in out, out[-2000:]
+    assert f"their logs: {tmp_path / 'reacher' / 'slurm'}" in out  # the folder, not a descriptor
     runs = [tmp_path / "reacher" / "dense" / f"seed{seed}" for seed in (1, 2)]
     deadline = time.time() + 120
     while not all((run / "checkpoint.pt").exists() for run in runs) and time.time() < deadline:

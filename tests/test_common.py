@@ -318,7 +318,7 @@ def test_a_finished_run_removes_its_checkpoint_with_what_a_kill_left_half_writte
     (out / ".checkpoint.ptq81x.tmp").write_bytes(b"")
     log.log(step=1, score=0.5)
     log.finish()
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "timing.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "tensorboard", "timing.csv"]
 
 
 @pytest.mark.parametrize("clean_up", ["folder removed", "folder made anew", "rows removed"])
@@ -450,7 +450,7 @@ def test_a_finished_run_reused_drops_what_a_stopped_rerun_with_force_left(tmp_pa
     runner.save_checkpoint(out, 0, {"net": torch.nn.Linear(2, 2)}, {})
     assert (out / "checkpoint.pt").exists() and (out / "config.partial.json").exists()
     assert plan() == []  # reused
-    assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.csv", "timing.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.csv", "tensorboard", "timing.csv"]
     assert runner.read_metrics(out / "metrics.csv")["score"].tolist() == [1.0]
 
 

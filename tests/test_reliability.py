@@ -1,0 +1,227 @@
+"""Round three of the fault cases: a result silently short, a damaged file used, work thrown away, signals. Each
+test did what its name says fails before the fix (a row gone, a traceback, a file used as it was)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+import common
+import reacher
+import runner
+
+ROOT = Path(__file__).resolve().parent.parent
+ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
+               episode_len=120)
+
+
+def stop_at_first_checkpoint(monkeypatch):
+    saved = common.save_torch
+
+    def save_then_stop(path, obj):
+        saved(path, obj)
+        if Path(path).name == "checkpoint.pt":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(common, "save_torch", save_then_stop)
+    return saved
+
+
+# --- a row never goes missing without a word ---------------------------------------------------------------
+
+@pytest.mark.slow
+def test_metrics_partial_deleted_mid_run_stops_the_run_and_the_next_one_loses_no_row(tmp_path, monkeypatch):
+    whole = runner.Run("dense", 3, str(tmp_path / "whole"))
+    reacher.train_run(ARGS, whole)
+    run = runner.Run("dense", 3, str(tmp_path / "cut"))
+    log = runner.MetricsLog.log
+
+    def log_then_delete(self, **row):
+        log(self, **row)
+        (Path(run.out) / "metrics.partial.csv").unlink()  # a clean-up, right after the first row
+
+    monkeypatch.setattr(runner.MetricsLog, "log", log_then_delete)
+    with pytest.raises(OSError, match="metrics.partial.csv"):
+        reacher.train_run(ARGS, run)
+    assert not (Path(run.out) / "checkpoint.pt").exists()  # no checkpoint records the lost row as written
+    monkeypatch.setattr(runner.MetricsLog, "log", log)
+    reacher.train_run(ARGS, run)
+    assert (Path(run.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", ["header changed", "emptied"])
+def test_a_changed_or_emptied_metrics_partial_makes_the_resumed_run_start_anew_in_one_line(
+        tmp_path, monkeypatch, capsys, damage):
+    whole = runner.Run("dense", 3, str(tmp_path / "whole"))
+    reacher.train_run(ARGS, whole)
+    run = runner.Run("dense", 3, str(tmp_path / "stopped"))
+    saved = stop_at_first_checkpoint(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        reacher.train_run(ARGS, run)
+    monkeypatch.setattr(common, "save_torch", saved)
+    rows = Path(run.out) / "metrics.partial.csv"
+    rows.write_text(rows.read_text().replace("score", "sc0re", 1) if damage == "header changed" else "")
+    capsys.readouterr()
+    reacher.train_run(ARGS, run)
+    assert "the run starts anew" in capsys.readouterr().out
+    assert (Path(run.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
+
+
+def test_a_metrics_partial_emptied_while_the_run_goes_stops_it_at_the_next_row(tmp_path):
+    log = runner.MetricsLog(tmp_path, ["step", "score", "sps"])
+    log.log(step=100, score=0.5, sps=1.0)
+    (tmp_path / "metrics.partial.csv").write_text("")  # `: > metrics.partial.csv`
+    with pytest.raises(OSError, match=r"lost rows or was changed .*0 of 1 rows"):
+        log.log(step=200, score=0.4, sps=1.0)
+
+
+class _Args:
+    """The settings plan_runs reads, for a run of 300 steps."""
+
+    def __init__(self, **job):
+        self.rewards = ("dense",)
+        self.seeds = (1, 2)
+        self.total_timesteps = 300
+        self.eval_every = 100
+        self.job = runner.RunOptions(**job)
+
+
+def finished_run(out, steps, scores):
+    log = runner.MetricsLog(out, ["step", "score", "sps"])
+    for step, score in zip(steps, scores):
+        log.log(step=step, score=score, sps=1.0)
+    log.finish()
+
+
+def test_a_finished_run_short_of_its_last_evaluation_is_run_again_and_left_out_of_the_figure(tmp_path, capsys,
+                                                                                           monkeypatch):
+    monkeypatch.setattr(runner, "settings", lambda args: {"total_timesteps": args.total_timesteps,
+                                                          "eval_every": args.eval_every})
+    for run in runner.plan_runs(tmp_path, _Args(), lambda name, seed: {}):
+        finished_run(run.out, [100, 200, 300], [0.3, 0.2, 0.1 * run.seed])
+        runner.release_lock(run.out)
+    cut = tmp_path / "dense" / "seed2" / "metrics.csv"
+    cut.write_text("step,score\n100,0.3\n")  # cut to its first row
+    capsys.readouterr()
+    (rerun,) = runner.plan_runs(tmp_path, _Args(), lambda name, seed: {})
+    out = capsys.readouterr().out
+    assert rerun.seed == 2 and "seed 2: its metrics.csv ends at step 100, not at the last evaluation (300)" in out
+    assert "seed 1: finished earlier with the same settings, reused" in out
+    runs = runner.gather_runs(tmp_path, ["dense"], runner.settings(_Args()))
+    assert runs["dense"][1].tolist() == [[0.3, 0.2, 0.1]]  # seed 1 alone, not seed 2's step-100 value
+    assert "seed2: its metrics.csv ends at step 100" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("content", ["", "step,score\n", "step,score\n100,junk\n", "step,score\n100\n",
+                                     "\x00\x01garbage"])
+def test_plot_only_names_an_empty_or_junk_metrics_csv_and_leaves_it_out(tmp_path, capsys, content):
+    finished_run(tmp_path / "dense" / "seed1", [100], [0.5])
+    (tmp_path / "dense" / "seed2").mkdir(parents=True)
+    (tmp_path / "dense" / "seed2" / "metrics.csv").write_text(content)
+    runs = runner.gather_runs(tmp_path, ["dense"])
+    assert runs["dense"][1].tolist() == [[0.5]]
+    assert "seed2: its metrics.csv" in capsys.readouterr().out
+
+
+def test_plot_only_names_a_broken_config_json_and_leaves_the_run_out(tmp_path, capsys):
+    finished_run(tmp_path / "dense" / "seed1", [300], [0.5])
+    (tmp_path / "dense" / "seed1" / "config.json").write_text("{broken")
+    assert runner.gather_runs(tmp_path, ["dense"], {"total_timesteps": 300}) == {}
+    assert "its config.json does not read (JSONDecodeError), left out" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_a_last_shorter_interval_is_evaluated(tmp_path):
+    args = replace(ARGS, total_timesteps=650)
+    reacher.train_run(args, runner.Run("dense", 3, str(tmp_path)))
+    assert runner.read_metrics(tmp_path / "metrics.csv")["step"].tolist() == [300, 600, 650]
+
+
+# --- every file read back is checked whole --------------------------------------------------------------------
+
+def change_a_weight_byte(path):
+    """One byte inside a stored tensor of a torch file (a zip), its checksum left as it was."""
+    with zipfile.ZipFile(path) as archive:
+        member = max(archive.infolist(), key=lambda i: i.file_size)  # the largest tensor's bytes
+    data = bytearray(path.read_bytes())
+    start = member.header_offset + 30 + len(member.filename.encode()) + len(member.extra)
+    data[start + member.file_size // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_a_cached_model_with_one_changed_weight_byte_is_made_again(tmp_path, capsys):
+    path = tmp_path / "model.pt"
+    common.save_torch(path, common.model_file(torch.nn.Linear(50, 50), in_features=50, out_features=50))
+    change_a_weight_byte(path)
+    runner.cached(path, lambda: common.model_file(torch.nn.Linear(2, 2), in_features=2, out_features=2))
+    assert "a damaged cache file (it does not read), made again" in capsys.readouterr().out
+    assert common.load_model(path, torch.nn.Linear).in_features == 2
+
+
+def test_a_checkpoint_with_one_changed_byte_is_named_and_the_run_starts_anew(tmp_path, capsys):
+    net = torch.nn.Linear(50, 50)
+    runner.save_checkpoint(tmp_path, 100, {"net": net}, {})
+    change_a_weight_byte(tmp_path / "checkpoint.pt")
+    assert runner.load_checkpoint(tmp_path, {"net": net}, {}) is None
+    assert "checkpoint.pt cannot be read (ValueError), the run starts anew" in capsys.readouterr().out
+
+
+def test_a_model_file_of_another_version_is_named_with_what_to_do(tmp_path):
+    path = tmp_path / "proposed_0123.pt"
+    common.save_torch(path, {"init": {"bogus": 1}, "state": {}})
+    with pytest.raises(common.DemoError, match=r"proposed_0123.pt: not a InternalModel of this version .*delete it"):
+        reacher.load_model("proposed", path)
+
+
+# --- work thrown away, and what is said -----------------------------------------------------------------------
+
+def test_gif_on_a_finished_run_says_how_to_get_one(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(runner, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    for run in runner.plan_runs(tmp_path, _Args(), lambda name, seed: {}):
+        finished_run(run.out, [300], [0.1])
+        runner.release_lock(run.out)
+    capsys.readouterr()
+    assert runner.plan_runs(tmp_path, _Args(gif=True), lambda name, seed: {}) == []
+    assert "without a GIF; a finished run keeps no policy to draw one from: --force runs it again with --gif" in (
+        capsys.readouterr().out)
+
+
+# --- signals --------------------------------------------------------------------------------------------------
+
+def test_an_interrupt_ignores_the_signals_that_follow_it_while_it_cleans_up():
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            runner.interrupt()
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN == signal.getsignal(signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGINT, before[0])
+        signal.signal(signal.SIGTERM, before[1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C twice"])
+def test_a_signal_while_the_models_are_built_ends_in_one_line_and_leaves_no_tmp_file(tmp_path, how):
+    argv = [sys.executable, "reacher.py", "--preset", "smoke", "--n-demos", "400", "--rewards", "proposed", "bco",
+            "--run-dir", str(tmp_path)]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    time.sleep(8)  # importing, then the 400 expert episodes and theta's fit
+    if how == "SIGTERM":
+        proc.send_signal(signal.SIGTERM)
+    else:
+        os.killpg(proc.pid, signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("interrupted:") and "Traceback" not in err, err[-2000:]
+    assert "BCO's runs keep no checkpoint: they start again" in err
+    assert not list(tmp_path.rglob("*.tmp"))
