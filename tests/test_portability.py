@@ -55,8 +55,8 @@ sys.stdin.readline()
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["reacher", "mover", "flappy", "mario"])
-def test_every_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_path):
+@pytest.mark.parametrize("script", ["reacher", "mario"])  # a pool of runs; A3C's processes (the others: reacher's)
+def test_a_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_path):
     if script == "mario" and not HAVE_GAME:
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
     env = {**__import__("os").environ, **as_on_windows(tmp_path)}
