@@ -841,6 +841,8 @@ def main(args):
             )
         run_inputs = train_models(args, cache, demos, demo_key, set(args.rewards))
         analyse_rewards(args, demos, {k: v for k, v in run_inputs.items() if k in args.rewards}, exp_dir)
+        if args.demos:  # videos drawn elsewhere: does their reward hold in this game?
+            renderer_gap(args, demos, {k: v for k, v in run_inputs.items() if k in args.rewards}, exp_dir)
         if args.job.plot_reward:
             reward_series(args, {k: v for k, v in run_inputs.items() if k in args.rewards}, exp_dir)
             print(f"wrote {exp_dir / 'reward_series.png'}")
@@ -939,6 +941,59 @@ def analyse_rewards(args, demos, run_inputs, exp_dir, seed=30_000):
                "uniformly random flapping and of never flapping; reward per transition, errors on the bird's "
                "height found in the frames.")
     return runner.write_reward_analysis(exp_dir, "Flappy Bird", setting, rewards, nothing="never flap")
+
+
+GAP_SHARE = 0.25  # a reward paying this game's expert under this share of what it pays the videos: flagged
+GAP_AUC = 0.75  # and one that ranks this game's expert above its random flapping less often than this
+
+
+def renderer_gap(args, demos, run_inputs, exp_dir, seed=60_000):
+    """With --demos (videos drawn elsewhere), before any RL: what each internal-model reward pays in the
+    game the agent trains in, along this game's expert, random flapping and never flapping, beside the
+    held-out video given; flagged, with a warning, where it pays this game's expert under GAP_SHARE of what
+    it pays that video or ranks it above random flapping with an AUC under GAP_AUC: a reward that pays the
+    videos well can be nearly zero in the game itself. Writes renderer_gap.md; returns {label: flagged}."""
+    n = len(demos["frames"][-1]) - 1
+    expert_frames, lengths, _, _ = generate_demos(replace(args, n_demos=1, episode_len=n), seed=seed)
+    sets = {"the held-out video given": (demos["frames"][-1:], demos["heights"][-1:]),
+            "this game's expert": process_videos([expert_frames[0, :lengths[0]]], source="this game")[:2]}
+    for name, p in (("random flapping", 0.5), ("never flapping", 0.0)):
+        sets[name] = process_videos(play_videos(args, n, seed + 1 + int(p * 10), p), source="this game")[:2]
+    rewards = {}
+    if "proposed" in run_inputs:
+        model = load_internal_model(run_inputs["proposed"]["model_file"])
+        rewards["proposed (13), as trained"] = [
+            common.gaussian_reward(e ** 2 if args.squared_error else e, args.sigma)
+            for e in (bird_errors(model, *v) for v in sets.values())]
+    if "contrast" in run_inputs:
+        contrast = run_inputs["contrast"]
+        theta = load_internal_model(contrast["model_file"])
+        theta0 = load_internal_model(contrast["reference_file"])
+        rewards["contrast, as trained"] = [
+            common.contrast_reward(bird_errors(theta, *v), bird_errors(theta0, *v), contrast["sigma2"])
+            for v in sets.values()]
+    header = " | ".join(f"{name}, mean" for name in sets)
+    rows = [f"| reward | {header} | this game's expert > random (AUC) | this game's expert, share of the "
+            "video's | flagged |", "|---" * (len(sets) + 4) + "|"]
+    flagged = {}
+    for label, (video, expert, random_play, never) in rewards.items():
+        share = float(np.mean(expert) / np.mean(video)) if np.mean(video) > 0 else float("nan")
+        ranking = common.auc(expert, random_play)
+        flagged[label] = not (share >= GAP_SHARE and ranking >= GAP_AUC)
+        means = " | ".join(f"{np.mean(v):.4g}" for v in (video, expert, random_play, never))
+        mark = "**yes**" if flagged[label] else "no"
+        rows.append(f"| {label} | {means} | {ranking:.3f} | {share:.3f} | {mark} |")
+    text = (f"# Flappy Bird: your videos' reward in the game the agent trains in\n\n{args.demos}: the "
+            f"held-out video ({n} transitions) beside as many of this game's expert, random flapping and "
+            "never flapping; reward per transition, before any RL.\n\n" + "\n".join(rows) + "\n")
+    for label, bad in flagged.items():
+        if bad:
+            text += (f"\nWARNING: {label}: in this game it pays the expert little of what it pays your "
+                     "videos, or ranks nothing: the bird or the play area is drawn differently "
+                     "(docs/flappy.md, \"Your own videos\"), and RL on this reward is unlikely to learn.\n")
+    common.atomic_write(Path(exp_dir) / "renderer_gap.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    return flagged
 
 
 def reward_series(args, run_inputs, exp_dir, seed=50_000, steps=300):

@@ -1,0 +1,90 @@
+"""Videos drawn by another renderer (docs/flappy.md, "Your own videos"): renderer_gap, run before any RL with
+--demos, says what the reward learnt from them pays in the game the agent trains in. This game's own videos
+pass; a renderer of our own that draws the same play otherwise (another frame size, bird sprite and anchor,
+play area, a bright background, other colours) is paid less there."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import common
+import flappy
+
+pytestmark = pytest.mark.slow
+
+H, W = 480, 320  # the other renderer's frame: taller and narrower than the game's 512 x 288 (its videos: 256 x 144)
+GROUND = 0.86  # its ground line, as a fraction of the height (the game's: 0.79): a taller play area
+SKY = (235, 235, 225)  # a bright sky, as the original game's day theme: in gray, brighter than the bird
+PIPE = (110, 185, 50)
+EARTH = (190, 150, 115)
+BIRD = (250, 165, 30)  # orange-yellow, 40 x 30 px, drawn 6 px (of the game's) above where the game draws it
+
+
+def other_renderer(env):
+    """The game's state (the bird's height, the pipes) as another Flappy Bird draws it."""
+    frame = np.empty((H, W, 3), np.uint8)
+    frame[:] = SKY
+    scale_y = GROUND * H / flappy.GROUND_Y  # its pixels per game pixel, vertically
+    scale_x = W / flappy.WIDTH
+    frame[int(GROUND * H):] = EARTH
+    for x, gap_top in env.pipes:
+        x0, x1 = max(int(x * scale_x), 0), min(int((x + flappy.PIPE_W) * scale_x), W)
+        if x1 > x0:
+            frame[:int(gap_top * scale_y), x0:x1] = PIPE
+            frame[int((gap_top + flappy.GAP) * scale_y):int(GROUND * H), x0:x1] = PIPE
+    top = int((env.y - 6) * scale_y)
+    left = int(flappy.BIRD_X * scale_x)
+    frame[max(top, 0):max(top + 30, 0), left:left + 40] = BIRD
+    return frame
+
+
+def expert_videos(n, steps, seed, draw):
+    """n videos of this game's look-ahead expert, each frame drawn by `draw` (None: the game's own video frame)."""
+    env = flappy.FlappyBirdEnv()
+    expert = flappy.LookAheadExpert()
+    videos = []
+    for k in range(n):
+        env.reset(seed=seed + k)
+        frames = [draw(env) if draw else flappy.video_frame(env.render())]
+        for _ in range(steps):
+            crashed = env.step(expert(env))[2]
+            frames.append(draw(env) if draw else flappy.video_frame(env.render()))
+            if crashed:
+                break
+        videos.append(np.stack(frames))
+    return videos
+
+
+def gap_of(videos, tmp_path):
+    tmp_path.mkdir()
+    path = tmp_path / "their_videos.npz"
+    common.save_npz(path, frames=common.pad_episodes(videos), lengths=np.array([len(v) for v in videos]))
+    args = replace(flappy.Args(), demos=str(path), episode_len=300, model_epochs=10)
+    cache = tmp_path / "cache"
+    demos, key = flappy.expert_data(args, cache)
+    run_inputs = flappy.train_models(args, cache, demos, key, {"proposed"})
+    flagged = flappy.renderer_gap(args, demos, run_inputs, tmp_path)
+    return flagged, (tmp_path / "renderer_gap.md").read_text()
+
+
+def share_and_auc(report):
+    """(this game's expert's share of the video's reward, its AUC against random flapping) of the report."""
+    row = next(line for line in report.splitlines() if line.startswith("| proposed (13), as trained |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    return float(cells[-2]), float(cells[-3])
+
+
+def test_this_games_own_videos_pass_and_another_renderers_are_paid_less_in_this_game(tmp_path):
+    """The game's own videos, given as --demos: not flagged, the expert paid in the game about as on the
+    videos. Another renderer's videos of the same play (a bright sky, as the original game's day theme):
+    the reward learnt from them pays this game's expert a smaller share of what it pays them."""
+    flagged, own = gap_of(expert_videos(4, 300, 7000, None), tmp_path / "own")
+    print(own)
+    assert flagged == {"proposed (13), as trained": False} and "WARNING" not in own
+    own_share, own_auc = share_and_auc(own)
+    assert own_share >= 0.5 and own_auc >= 0.8  # measured: 0.883 and 0.870
+    _, other = gap_of(expert_videos(4, 300, 7000, other_renderer), tmp_path / "other")
+    print(other)
+    other_share, _ = share_and_auc(other)
+    assert other_share < own_share / 2
