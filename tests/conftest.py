@@ -44,6 +44,22 @@ def board_scalars(run_dir):
     return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
+def stop_at_first_checkpoint(monkeypatch):
+    """From now on, a run stops (KeyboardInterrupt) right after it has written a checkpoint.pt, as a kill
+    would; returns common.save_torch as it was, to put back."""
+    import common
+
+    saved = common.save_torch
+
+    def save_then_stop(path, obj):
+        saved(path, obj)
+        if Path(path).name == "checkpoint.pt":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(common, "save_torch", save_then_stop)
+    return saved
+
+
 @pytest.fixture(autouse=True)
 def one_torch_thread():
     """A test that calls a script's main() in this process leaves torch at one thread a core, which makes

@@ -16,7 +16,7 @@ import pytest
 
 import common
 import runner
-from conftest import gif_frames
+from conftest import gif_frames, stop_at_first_checkpoint
 import reacher
 from test_reacher import run_cli
 
@@ -61,14 +61,7 @@ def whole_and_stopped(tmp_path_factory):
     stopped = runner.Run("dense", 3, str(tmp / "stopped"))
     reacher.train_run(DAMAGE_ARGS, whole)
     with pytest.MonkeyPatch.context() as patch:
-        saved = common.save_torch
-
-        def save_then_stop(path, obj):
-            saved(path, obj)
-            if Path(path).name == "checkpoint.pt":
-                raise KeyboardInterrupt
-
-        patch.setattr(common, "save_torch", save_then_stop)
+        stop_at_first_checkpoint(patch)
         with pytest.raises(KeyboardInterrupt):
             reacher.train_run(DAMAGE_ARGS, stopped)
     return Path(whole.out), Path(stopped.out)

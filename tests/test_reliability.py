@@ -16,22 +16,11 @@ import torch
 import common
 import reacher
 import runner
+from conftest import stop_at_first_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
                episode_len=120)
-
-
-def stop_at_first_checkpoint(monkeypatch):
-    saved = common.save_torch
-
-    def save_then_stop(path, obj):
-        saved(path, obj)
-        if Path(path).name == "checkpoint.pt":
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(common, "save_torch", save_then_stop)
-    return saved
 
 
 # --- a row never goes missing without a word ---------------------------------------------------------------
