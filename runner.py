@@ -380,8 +380,9 @@ BOARD_TAGS = {"score": "charts/score", "train_return": "charts/episodic_return",
 
 class TensorBoard:
     """A run's TensorBoard events (`tensorboard --logdir runs`), in <run>/tensorboard.partial/ (MetricsLog
-    renames it tensorboard/ when the run has finished), written anew when the run starts: its settings (config.partial.json) as a text table, then the `rows` it keeps (a
-    resumed run's, from its metrics.partial.csv), so that a resumed run's curves have each step once.
+    renames it tensorboard/ when the run has finished), written anew when the run starts: its settings
+    (config.partial.json) as a text table, then the `rows` it keeps (a resumed run's, from its
+    metrics.partial.csv), so that a resumed run's curves have each step once.
     A row's columns are scalars at its step: charts/score and the other evaluation columns, losses/* for
     the losses, charts/SPS; NaN (a column the row does not have) is left out."""
 
@@ -1226,8 +1227,12 @@ def run_on_cluster(args, runs, script, cpus):
     fields["job"] = dataclasses.replace(args.job, launcher="local", wait=False)
     for out in list(_locks):  # each job takes its run's lock
         release_lock(out)
+    # the jobs start with Ctrl-C ignored (the local stand-in's are processes of this terminal): a Ctrl-C of
+    # --wait ends this command in its one line and leaves them running, as SLURM's jobs go on
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
     with executor.batch():
         jobs = [executor.submit(ClusterRun(script, fields, run)) for run in runs]
+    signal.signal(signal.SIGINT, handler)
     ids = sorted({job.job_id.split("_")[0] for job in jobs})  # an array: one id; the local stand-in: many
     print(f"submitted {len(jobs)} runs as {args.job.slurm.cluster} job{' array' if len(ids) == 1 else 's'} "
           f"{', '.join(ids)}; their logs: {folder}")
