@@ -49,21 +49,31 @@ def reference_numbers():
     return found
 
 
+def is_one_of(token, numbers):
+    """Whether a number as a page prints it is one of `numbers` at the precision printed."""
+    value = float(token.replace("−", "-"))
+    decimals = len(token.split(".")[1].split("e")[0])
+    if "e" in token:  # in scientific notation: the same digits
+        return any(abs(v - value) <= abs(value) * 10 ** -decimals for v in numbers)
+    return any(abs(v - value) <= 0.5 * 10 ** -decimals + 1e-12 for v in numbers)
+
+
 def test_every_number_of_the_answers_is_one_of_the_reference_outputs_at_its_precision():
     """A changed reference output (a changed script, another CPU) fails here until the answers say it."""
     numbers = reference_numbers()
     answers = ANSWERS.split("\n## Exercise 1")[1]  # the tolerance section quotes another CPU's runs
-    stray = []
-    for token in NUMBER.findall(answers):
-        value = float(token.replace("−", "-"))
-        decimals = len(token.split(".")[1].split("e")[0])
-        if "e" in token:  # in scientific notation: the same digits
-            ok = any(abs(v - value) <= abs(value) * 10 ** -decimals for v in numbers)
-        else:
-            ok = any(abs(v - value) <= 0.5 * 10 ** -decimals + 1e-12 for v in numbers)
-        if not ok:
-            stray.append(token)
+    stray = [token for token in NUMBER.findall(answers) if not is_one_of(token, numbers)]
     assert not stray, stray
+
+
+def test_the_readmes_lab_table_quotes_the_reference_outputs():
+    """The README's lab runs table reads the same reference outputs as the answers."""
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("The lab runs;")[1].split("## What a run writes")[0].replace("Python 3.13", "")
+    numbers = reference_numbers()
+    tokens = NUMBER.findall(table)
+    stray = [token for token in tokens if not is_one_of(token, numbers)]
+    assert len(tokens) >= 10 and not stray, stray
 
 
 @pytest.mark.slow
