@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -202,8 +201,12 @@ def test_a_signal_while_the_models_are_built_ends_in_one_line_and_leaves_no_tmp_
     argv = [sys.executable, "reacher.py", "--preset", "smoke", "--n-demos", "400", "--rewards", "proposed", "bco",
             "--run-dir", str(tmp_path)]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    time.sleep(8)  # importing, then the 400 expert episodes and theta's fit
+                            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    for line in proc.stdout:  # the demos are made: theta's fit (5 s here) is next
+        if line.startswith("expert:"):
+            break
+    else:
+        pytest.fail(f"the run ended before its demos were made: {proc.stderr.read()[-2000:]}")
     if how == "SIGTERM":
         proc.send_signal(signal.SIGTERM)
     else:
