@@ -7,8 +7,9 @@ trains DQN on the game reward and on the proposed reward, and behaviour cloning,
 writes runs/flappy/figure.png and runs/flappy/summary.md. docs/flappy.md explains the curves.
 
 How this file runs (its sections are in this order): 1. `main`: the expert's videos, frames
-only (`expert_data`); 2. `train_models`: Algorithm 1, step 1, theta' from the frames to the
-bird's next height (cached); 3. `runner.run_curves` -> `train_curve` for each (curve, seed)
+only (`expert_data`; videos given with --demos are redrawn as this game draws: `redraw`);
+2. `train_models`: Algorithm 1, step 1, theta' from the frames to the bird's next height
+(cached); 3. `runner.run_curves` -> `train_curve` for each (curve, seed)
 -> `train_run`: step 2, DQN on the reward r_t of `ShapedReward` (equations (12), (13));
 4. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the reward
 analysis and series, GAIfO, BCO and the GIF.
@@ -17,6 +18,7 @@ analysis and series, GAIfO, BCO and the GIF.
 import copy
 import functools
 import os
+import warnings
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -411,6 +413,75 @@ def process_videos(episodes, actions=None, source="demos"):
     return gray, heights, actions
 
 
+def redraw(video, source="demos"):
+    """A video drawn elsewhere -> as this game draws its videos (256 x 144, black sky): the play area (the
+    frame's top to its ground line) scaled to this game's; the background (each pixel's median over the
+    video) removed; what moves in the play area drawn as this game's pipes, and the bird (the yellow in its
+    column band) as this game's 34 x 24 box around its centre. theta' then learns, and its reward compares,
+    heights in this game's units whatever the renderer's sprite, anchor, sky or frame size (docs/flappy.md,
+    "Your own videos"). The ground line: the lowest row in which something moves in some frames, but not
+    across the whole width (a scrolling ground does) -- the lower pipes reach it."""
+    T, h, w, _ = video.shape
+    sample = video[::max(1, T // 60)].astype(np.float32)
+    sample[_yellow(sample)] = np.nan  # the bird: where it stays for a while, still not the background
+    with warnings.catch_warnings():  # a pixel yellow in every frame sampled: all NaN, then 0
+        warnings.simplefilter("ignore", RuntimeWarning)
+        background = np.nan_to_num(np.nanmedian(sample, axis=0)).astype(np.int16)
+    # 100 frames at a time: a long video at full size does not fit in memory as int16
+    masks = [_moving_and_yellow(video[k:k + 100], background) for k in range(0, T, 100)]
+    pipes = np.concatenate([m[0] for m in masks])
+    yellow = np.concatenate([m[1] for m in masks])
+    share = pipes.mean((0, 2))  # per row: how much of the width moves
+    rows = np.flatnonzero((share > 0.02) & (share < 0.6))
+    if len(rows) == 0:
+        raise common.DemoError(
+            f"{source}: no pipes found moving across the frames: is it a Flappy Bird video?")
+    ground = rows.max() + 1
+    play = int(GROUND_Y) // VIDEO_SCALE  # this game's ground line, in its videos' rows
+    src_rows = ((np.arange(play) + 0.5) * ground / play).astype(int)
+    src_cols = ((np.arange(WIDTH // VIDEO_SCALE) + 0.5) * w / (WIDTH // VIDEO_SCALE)).astype(int)
+    out = np.zeros((T, HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE, 3), np.uint8)
+    out[:, play:] = GROUND_RGB
+    # the bird's box in this game's video pixels: a pixel it covers in part is that share as bright
+    bird_h = BIRD_H / VIDEO_SCALE
+    bird_cols, col_cover = _cover(BIRD_X / VIDEO_SCALE, BIRD_W / VIDEO_SCALE)
+    out[:, :play][pipes[:, src_rows][:, :, src_cols]] = PIPE_RGB
+    for t, bird in enumerate(yellow[:, :ground].any(2)):
+        seen = np.flatnonzero(bird)
+        if len(seen):  # its centre row, in this game's video rows; no bird seen: none drawn
+            rows, row_cover = _cover((seen.mean() + 0.5) * play / ground - bird_h / 2, bird_h)
+            keep = (rows >= 0) & (rows < play)
+            # the sprite's blended edges move too: cleared, 2 px around the box
+            out[t, max(rows[0] - 2, 0):max(rows[-1] + 3, 0), bird_cols[0] - 2:bird_cols[-1] + 3] = 0
+            box = np.outer(row_cover[keep], col_cover)[..., None] * np.array(BIRD_RGB)
+            out[t, rows[keep, None], bird_cols[None]] = box.round().astype(np.uint8)
+    return out
+
+
+def _cover(start, length):
+    """The pixels that [start, start + length) overlaps, and the share of each it covers."""
+    pixels = np.arange(int(np.floor(start)), int(np.ceil(start + length)))
+    return pixels, np.clip(np.minimum(pixels + 1, start + length) - np.maximum(pixels, start), 0, 1)
+
+
+def _moving_and_yellow(frames, background):
+    """(what moves but is not the bird, the bird's yellow): masks of frames (T, h, w, 3), given the
+    background."""
+    pixels = frames.astype(np.int16)
+    moving = sum(np.abs(pixels[..., c] - background[..., c]) for c in range(3)) > 60
+    yellow = _yellow(pixels)
+    return moving & ~yellow, yellow
+
+
+def _yellow(frames):
+    """The bird's yellow (as bird_rows sees it) in the column band where it flies, (T, h, w) of frames."""
+    yellow = np.zeros(frames.shape[:3], bool)
+    band = slice(int(frames.shape[2] * 0.15), int(frames.shape[2] * 0.36))
+    r, g, b = (frames[:, :, band, c] for c in range(3))
+    yellow[:, :, band] = (r > 170) & (g > 120) & (b < 110) & (r - b > 100)
+    return yellow
+
+
 def expert_data(args, cache):
     """The demos as gray frames, heights and (if known) actions, cached: {name: list of arrays}."""
     if args.demos:
@@ -430,7 +501,7 @@ def expert_videos(args, cache, key):
             with np.load(args.demos, allow_pickle=False) as data:
                 has_actions = "actions" in data.files
             actions = common.read_npz(Path(args.demos), "actions")[0] if has_actions else None
-        return video_file(*process_videos(videos, actions, args.demos))
+        return video_file(*process_videos([redraw(v, args.demos) for v in videos], actions, args.demos))
     frames, lengths, actions, steps = generate_demos(args)
     videos_path = cache / f"expert_videos_{key}.npz"  # the videos, as a user's would be
     common.save_npz(videos_path, frames=frames, lengths=lengths)
@@ -989,8 +1060,9 @@ def renderer_gap(args, demos, run_inputs, exp_dir, seed=60_000):
     for label, bad in flagged.items():
         if bad:
             text += (f"\nWARNING: {label}: in this game it pays the expert little of what it pays your "
-                     "videos, or ranks nothing: the bird or the play area is drawn differently "
-                     "(docs/flappy.md, \"Your own videos\"), and RL on this reward is unlikely to learn.\n")
+                     "videos, or ranks nothing: your videos' bird moves otherwise than this game's even once "
+                     "redrawn (frames upside down, another frame rate, the play area not found: "
+                     "docs/flappy.md, \"Your own videos\"), and RL on this reward is unlikely to learn.\n")
     common.atomic_write(Path(exp_dir) / "renderer_gap.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return flagged

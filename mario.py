@@ -21,7 +21,7 @@ import os
 import sys
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -334,8 +334,7 @@ def expert_data(args, cache):
         report = []
         path = args.demos
     else:
-        key = runner.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
-                                 args.episode_len, "with report")
+        key = videos_key(args)
         path = runner.cached(cache / f"expert_videos_{key}.npz", lambda: expert_videos(args))
         videos = common.load_videos(path)
         with np.load(path, allow_pickle=False) as data:
@@ -346,6 +345,12 @@ def expert_data(args, cache):
             f"{args.demos or 'videos'}: too few frames for one transition at --demo-skip {args.demo_skip}"
         )
     return demos, key, report, path
+
+
+def videos_key(args):
+    """The generated videos' cache key: what they are made with."""
+    return runner.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
+                              args.episode_len, "with report")
 
 
 def expert_videos(args):
@@ -720,8 +725,11 @@ def prepare_reward(args, cache, exp_dir):
         model = load_internal_model(path).to(device)
         theta0 = load_internal_model(reference).to(device) if reference else None
         picture = exp_dir / "reward_series.png"
-        results = dict(analyse_reward(args, model, demos, theta0, picture), models=names)
+        this_game = this_games_expert(args, cache) if args.demos else None  # videos from elsewhere: the gap
+        results = dict(analyse_reward(args, model, demos, theta0, picture, this_game), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
+        if this_game is not None:
+            write_renderer_gap(exp_dir, args, results["renderer_gap"])
     inputs["proposed"] = dict(model_file=path, zeta=results["zeta"])  # what each curve's reward reads
     if reference:
         inputs["contrast"] = dict(model_file=path, reference_file=reference, sigma2=results["sigma2"])
@@ -830,12 +838,13 @@ def errors_of(model, transitions):
     return np.concatenate([prediction_error(model, obs[i:i + 256], next_frames[i:i + 256])
                            for i in range(0, len(obs), 256)])
 
-def analyse_reward(args, model, demos, reference=None, picture=None):
+def analyse_reward(args, model, demos, reference=None, picture=None, this_game=None):
     """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
     so that standing still earns nothing; then the rewards on held-out expert transitions, random
     play and 300 steps of standing still. With theta_0 (`reference`), the contrast reward too, its
     sigma^2 from theta's errors on the held-out video (common.contrast_sigma2). `picture`: a PNG file for
-    each reward step by step along the three (plot_reward_series)."""
+    each reward step by step along the three (plot_reward_series). `this_game` (with --demos): the gray
+    frames of one of this emulator's expert videos, for renderer_gap."""
     env = make_env(args)
     held_out = demos[-1]
     sets = {
@@ -883,6 +892,15 @@ def analyse_reward(args, model, demos, reference=None, picture=None):
     if picture is not None:
         plot_reward_series(picture, {RANKED[k]: per_step[k] for k in ("naive", "proposed", "contrast")
                                      if k in per_step})
+    if this_game is not None:  # --demos: theta's error and the rewards in this emulator (renderer_gap)
+        own = (stack(this_game)[:-1], this_game[1:])
+        errors = {"the held-out video given": expert, "this emulator's expert": errors_of(model, own),
+                  "random play": random_play, "standing still": still}
+        errors0 = None
+        if reference is not None:
+            errors0 = dict(zip(errors, (e0[0], errors_of(reference, own), e0[1], e0[2])))
+        look = np.sqrt(np.mean((np.median(np.concatenate(demos), 0) - np.median(this_game, 0)) ** 2)) / 255
+        out["renderer_gap"] = renderer_gap(errors, errors0, zeta, out.get("sigma2"), float(look))
     return out
 
 def plot_reward_series(path, per_step):
@@ -966,6 +984,63 @@ def write_analysis(exp_dir, args, report, r, train_frames):
         exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(r, indent=1))
     )
     return text
+
+def this_games_expert(args, cache):
+    """With --demos: one of this emulator's expert videos, gray 42x42 (renderer_gap): the last generated
+    video where they are cached, else one that the first player makes (search_budget steps), cached."""
+    path = cache / f"expert_videos_{videos_key(args)}.npz"
+    if not path.exists():
+        one = replace(args, n_videos=1)
+        path = runner.cached(cache / f"expert_videos_{videos_key(one)}.npz", lambda: expert_videos(one))
+    return np.stack([common.gray_resize(f, OBS_SIZE) for f in common.load_videos(path)[-1]])
+
+
+GAP_LOOK = 0.015  # the videos' median frame this far (RMS, intensities 0-1) from this emulator's: flagged
+GAP_RATIO = 1.5  # theta's error on this emulator's expert over that on the held-out video given: flagged
+
+
+def renderer_gap(errors, errors0, zeta, sigma2, look):
+    """With --demos (videos recorded elsewhere), before any RL: theta's median error and the mean rewards on
+    the held-out video given, this emulator's expert video, random play and standing still. Flagged where
+    the videos do not look like this emulator's (`look`: the RMS difference of the two videos' median gray
+    frames, the screen without what moves: over GAP_LOOK) or theta predicts this emulator's expert frames
+    GAP_RATIO times worse than the held-out video's: a next-frame model learns the videos' look, and its
+    reward in the emulator then says little of expert play. {"rows": {set: {"error", "proposed",
+    "contrast"?}}, "look", "ratio", "flagged"}."""
+    rows = {}
+    for name, e in errors.items():
+        rows[name] = {"error": float(np.median(e)), "proposed": float(common.hinge_reward(e, zeta).mean())}
+        if errors0 is not None:
+            rows[name]["contrast"] = float(common.contrast_reward(e, errors0[name], sigma2).mean())
+    ratio = rows["this emulator's expert"]["error"] / rows["the held-out video given"]["error"]
+    return {"rows": rows, "look": look, "ratio": ratio, "flagged": bool(look > GAP_LOOK or ratio > GAP_RATIO)}
+
+
+def write_renderer_gap(exp_dir, args, gap):
+    """renderer_gap's table as renderer_gap.md (and printed), with a warning where it is flagged."""
+    names = list(gap["rows"])
+
+    def row(label, key, form):
+        return f"| {label} | " + " | ".join(format(gap["rows"][n][key], form) for n in names) + " |"
+
+    lines = [f"# Super Mario Bros.: your videos' reward in the emulator the agent trains in\n\n{args.demos}: "
+             "theta's prediction error e and the rewards per transition on the held-out video given, beside "
+             "one of this emulator's expert videos, random play and standing still; before any RL.\n",
+             "| | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|",
+             row("theta's error e, median", "error", ".4f"), row("proposed (17), mean", "proposed", ".4g")]
+    if "contrast" in gap["rows"][names[0]]:
+        lines.append(row("contrast, mean", "contrast", ".4g"))
+    lines.append(f"\nThe videos' median frame against this emulator's: {gap['look']:.4f} RMS (flagged "
+                 f"above {GAP_LOOK}); theta's error on this emulator's expert: {gap['ratio']:.2f} times the "
+                 f"held-out video's (flagged above {GAP_RATIO}).")
+    if gap["flagged"]:
+        lines.append("\nWARNING: your videos do not look like this emulator's frames, or theta predicts "
+                     "these much worse: drawn, cropped or timed otherwise (docs/mario.md, \"Expert "
+                     "videos\"), and RL on its reward is unlikely to learn.")
+    text = "\n".join(lines) + "\n"
+    common.atomic_write(Path(exp_dir) / "renderer_gap.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+
 
 def transition(states):
     """(T + 1, 4, 42, 42) uint8 states -> the T transitions (T, 5, 42, 42): the 4 frames of s_t and the

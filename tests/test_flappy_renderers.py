@@ -1,7 +1,8 @@
-"""Videos drawn by another renderer (docs/flappy.md, "Your own videos"): renderer_gap, run before any RL with
---demos, says what the reward learnt from them pays in the game the agent trains in. This game's own videos
-pass; a renderer of our own that draws the same play otherwise (another frame size, bird sprite and anchor,
-play area, a bright background, other colours) is paid less there."""
+"""Videos drawn by another renderer (docs/flappy.md, "Your own videos"): --demos videos are redrawn as this game
+draws (flappy.redraw), and renderer_gap, run before any RL, says what the reward learnt from them pays in the
+game the agent trains in. A renderer of our own that draws the same play otherwise (another frame size, bird
+sprite and anchor, play area, a bright background, other colours) is paid as this game's own videos are;
+upside-down frames are flagged."""
 
 from dataclasses import replace
 
@@ -75,16 +76,57 @@ def share_and_auc(report):
     return float(cells[-2]), float(cells[-3])
 
 
-def test_this_games_own_videos_pass_and_another_renderers_are_paid_less_in_this_game(tmp_path):
-    """The game's own videos, given as --demos: not flagged, the expert paid in the game about as on the
-    videos. Another renderer's videos of the same play (a bright sky, as the original game's day theme):
-    the reward learnt from them pays this game's expert a smaller share of what it pays them."""
-    flagged, own = gap_of(expert_videos(4, 300, 7000, None), tmp_path / "own")
+def test_another_renderers_videos_redrawn_pay_this_games_expert_as_the_own_videos_do(tmp_path):
+    """The game's own videos, given as --demos: not flagged. Another renderer's videos of the same play (a
+    bright sky, as the original game's day theme; another frame, play area, bird sprite and anchor), redrawn
+    as this game draws (flappy.redraw): the reward learnt from them ranks this game's expert above its random
+    flapping as the own videos' does, pays it about as much, and is not flagged. The same videos upside down
+    (frames read bottom-up, as OpenGL's glReadPixels returns them): flagged. docs/flappy.md, "Your own
+    videos", has the numbers at this size and at full size."""
+    own_videos = expert_videos(4, 300, 7000, None)
+    same = np.mean([(flappy.redraw(v) == v).all((1, 2, 3)).mean() for v in own_videos])
+    print(f"this game's own frames redrawn: {same:.1%} byte for byte")
+    assert same >= 0.98  # measured: 99.8 % (the rest: a pipe beside the bird, cleared with its margin)
+    flagged, own = gap_of(own_videos, tmp_path / "own")
     print(own)
     assert flagged == {"proposed (13), as trained": False} and "WARNING" not in own
     own_share, own_auc = share_and_auc(own)
-    assert own_share >= 0.5 and own_auc >= 0.8  # measured: 0.883 and 0.870
-    _, other = gap_of(expert_videos(4, 300, 7000, other_renderer), tmp_path / "other")
+    assert own_share >= 0.5 and own_auc >= 0.8  # measured: 0.877 and 0.870
+    other_videos = expert_videos(4, 300, 7000, other_renderer)
+    flagged, other = gap_of(other_videos, tmp_path / "other")
     print(other)
-    other_share, _ = share_and_auc(other)
-    assert other_share < own_share / 2
+    assert flagged == {"proposed (13), as trained": False} and "WARNING" not in other
+    _, other_auc = share_and_auc(other)
+    assert other_auc >= 0.8  # measured: 0.875
+    assert expert_reward(other) >= 0.8 * expert_reward(own)  # measured: 0.8128 against 0.7704
+    flagged, upside_down = gap_of([v[:, ::-1] for v in other_videos], tmp_path / "upside_down")
+    print(upside_down)
+    assert flagged == {"proposed (13), as trained": True} and "WARNING" in upside_down  # share 0.122
+
+
+def expert_reward(report):
+    """The mean reward that the report's proposed reward pays this game's expert."""
+    row = next(line for line in report.splitlines() if line.startswith("| proposed (13), as trained |"))
+    return float(row.strip("|").split("|")[2])
+
+
+def test_a_video_with_no_pipes_is_refused_with_its_reason(tmp_path):
+    """redraw finds the play area by the pipes: a video of the bird alone is refused, in one line."""
+    video = expert_videos(1, 60, 7000, other_renderer)[0]
+    video[(video == PIPE).all(-1)] = SKY  # the pipes painted over
+    with pytest.raises(common.DemoError, match="their_videos.npz: no pipes found moving"):
+        flappy.redraw(video, "their_videos.npz")
+
+
+if __name__ == "__main__":  # the full-size measurement of docs/flappy.md, "Your own videos"
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Write 10 expert videos of 1000 steps drawn by the other "
+                                                 "renderer (or, with --own, by this game) as a --demos file.")
+    parser.add_argument("out")
+    parser.add_argument("--own", action="store_true", help="this game's own video frames")
+    options = parser.parse_args()
+    videos = expert_videos(10, 1000, 7000, None if options.own else other_renderer)
+    common.save_npz(options.out, frames=common.pad_episodes(videos),
+                    lengths=np.array([len(v) for v in videos]))
+    print(f"wrote {options.out}: {len(videos)} videos of {[len(v) for v in videos]} frames")

@@ -1,6 +1,7 @@
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -238,7 +239,46 @@ def small_analysis(tmp_path_factory):
     model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key))
     reference = mario.load_internal_model(mario.train_reference(args, cache, demos))
     analysis = mario.analyse_reward(args, model, demos, reference, picture=cache / "reward_series.png")
-    return dict(analysis, picture=cache / "reward_series.png", demos=demos, report=report, videos=videos)
+    return dict(analysis, picture=cache / "reward_series.png", demos=demos, report=report,
+                videos=Path(videos), args=args)
+
+
+def another_look(video, palette=False, crop=False):
+    """One of this emulator's videos as another recording might have it: the colours turned round (blue for
+    red), or the score bar and 8 columns each side cut off, scaled back to the size given."""
+    if crop:
+        h, w = video.shape[1:3]
+        kept = video[:, 16:, 8:w - 8]
+        video = kept[:, (np.arange(h) * kept.shape[1] // h)][:, :, (np.arange(w) * kept.shape[2] // w)]
+    return video[..., ::-1] if palette else video
+
+
+@pytest.mark.slow
+def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_path):
+    """--demos videos: theta learns from the first, and renderer_gap compares its error on the held-out
+    second with that on this emulator's expert video (the third, never trained on). This emulator's own
+    frames: not flagged; the same play in other colours or another crop: flagged (docs/mario.md, "Your
+    own videos", quotes what this prints)."""
+    videos = common.load_videos(small_analysis["videos"])[:2]
+    cache = small_analysis["videos"].parent
+    this_game = mario.this_games_expert(small_analysis["args"], cache)
+    ratios = {}
+    for name, look in (("this emulator's", {}), ("colours turned round", dict(palette=True)),
+                       ("score bar and sides cut off", dict(crop=True))):
+        path = tmp_path / f"{len(ratios)}.npz"
+        common.save_npz(path, frames=common.pad_episodes([another_look(v, **look) for v in videos]),
+                        lengths=np.array([len(v) for v in videos]))
+        args = replace(small_analysis["args"], demos=str(path), random_episodes=1)
+        demos, key, _, _ = mario.expert_data(args, cache)
+        model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key))
+        gap = mario.analyse_reward(args, model, demos, this_game=this_game)["renderer_gap"]
+        ratios[name] = gap["ratio"]
+        errors = [row["error"] for row in gap["rows"].values()]
+        print(f"{name}: median frame against this emulator's {gap['look']:.4f}; theta's error, median: "
+              f"held-out video {errors[0]:.4f}, this emulator's expert {errors[1]:.4f}, random play "
+              f"{errors[2]:.4f}, standing still {errors[3]:.4f}; ratio {gap['ratio']:.2f}; flagged "
+              f"{gap['flagged']}")
+        assert gap["flagged"] == (name != "this emulator's"), ratios
 
 
 @pytest.mark.slow

@@ -61,8 +61,8 @@ def test_a_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_p
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
     env = {**__import__("os").environ, **as_on_windows(tmp_path)}
     argv = [sys.executable, f"{script}.py", "--preset", "smoke", "--workers", "2", "--run-dir", str(tmp_path)]
-    if script == "mario":
-        argv += ["--rewards", "position", "proposed"]  # A3C's processes, spawned; the internal model
+    # a pool of runs, or A3C's processes, spawned; the internal model
+    argv += ["--rewards", "position", "proposed"] if script == "mario" else ["--rewards", "dense", "proposed"]
     out = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     exp = tmp_path / f"{script}_smoke"
