@@ -709,8 +709,9 @@ def train_run(args, run):
 def prepare_reward(args, cache, exp_dir):
     """The internal model theta' (trained or cached), theta_0 where the contrast curve is asked for,
     and the rewards' analysis (zeta, sigma^2) once per pair of models; returns the models each curve reads
-    with their constants, and the videos' report. Without a curve that reads theta' (proposed, contrast),
-    neither it nor the analysis is made: GAIfO and BCO read the videos alone."""
+    with their constants, and the videos' report; with --demos, renderer_gap.md too (Beyond the paper).
+    Without a curve that reads theta' (proposed, contrast), neither it nor the analysis is made: GAIfO and
+    BCO read the videos alone."""
     demos, demo_key, report, demo_file = expert_data(args, cache)
     inputs = {name: dict(model_file=demo_file) for name in ("gaifo", "bco")}  # the videos, for config.json
     if not {"proposed", "contrast"} & set(args.rewards) and not args.job.plot_reward:
