@@ -267,10 +267,15 @@ def bird_rows(rgb):
     """The rows of the yellow pixels in the column band where the bird flies, above the ground."""
     h, w = rgb.shape[:2]
     band = rgb[:int(h * GROUND_Y / HEIGHT), int(w * 0.15):int(w * 0.36)].astype(np.int16)
-    r = band[..., 0]
-    g = band[..., 1]
-    b = band[..., 2]
-    return np.nonzero((r > 170) & (g > 120) & (b < 110) & (r - b > 100))[0]
+    return np.nonzero(is_yellow(band))[0]
+
+
+def is_yellow(pixels):
+    """The bird's yellow: red and green high, blue low (no pipe, sky or ground is); pixels signed (..., 3)."""
+    r = pixels[..., 0]
+    g = pixels[..., 1]
+    b = pixels[..., 2]
+    return (r > 170) & (g > 120) & (b < 110) & (r - b > 100)
 
 
 gym.register("InternalModelFlappyBird-v0", entry_point=FlappyBirdEnv, max_episode_steps=1000)
@@ -421,7 +426,7 @@ def redraw(video, source="demos"):
     heights in this game's units whatever the renderer's sprite, anchor, sky or frame size (docs/flappy.md,
     "Your own videos"). The ground line: the lowest row in which something moves in some frames, but not
     across the whole width (a scrolling ground does) -- the lower pipes reach it."""
-    T, h, w, _ = video.shape
+    T, _, w, _ = video.shape
     sample = video[::max(1, T // 60)].astype(np.float32)
     sample[_yellow(sample)] = np.nan  # the bird: where it stays for a while, still not the background
     with warnings.catch_warnings():  # a pixel yellow in every frame sampled: all NaN, then 0
@@ -432,11 +437,11 @@ def redraw(video, source="demos"):
     pipes = np.concatenate([m[0] for m in masks])
     yellow = np.concatenate([m[1] for m in masks])
     share = pipes.mean((0, 2))  # per row: how much of the width moves
-    rows = np.flatnonzero((share > 0.02) & (share < 0.6))
-    if len(rows) == 0:
+    pipe_rows = np.flatnonzero((share > 0.02) & (share < 0.6))
+    if len(pipe_rows) == 0:
         raise common.DemoError(
             f"{source}: no pipes found moving across the frames: is it a Flappy Bird video?")
-    ground = rows.max() + 1
+    ground = pipe_rows.max() + 1
     play = int(GROUND_Y) // VIDEO_SCALE  # this game's ground line, in its videos' rows
     src_rows = ((np.arange(play) + 0.5) * ground / play).astype(int)
     src_cols = ((np.arange(WIDTH // VIDEO_SCALE) + 0.5) * w / (WIDTH // VIDEO_SCALE)).astype(int)
@@ -474,11 +479,10 @@ def _moving_and_yellow(frames, background):
 
 
 def _yellow(frames):
-    """The bird's yellow (as bird_rows sees it) in the column band where it flies, (T, h, w) of frames."""
+    """The bird's yellow in the column band where it flies (as bird_rows sees it): (T, h, w) of frames."""
     yellow = np.zeros(frames.shape[:3], bool)
     band = slice(int(frames.shape[2] * 0.15), int(frames.shape[2] * 0.36))
-    r, g, b = (frames[:, :, band, c] for c in range(3))
-    yellow[:, :, band] = (r > 170) & (g > 120) & (b < 110) & (r - b > 100)
+    yellow[:, :, band] = is_yellow(frames[:, :, band])
     return yellow
 
 
