@@ -236,6 +236,18 @@ def load_videos(path):
     return split_episodes(path, frames, lengths, "video")
 
 
+def save_gif(path, frames, fps):
+    """Frames (height, width, 3) uint8 as an animated GIF playing at `fps`, written atomically."""
+    from PIL import Image  # pillow comes with matplotlib
+
+    images = [Image.fromarray(frame) for frame in frames]
+
+    def write(tmp):
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
+                       loop=0)
+    atomic_write(path, write)
+
+
 def pad_episodes(episodes, n=None):
     """Arrays of unequal length, one an episode, zero-padded to n steps (the longest) and stacked: with
     their `lengths`, what save_npz writes for a demo or cache file and split_episodes splits again."""
@@ -377,6 +389,44 @@ def contrast_analysis_rows(e, e0, sigma2):
             "theta alone: k(e) = exp(-e^2 / 2 sigma^2)": [np.exp(-np.square(a) / (2 * sigma2)) for a in e],
             "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2": llr,
             "tanh of the log-likelihood ratio": [np.tanh(v) for v in llr]}
+
+
+def write_reward_analysis(exp_dir, title, setting, rewards, nothing):
+    """reward_analysis.md, printed too: what was played (`setting`), then the ranking table of what each
+    reward pays (`nothing`: the name of the do-nothing play). Returns `rewards`."""
+    text = f"# {title}: what each internal-model reward pays\n\n{setting}\n\n" + ranking_table(rewards, nothing) + "\n"
+    atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
+    return rewards
+
+
+def plot_reward_maps(path, maps, grid, states, xlabel, ylabel, title):
+    """maps: {curve: (rewards (states, n, n) over grid x grid, the expert's actions (states, 2), the rewards
+    of those (states,))}: one row a curve, one column a state (`states`: their names), the expert's action
+    marked x; each panel says the fraction of the grid's actions that the expert's action earns at least
+    as much as (100 %: none earns more)."""
+    import matplotlib.pyplot as plt
+
+    rows = len(maps)
+    cols = len(next(iter(maps.values()))[0])
+    fig, axes = plt.subplots(rows, cols, figsize=(3.1 * cols, 2.8 * rows), squeeze=False)
+    for r, (label, (rewards, experts, expert_rewards)) in enumerate(maps.items()):
+        for c, (reward, expert, expert_reward) in enumerate(zip(rewards, experts, expert_rewards)):
+            ax = axes[r, c]
+            image = ax.imshow(reward, origin="lower", extent=(grid[0], grid[-1], grid[0], grid[-1]),
+                              cmap="viridis", aspect="equal")
+            ax.plot(*expert, "x", color="red", markersize=9, markeredgewidth=2)
+            ax.set_title(f"{states[c]}: expert >= {np.mean(reward <= expert_reward):.0%}", fontsize=8)
+            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
+            ax.tick_params(labelsize=7)
+            if c == 0:
+                ax.set_ylabel(f"{label}\n{ylabel}", fontsize=8)
+            if r == rows - 1:
+                ax.set_xlabel(xlabel, fontsize=8)
+    fig.suptitle(title + " (x: the expert's)", fontsize=10)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
+    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------

@@ -9,7 +9,7 @@ writes runs/flappy/figure.png and runs/flappy/summary.md. docs/flappy.md explain
 How this file runs (its sections are in this order): 1. `main`: the expert's videos, frames
 only (`expert_data`; videos given with --demos are redrawn as this game draws: `redraw`);
 2. `train_models`: Algorithm 1, step 1, theta' from the frames to the bird's next height
-(cached); 3. `runner.run_curves` -> `train_curve` for each (curve, seed)
+(cached); 3. `runs.launch` -> `train_curve` for each (curve, seed)
 -> `train_run`: step 2, DQN on the reward r_t of `ShapedReward` (equations (12), (13));
 4. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the reward
 analysis and series, GAIfO, BCO and the GIF.
@@ -22,7 +22,7 @@ import warnings
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
@@ -36,7 +36,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import runner
+import plots
+import runs
 
 Curve = Literal["bc", "game", "proposed", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
@@ -51,7 +52,7 @@ STATE_ONLY = ("proposed", "contrast", "gaifo", "bco")  # the methods that learn 
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
-    preset: runner.Preset = "default"
+    preset: runs.Preset = "default"
     """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
     README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "flappy"
@@ -109,14 +110,16 @@ class Args:
     """environment steps between greedy evaluations"""
     eval_episodes: int = 10
     """fixed-seed episodes per evaluation"""
-    job: runner.Job = field(default_factory=runner.RunOptions)
-    """how the runs are run (runner.RunOptions): the same flags in every script"""
+    job: Annotated[runs.RunOptions, runs.RUN_FLAGS] = field(default_factory=runs.RunOptions)
+    """how the runs are run (runs.RunOptions): the same flags in every script"""
 
     def __post_init__(self):
-        runner.check_args(self, CURVES)
-        for name in ("n_demos", "model_epochs", "bc_epochs", "train_frequency", "target_update"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        runs.check_run_options(self, CURVES)
+        runs.check_ranges(self, at_least_1=("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos",
+                                            "model_epochs", "bc_epochs", "train_frequency", "target_update"),
+                          positive=("learning_rate",))
+        if not 0 <= self.gamma < 1:
+            raise ValueError("--gamma must be in [0, 1)")
         if self.learning_starts < 0:
             raise ValueError("--learning-starts must be at least 0")
         if not self.sigma > 0 or not self.learning_rate > 0:
@@ -489,10 +492,10 @@ def _yellow(frames):
 def expert_data(args, cache):
     """The demos as gray frames, heights and (if known) actions, cached: {name: list of arrays}."""
     if args.demos:
-        key = "file-" + runner.file_hash(args.demos)
+        key = "file-" + runs.file_hash(args.demos)
     else:
-        key = runner.config_hash("demos", args.n_demos, args.episode_len)
-    path = runner.cached(cache / f"demos80_{key}.npz", lambda: expert_videos(args, cache, key))
+        key = runs.config_hash("demos", args.n_demos, args.episode_len)
+    path = runs.cached(cache / f"demos80_{key}.npz", lambda: expert_videos(args, cache, key))
     return read_cached_videos(path), key
 
 
@@ -585,18 +588,18 @@ class InternalModel(nn.Module):
 def train_models(args, cache, demos, demo_key, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there:
     theta' on all demo videos but the last, which measures its error. Returns {curve: what its reward
-    reads, as runner.Run's fields}; behaviour cloning's is the demos' cache file (each of its runs trains
+    reads, as runs.Run's fields}; behaviour cloning's is the demos' cache file (each of its runs trains
     its policy: train_bc)."""
     demo_file = cache / f"demos80_{demo_key}.npz"  # BC and the state-only peers read the demos themselves
-    inputs = {name: dict(model_file=demo_file) for name in ("bc", "gaifo", "bco")}
+    inputs = {name: dict(demo_file=demo_file) for name in ("bc", "gaifo", "bco")}
     held_out = 1 if len(demos["frames"]) > 1 else 0
     train = slice(0, len(demos["frames"]) - held_out)
     test = slice(-1, None) if held_out else train
     if {"proposed", "contrast"} & needed:
-        key = runner.config_hash("internal_model", demo_key, args.model_epochs)
-        theta = runner.cached(cache / f"internal_model_{key}.pt",
+        key = runs.config_hash("internal_model", demo_key, args.model_epochs)
+        theta = runs.cached(cache / f"internal_model_{key}.pt",
                               lambda: train_theta(args, demos["frames"][train], demos["heights"][train]))
-        e = bird_errors(load_internal_model(theta), demos["frames"][test], demos["heights"][test])
+        e = bird_errors(load_model(theta), demos["frames"][test], demos["heights"][test])
         print(f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % "
               f"{np.quantile(e, 0.9) * HEIGHT:.2f} px (sigma = {args.sigma * HEIGHT:.1f} px)")
         inputs["proposed"] = dict(model_file=theta)
@@ -616,7 +619,7 @@ def train_theta(args, frames, heights, name="internal model", stats=None):
     y = (y - init["mean"]) / init["std"]
     return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs, batch_size=64)
 
-def load_internal_model(path):
+def load_model(path):
     """theta' (or theta_0) from its file (common.model_file)."""
     return common.load_model(path, InternalModel)
 
@@ -690,7 +693,8 @@ def make_env(args, run=None, learnt=None):
     env = gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
     if run is None:
         return env
-    model, reference = runner.reward_models(run, load_internal_model, learnt)
+    model = learnt if learnt is not None else load_model(run.model_file) if run.model_file else None
+    reference = load_model(run.reference_file) if run.reference_file else None
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)
 
@@ -793,7 +797,7 @@ def train_run(args, run, learnt_reward=None):
     """Step 2 of Algorithm 1 for one (reward, seed) run: DQN on the run's reward r_t (make_env), a greedy
     evaluation every eval_every steps. learnt_reward(args, run, device): for a reward that is learnt during
     the run (gaifo_for, Beyond the paper), that reward: the env pays it, each replayed batch is paid anew."""
-    device = runner.pick_device(args.job.device)
+    device = runs.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     learnt = learnt_reward(args, run, device) if learnt_reward else None
@@ -802,7 +806,7 @@ def train_run(args, run, learnt_reward=None):
     q_network, target_network, optimizer = q_networks(args, device)
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
-    log = runner.RunLog(run.out, METRICS, ["td_loss", "q_mean"], env, rb,
+    log = runs.RunLog(run.out, METRICS, ["td_loss", "q_mean"], env, rb,
                         q_network=q_network, target_network=target_network, optimizer=optimizer, rng=rng,
                         **(learnt.modules() if learnt else {}))
 
@@ -821,7 +825,7 @@ def train_run(args, run, learnt_reward=None):
         log.step(reward, info)
         obs = next_obs
         if terminated or truncated:
-            obs, _ = log.reset(env)  # env.reset()
+            obs, _ = log.env_reset(env)  # env.reset()
             rb.start(obs)
 
         if global_step >= max(args.learning_starts, 4 * STACK) and global_step % args.train_frequency == 0:
@@ -893,20 +897,20 @@ def train_curve(args, run):
     """One (reward, seed) run of the figure: behaviour cloning and BCO learn without RL; every other curve
     is train_run's DQN, GAIfO's with its discriminator learnt alongside (both peers: Beyond the paper)."""
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
-        device = runner.pick_device(args.job.device)
-        policy = train_bc(read_cached_videos(run.model_file), args, run.seed).to(device)
+        device = runs.pick_device(args.job.device)
+        policy = train_bc(read_cached_videos(run.demo_file), args, run.seed).to(device)
         score, pipes = evaluate(policy, args, device)
-        return runner.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
+        return runs.log_once(run.out, METRICS, step=0, score=score, pipes=pipes, epsilon=0.0)
     if run.reward == "bco":
         return train_bco(args, run)
     return train_run(args, run, gaifo_for if run.reward == "gaifo" else None)
 
 
 def main(args):
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields); --plot-only: none
+    exp_dir = runs.experiment_dir(args, "flappy.py")  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runs.Run's fields); --plot-only: none
     if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
+        torch.set_num_threads(runs.cpus())
         cache = Path(args.job.run_dir) / "cache" / "flappy"
         demos, demo_key = expert_data(args, cache)
         if "bc" in args.rewards and "actions" not in demos:
@@ -922,11 +926,14 @@ def main(args):
             reward_series(args, {k: v for k, v in run_inputs.items() if k in args.rewards}, exp_dir)
             print(f"wrote {exp_dir / 'reward_series.png'}")
             return
-    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve)
-    if finished is None:
-        return  # submitted to SLURM
+    planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
+    if not runs.launch(args, planned, train_curve, args.exp_name):
+        return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
+    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    if not finished:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
     levels = reference_levels(args)
-    text = runner.plot_and_summarise(
+    text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, levels, f"steps survived (of {args.episode_len})",
         "Flappy Bird: performance of DQN with each reward", lower_is_better=False,
         bounds=(0.0, args.episode_len), compare=("game", STATE_ONLY, levels["never flap"]),
@@ -960,10 +967,10 @@ def train_reference(args, cache, demos, theta_path):
     height found by image processing), statistics and training, on videos of uniformly random
     flapping, as many transitions as theta had. sigma^2 from theta's errors on the held-out video
     (common.contrast_sigma2)."""
-    theta = load_internal_model(theta_path)
+    theta = load_model(theta_path)
     n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
-    key = runner.config_hash("contrast_theta0", args.model_epochs, n_transitions, args.episode_len)
-    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
+    key = runs.config_hash("contrast_theta0", args.model_epochs, n_transitions, args.episode_len)
+    path = runs.cached(cache / f"contrast_theta0_{key}.pt",
                          lambda: train_theta0(args, cache, n_transitions, theta))
     sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
     print(
@@ -975,8 +982,8 @@ def train_reference(args, cache, demos, theta_path):
 
 def train_theta0(args, cache, n_transitions, theta):
     """theta_0 on videos of random flapping (random_videos), with theta's statistics."""
-    random_key = runner.config_hash("random", n_transitions, args.episode_len)
-    path = runner.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
+    random_key = runs.config_hash("random", n_transitions, args.episode_len)
+    path = runs.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
     random_play = read_cached_videos(path)
     stats = dict(mean=float(theta.mean), std=float(theta.std))
     return train_theta(args, random_play["frames"], random_play["heights"], "contrast theta_0", stats)
@@ -998,7 +1005,7 @@ def analyse_rewards(args, demos, run_inputs, exp_dir, seed=30_000):
         sets.append((frames, heights))
     rewards = {}
     if "proposed" in run_inputs:
-        e = [bird_errors(load_internal_model(run_inputs["proposed"]["model_file"]), *s) for s in sets]
+        e = [bird_errors(load_model(run_inputs["proposed"]["model_file"]), *s) for s in sets]
         trained = ", as trained" if args.squared_error else ""
         rewards[f"proposed (13) exp(-e^2 / 2 sigma^2), sigma = {args.sigma}{trained}"] = [
             common.gaussian_reward(v ** 2, args.sigma) for v in e]
@@ -1007,15 +1014,15 @@ def analyse_rewards(args, demos, run_inputs, exp_dir, seed=30_000):
             common.gaussian_reward(v, args.sigma) for v in e]
     if "contrast" in run_inputs:
         contrast = run_inputs["contrast"]
-        e = [bird_errors(load_internal_model(contrast["model_file"]), *s) for s in sets]
-        e0 = [bird_errors(load_internal_model(contrast["reference_file"]), *s) for s in sets]
+        e = [bird_errors(load_model(contrast["model_file"]), *s) for s in sets]
+        e0 = [bird_errors(load_model(contrast["reference_file"]), *s) for s in sets]
         rewards.update(common.contrast_analysis_rows(e, e0, contrast["sigma2"]))
     if not rewards:
         return {}
     setting = (f"The held-out expert video ({n} transitions), and as many transitions of fresh videos of "
                "uniformly random flapping and of never flapping; reward per transition, errors on the bird's "
                "height found in the frames.")
-    return runner.write_reward_analysis(exp_dir, "Flappy Bird", setting, rewards, nothing="never flap")
+    return common.write_reward_analysis(exp_dir, "Flappy Bird", setting, rewards, nothing="never flap")
 
 
 GAP_SHARE = 0.25  # a reward paying this game's expert under this share of what it pays the videos: flagged
@@ -1036,14 +1043,14 @@ def renderer_gap(args, demos, run_inputs, exp_dir, seed=60_000):
         sets[name] = process_videos(play_videos(args, n, seed + 1 + int(p * 10), p), source="this game")[:2]
     rewards = {}
     if "proposed" in run_inputs:
-        model = load_internal_model(run_inputs["proposed"]["model_file"])
+        model = load_model(run_inputs["proposed"]["model_file"])
         rewards["proposed (13), as trained"] = [
             common.gaussian_reward(e ** 2 if args.squared_error else e, args.sigma)
             for e in (bird_errors(model, *v) for v in sets.values())]
     if "contrast" in run_inputs:
         contrast = run_inputs["contrast"]
-        theta = load_internal_model(contrast["model_file"])
-        theta0 = load_internal_model(contrast["reference_file"])
+        theta = load_model(contrast["model_file"])
+        theta0 = load_model(contrast["reference_file"])
         rewards["contrast, as trained"] = [
             common.contrast_reward(bird_errors(theta, *v), bird_errors(theta0, *v), contrast["sigma2"])
             for v in sets.values()]
@@ -1080,7 +1087,7 @@ def reward_series(args, run_inputs, exp_dir, seed=50_000, steps=300):
 
     curves = {}
     if "proposed" in run_inputs:
-        model = load_internal_model(run_inputs["proposed"]["model_file"])
+        model = load_model(run_inputs["proposed"]["model_file"])
         curves[f"{LABELS['proposed']}, as trained"] = ShapedReward(FlappyBirdEnv(), "proposed", args, model)
         if args.squared_error:
             printed = replace(args, squared_error=False)
@@ -1088,7 +1095,7 @@ def reward_series(args, run_inputs, exp_dir, seed=50_000, steps=300):
                 FlappyBirdEnv(), "proposed", printed, model)
     if "contrast" in run_inputs:
         contrast = run_inputs["contrast"]
-        theta, theta0 = (load_internal_model(contrast[k]) for k in ("model_file", "reference_file"))
+        theta, theta0 = (load_model(contrast[k]) for k in ("model_file", "reference_file"))
         curves["contrast, as trained: k(e) - k(e_0)"] = ShapedReward(
             FlappyBirdEnv(), "contrast", args, theta, theta0, sigma2=contrast["sigma2"])
     env = FlappyBirdEnv()
@@ -1146,6 +1153,18 @@ class TransitionNet(nn.Module):
         out = self.net(frames.float() / 255.0)
         return out[:, 0] if out.shape[1] == 1 else out
 
+class Discriminator(TransitionNet):
+    """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition"."""
+
+    def __init__(self):
+        super().__init__(1)
+
+class InverseModel(TransitionNet):
+    """BCO's M(s_t, s_{t+1}) -> the logits of no flap and flap."""
+
+    def __init__(self):
+        super().__init__(2)
+
 def expert_transitions(demos):
     """Every transition of the demo videos, as D and M read them (transition)."""
     return torch.cat([transition(stack(f)[:-1], stack(f)[1:]) for f in demos["frames"]])
@@ -1153,8 +1172,8 @@ def expert_transitions(demos):
 
 def gaifo_for(args, run, device):
     """GAIfO's reward for train_run (common.GAIfO): this D and the transitions of the run's demo videos."""
-    expert = expert_transitions(read_cached_videos(run.model_file)).to(device)
-    return common.GAIfO(TransitionNet(1).to(device), (expert,), args.gaifo_gp)
+    expert = expert_transitions(read_cached_videos(run.demo_file)).to(device)
+    return common.GAIfO(Discriminator().to(device), (expert,), args.gaifo_gp)
 
 
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 32 kB each) for M
@@ -1166,16 +1185,16 @@ def train_bco(args, run):
     policy (the BC classifier) is cloned from them and evaluated; the next eval_every steps are its own
     play, its action drawn from its softmax. The networks go on from their last fit: bc_epochs epochs the
     first time, 2 after. total_timesteps counts the steps played."""
-    device = runner.pick_device(args.job.device)
+    device = runs.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    expert = expert_transitions(read_cached_videos(run.model_file))
-    inverse = TransitionNet(2)
+    expert = expert_transitions(read_cached_videos(run.demo_file))
+    inverse = InverseModel()
     policy = QNetwork()
     env = make_env(args)
     obs, _ = env.reset(seed=run.seed)
     own = deque(maxlen=BCO_MEMORY)  # (transition, action)
-    log = runner.MetricsLog(run.out, METRICS)
+    log = runs.MetricsLog(run.out, METRICS)
     for step in range(args.total_timesteps):
         if step < args.eval_every:  # before the first fit: uniformly random flapping
             action = int(rng.integers(2))
@@ -1200,7 +1219,7 @@ def train_bco(args, run):
             score, pipes = evaluate(policy.to(device), args, device)
             policy.cpu()
             log.log(step=step + 1, score=score, pipes=pipes)
-            runner.report_progress((step + 1) % args.eval_every or args.eval_every)
+            runs.report_progress((step + 1) % args.eval_every or args.eval_every)
     if args.job.gif:
         save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
     log.finish()
@@ -1220,9 +1239,11 @@ def save_gif(policy, args, device, path):
             frames.append(env.render()[::2, ::2])
         if crashed:
             break
-    runner.save_gif(path, frames, env.metadata["render_fps"] / 2)
+    common.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main, PRESETS)
+    args = runs.cli(Args, PRESETS, __doc__)
+    with runs.one_line_errors(args):  # a bad file, a full disk or Ctrl-C: one line, not a traceback
+        main(args)

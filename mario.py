@@ -10,20 +10,23 @@ comes from gym-super-mario-bros (Python 3.13 or newer). docs/mario.md explains t
 
 How this file runs (its sections are in this order): 1. `main` -> `prepare_reward`: the
 expert videos, frames only (`expert_data`); Algorithm 1, step 1, theta' (`train_internal_model`)
-and zeta from standing still; 2. `runner.run_curves` -> `train_curve` for each (curve, seed)
+and zeta from standing still; 2. `runs.launch` -> `train_curve` for each (curve, seed)
 -> `train_run`: step 2, Hogwild A3C, its workers paid by `rollout_rewards` (equations
 (15)-(17)); 3. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the
 reward analysis, GAIfO, BCO and the GIF.
 """
 
 import json
+import multiprocessing as mp
 import os
+import signal
 import sys
 import time
+import traceback
 from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
@@ -37,7 +40,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import runner
+import plots
+import runs
 
 
 Curve = Literal["position", "score", "curiosity", "proposed", "contrast", "gaifo", "bco"]
@@ -50,7 +54,7 @@ STATE_ONLY = ("proposed", "contrast", "gaifo", "bco")  # the methods that learn 
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
-    preset: runner.Preset = "default"
+    preset: runs.Preset = "default"
     """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
     README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "mario"
@@ -103,19 +107,21 @@ class Args:
     # evaluation
     eval_every: int = 4_000
     """agent steps between greedy evaluations of the shared model (a separate process)"""
-    job: runner.Job = field(default_factory=runner.RunOptions)
-    """how the runs are run (runner.RunOptions): the same flags in every script"""
+    job: Annotated[runs.RunOptions, runs.RUN_FLAGS] = field(default_factory=runs.RunOptions)
+    """how the runs are run (runs.RunOptions): the same flags in every script"""
+    not_in_config: ClassVar = ("random_episodes",)  # theta_0's data: not in a run's config.json (runs.settings)
+    job_in_config: ClassVar = ("workers",)  # in it: A3C's worker processes change a run's result
 
     def __post_init__(self):
         if self.job.launcher == "slurm" and self.job.slurm.cpus:  # a job's CPUs are its run's A3C workers
             self.job.workers = self.job.slurm.cpus
-        runner.check_args(self, CURVES)
-        at_least = dict.fromkeys(("action_repeat", "n_videos", "search_budget", "demo_skip", "model_filters",
-                                  "model_epochs", "random_episodes", "rollout_len"), 1)
-        at_zero = dict.fromkeys(("learning_rate", "entropy_coef", "icm_eta", "icm_loss_scale", "gaifo_gp"), 0)
-        for name, low in dict(at_least, **at_zero).items():
-            if getattr(self, name) < low:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least {low}")
+        runs.check_run_options(self, CURVES)
+        runs.check_ranges(self, at_least_1=("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
+                                            "model_filters", "model_epochs", "random_episodes", "rollout_len"),
+                          positive=("learning_rate",),
+                          at_least_0=("entropy_coef", "icm_eta", "icm_loss_scale", "gaifo_gp"))
+        if not 0 <= self.gamma < 1:
+            raise ValueError("--gamma must be in [0, 1)")
         if not 0 <= self.icm_beta <= 1:
             raise ValueError("--icm-beta must be in [0, 1]")
 
@@ -134,8 +140,6 @@ PRESETS = {
     # the paper's budget: for a bigger machine, with --workers 16 (docs/mario.md, "Speed, budget")
     "paper": dict(total_timesteps=3_000_000, eval_every=100_000),
 }
-NOT_IN_CONFIG = {"random_episodes"}  # theta_0's data: not in a run's config.json (runner.settings)
-JOB_IN_CONFIG = {"workers"}  # in it: A3C's worker processes change a run's result
 
 
 # ---------------------------------------------------------------------------
@@ -330,12 +334,12 @@ def expert_data(args, cache):
             if (video == video[:1]).all():  # an all-black video, a still picture
                 raise common.DemoError(f"{args.demos}: video {k}: its frames are all the same: is it a Super "
                                        "Mario Bros. video?")
-        key = "file-" + runner.file_hash(args.demos)
+        key = "file-" + runs.file_hash(args.demos)
         report = []
         path = args.demos
     else:
         key = videos_key(args)
-        path = runner.cached(cache / f"expert_videos_{key}.npz", lambda: expert_videos(args))
+        path = runs.cached(cache / f"expert_videos_{key}.npz", lambda: expert_videos(args))
         videos = common.load_videos(path)
         with np.load(path, allow_pickle=False) as data:
             report = json.loads(str(data["report"]))
@@ -349,7 +353,7 @@ def expert_data(args, cache):
 
 def videos_key(args):
     """The generated videos' cache key: what they are made with."""
-    return runner.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
+    return runs.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
                               args.episode_len, "with report")
 
 
@@ -408,13 +412,13 @@ def train_theta(args, episodes, name):
 
 def train_internal_model(args, cache, demos, demo_key):
     """theta' (or loaded from the cache), on every video but the last, which measures its error."""
-    key = runner.config_hash("internal_model", demo_key, args.demo_skip, args.model_filters,
+    key = runs.config_hash("internal_model", demo_key, args.demo_skip, args.model_filters,
                              args.model_epochs)
     train = demos[:-1] if len(demos) > 1 else demos
-    return runner.cached(cache / f"internal_model_{key}.pt",
+    return runs.cached(cache / f"internal_model_{key}.pt",
                          lambda: train_theta(args, train, "internal model"))
 
-def load_internal_model(path):
+def load_model(path):
     """theta' (or theta_0) from its file (common.model_file); one line if it does not read."""
     try:
         return common.load_model(path, InternalModel)
@@ -482,7 +486,8 @@ def rollout_reward_model(args, run, nets, expert, device):
     contrast: theta_0 and sigma^2), GAIfO's shared D with an Adam whose state is shared too (Hogwild),
     or None (the game's rewards, curiosity)."""
     if run.reward in ("proposed", "contrast"):
-        model, reference = runner.reward_models(run, lambda path: load_internal_model(path).to(device))
+        model = load_model(run.model_file).to(device)
+        reference = load_model(run.reference_file).to(device) if run.reference_file else None
         return VideoReward(run.reward, model, reference, **run.constants(), bfloat16=args.job.fast)
     if run.reward == "gaifo":
         d, d_state = nets["d"]
@@ -577,7 +582,7 @@ def a3c_worker(rank, args, run, nets, expert, counter, stats, stop):
     local = ActorCritic(run.reward == "curiosity")
     shared, adam_state = nets["model"]
     optimizer = shared_adam(shared, adam_state, args.learning_rate)
-    reward_model = rollout_reward_model(args, run, nets, expert, runner.pick_device(args.job.device))
+    reward_model = rollout_reward_model(args, run, nets, expert, runs.pick_device(args.job.device))
     rng = np.random.default_rng(run.seed * 1000 + rank)  # the expert transitions D is shown
     obs, info = env.reset()
     hc = None
@@ -647,20 +652,47 @@ def greedy_episode(env, ac, stuck_limit=200, frames=None):
 
 def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
     """A3C's test(): each time the workers pass eval-every steps, a greedy episode of a snapshot of the
-    shared policy, its row in metrics.csv and a checkpoint (runner.Evaluations). `resumed`: (step, values)
-    of the checkpoint the run resumes from, or None."""
+    shared policy; its row in metrics.csv, with the interval's mean reward and losses a step (the workers'
+    `stats`); and a checkpoint of the snapshot, nets and Adams, to resume from (Hogwild is not
+    deterministic: a resumed run goes on from a snapshot). `resumed`: (step, values) of that checkpoint,
+    or None."""
     env = make_env(args)
     local = {"model": ActorCritic(run.reward == "curiosity")}  # the shared nets' copies, to snapshot into
     if "d" in nets:
-        local["d"] = TransitionNet(1)
-    evaluations = runner.Evaluations(args, run.out, EVALUATIONS, counter, stats, STATS, resumed)
-    for step in evaluations.steps():
-        if not evaluations.wait_for(step, stop):
+        local["d"] = Discriminator()
+    first_step, saved = resumed or (-1, {"seconds": 0.0})
+    log = runs.MetricsLog(run.out, EVALUATIONS, timing=("seconds", "sps"),
+                          resume_step=first_step if resumed else None)
+    start = time.time() - saved["seconds"]
+    last_step = counter.value
+    last_time = time.time()
+    every = sorted(set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps})
+    for step in [s for s in every if s > first_step]:
+        while counter.value < step and not stop.is_set():
+            time.sleep(0.05)
+        if counter.value < step:
             return  # stopped: the rows so far and the last checkpoint stay
-        evaluations.snapshot(local, nets)  # local["model"]: the shared policy now
+        snapshot_step = counter.value  # the shared nets, their Adams' states and the interval's sums now
+        now = time.time()
+        adam = {}
+        for name, (net, state) in nets.items():
+            local[name].load_state_dict(net.state_dict())
+            adam[name] = [{k: v.clone() for k, v in s.items()} for s in state]
+        with stats.get_lock():
+            sums = dict(zip(STATS, stats[:]))
+            stats[:] = [0.0] * len(STATS)
+        steps = sums.pop("steps") or float("nan")
+        means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
         x, flag = greedy_episode(env, local["model"])
-        evaluations.log(step, score=float(x), flag=int(flag))
-    evaluations.finish()
+        seconds = now - start
+        sps = (snapshot_step - last_step) / max(now - last_time, 1e-9)
+        log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot_step, **means,
+                seconds=round(seconds, 1), sps=sps)
+        if step < args.total_timesteps:
+            runs.save_checkpoint(run.out, step, local, {}, adam=adam, counter=snapshot_step, seconds=seconds)
+        last_step = snapshot_step
+        last_time = now
+    log.finish()
     env.close()
 
 
@@ -676,29 +708,83 @@ def a3c_context():
     return ctx
 
 
+def in_child(name, errors, stop, fn, *args):
+    """fn(*args) in an A3C process: Ctrl-C is the parent's, which stops it through `stop`; an error goes to
+    `errors` with its traceback, and sets `stop` for the others."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        runs.init_worker()
+        # a fork server lives while any process holds its "alive" pipe, and each child gets one: closed, the
+        # server ends with the script and this process with the server (multiprocessing has no public call)
+        server = getattr(getattr(mp, "forkserver", None), "_forkserver", None)
+        if getattr(server, "_forkserver_alive_fd", None) is not None:
+            os.close(server._forkserver_alive_fd)
+            server._forkserver_alive_fd = None
+        fn(*args)
+    except BaseException:
+        errors.put(f"{name}: {traceback.format_exc()}")
+        stop.set()
+
+
 def train_run(args, run):
     """Step 2 of Algorithm 1 for one (reward, seed) run: Hogwild A3C, `workers` processes (a3c_worker) that
-    share one actor-critic and its Adam, and the evaluator (a3c_evaluator). Ctrl-C or an error in any of
-    them stops them all (runner.run_processes); the evaluated rows stay on disk."""
+    share one actor-critic and its Adam, and the evaluator (a3c_evaluator), started and joined as
+    minimalRL's are. An error in any of them, one killed, or Ctrl-C stops them all, in one line; the
+    evaluated rows stay on disk."""
     ctx = a3c_context()
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()
     nets = {"model": (shared, shared_adam_state(shared))}  # name -> (net, its Adam's state), all shared
     expert = None
     if run.reward == "gaifo":  # GAIfO's D (Beyond the paper) is shared as the model is, and what it reads
-        d = TransitionNet(1).share_memory()
+        d = Discriminator().share_memory()
         nets["d"] = (d, shared_adam_state(d))
         expert = expert_transitions(args).share_memory_()
     counter = ctx.Value("l", 0)
     # a stopped run resumes from the shared nets and Adams of its last evaluation (docs/engineering.md,
     # "Resume"); the workers' emulators start the level again
-    resumed = runner.resume_shared(run.out, nets, counter)
+    resumed = runs.load_checkpoint(run.out, {name: net for name, (net, _) in nets.items()}, {})
+    if resumed:
+        for name, (_, state) in nets.items():
+            for s, saved in zip(state, resumed[1]["adam"][name]):
+                for k, v in saved.items():
+                    s[k].copy_(v)
+        counter.value = resumed[1]["counter"]
     stats = ctx.Array("d", len(STATS))
     stop = ctx.Event()
+    errors = ctx.Queue()
     jobs = {f"worker {rank}": (a3c_worker, rank, args, run, nets, expert, counter, stats, stop)
             for rank in range(args.job.workers)}
     jobs["evaluator"] = (a3c_evaluator, args, run, nets, counter, stats, stop, resumed)
-    runner.run_processes(ctx, jobs, stop, f"{run.reward} seed {run.seed}", counter, args.total_timesteps)
+    runs.one_blas_thread_per_child()
+    processes = [ctx.Process(target=in_child, args=(name, errors, stop, *job), daemon=True)
+                 for name, job in jobs.items()]
+    for p in processes:
+        p.start()
+    name = f"{run.reward} seed {run.seed}"
+    seen = 0
+    try:  # minimalRL's `for p in processes: p.join()`, watching them and the progress bar the while
+        while True:
+            running = any(p.is_alive() for p in processes)  # then one more look at errors and exit codes
+            time.sleep(0.2)
+            runs.report_progress(min(counter.value, args.total_timesteps) - seen)
+            seen = min(counter.value, args.total_timesteps)
+            if not errors.empty():
+                raise RuntimeError(f"{name}: {errors.get()}")
+            died = [p.exitcode for p in processes if p.exitcode not in (None, 0)]  # killed: it said nothing
+            if died:  # the others would wait for it for good (the evaluator, for steps that never come)
+                raise SystemExit(f"error: {name}: an A3C process died (exit code {died[0]}: killed, or out of "
+                                 "memory?); finished runs are kept, the same command resumes this one from its "
+                                 "last checkpoint")
+            if not running:
+                break
+    finally:
+        stop.set()
+        for p in processes:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+                p.join()
     if args.job.gif:
         save_gif(shared, args, Path(run.out) / "policy.gif")
 
@@ -713,7 +799,7 @@ def prepare_reward(args, cache, exp_dir):
     Without a curve that reads theta' (proposed, contrast), neither it nor the analysis is made: GAIfO and
     BCO read the videos alone."""
     demos, demo_key, report, demo_file = expert_data(args, cache)
-    inputs = {name: dict(model_file=demo_file) for name in ("gaifo", "bco")}  # the videos, for config.json
+    inputs = {name: dict(demo_file=demo_file) for name in ("gaifo", "bco")}  # the videos, for config.json
     if not {"proposed", "contrast"} & set(args.rewards) and not args.job.plot_reward:
         return inputs, report
     path = train_internal_model(args, cache, demos, demo_key)
@@ -722,12 +808,12 @@ def prepare_reward(args, cache, exp_dir):
     analysis = exp_dir / "reward_analysis.json"
     results = json.loads(analysis.read_text()) if analysis.exists() else {}
     if results.get("models") != names or args.job.plot_reward:
-        device = runner.pick_device(args.job.device)
-        model = load_internal_model(path).to(device)
-        theta0 = load_internal_model(reference).to(device) if reference else None
+        device = runs.pick_device(args.job.device)
+        model = load_model(path).to(device)
+        theta0 = load_model(reference).to(device) if reference else None
         picture = exp_dir / "reward_series.png"
         this_game = this_games_expert(args, cache) if args.demos else None  # videos from elsewhere: the gap
-        results = dict(analyse_reward(args, model, demos, theta0, picture, this_game), models=names)
+        results = dict(analyse_rewards(args, model, demos, theta0, picture, this_game), models=names)
         print(write_analysis(exp_dir, args, report, results, sum(len(d) - 1 for d in demos[:-1])))
         if this_game is not None:
             write_renderer_gap(exp_dir, args, results["renderer_gap"])
@@ -748,21 +834,24 @@ def train_curve(args, run):
 def main(args):
     if not args.job.plot_only:
         require_mario()  # on an older Python: one line, before anything is written
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields)
+    exp_dir = runs.experiment_dir(args, "mario.py")  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runs.Run's fields)
     if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
+        torch.set_num_threads(runs.cpus())
         run_inputs, report = prepare_reward(args, Path(args.job.run_dir) / "cache" / "mario", exp_dir)
         if args.job.plot_reward:
             print(f"wrote {exp_dir / 'reward_series.png'}")
             return
         common.atomic_write(exp_dir / "videos.json", lambda tmp: Path(tmp).write_text(json.dumps(report)))
-    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve, one_at_a_time=True)
-    if finished is None:
-        return  # submitted to SLURM
+    planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
+    if not runs.launch(args, planned, train_curve, args.exp_name, one_at_a_time=True):
+        return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
+    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    if not finished:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
     videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
     levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
-    text = runner.plot_and_summarise(
+    text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, levels, "x position reached",
         "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
         bounds=(0.0, np.inf), compare=("position", STATE_ONLY, START_X),
@@ -788,16 +877,16 @@ def train_reference(args, cache, demos):
     """theta_0 of the contrast curve: theta's 3D-CNN, input, target (the next frame) and training,
     on random play from the start, as many transitions as theta had."""
     n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
-    key = runner.config_hash("contrast_theta0", args.model_filters, args.model_epochs, n_transitions,
+    key = runs.config_hash("contrast_theta0", args.model_filters, args.model_epochs, n_transitions,
                              args.action_repeat, args.episode_len, args.demo_skip)
-    return runner.cached(cache / f"contrast_theta0_{key}.pt",
+    return runs.cached(cache / f"contrast_theta0_{key}.pt",
                          lambda: train_theta0(args, cache, n_transitions))
 
 def train_theta0(args, cache, n_transitions):
     """theta_0 on frames of random play (random_play_frames, cached like the videos)."""
-    key = runner.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
+    key = runs.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
                              args.demo_skip)
-    path = runner.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
+    path = runs.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
     frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
     episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
     return train_theta(args, episodes, "contrast theta_0")
@@ -839,7 +928,7 @@ def errors_of(model, transitions):
     return np.concatenate([prediction_error(model, obs[i:i + 256], next_frames[i:i + 256])
                            for i in range(0, len(obs), 256)])
 
-def analyse_reward(args, model, demos, reference=None, picture=None, this_game=None):
+def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=None):
     """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
     so that standing still earns nothing; then the rewards on held-out expert transitions, random
     play and 300 steps of standing still. With theta_0 (`reference`), the contrast reward too, its
@@ -992,7 +1081,7 @@ def this_games_expert(args, cache):
     path = cache / f"expert_videos_{videos_key(args)}.npz"
     if not path.exists():
         one = replace(args, n_videos=1)
-        path = runner.cached(cache / f"expert_videos_{videos_key(one)}.npz", lambda: expert_videos(one))
+        path = runs.cached(cache / f"expert_videos_{videos_key(one)}.npz", lambda: expert_videos(one))
     return np.stack([common.gray_resize(f, OBS_SIZE) for f in common.load_videos(path)[-1]])
 
 
@@ -1066,6 +1155,18 @@ class TransitionNet(nn.Module):
         out = self.net(frames.float() / 255.0)
         return out[:, 0] if out.shape[1] == 1 else out
 
+class Discriminator(TransitionNet):
+    """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition"."""
+
+    def __init__(self):
+        super().__init__(1)
+
+class InverseModel(TransitionNet):
+    """BCO's M(s_t, s_{t+1}) -> the logits of the 14 actions."""
+
+    def __init__(self):
+        super().__init__(len(ACTIONS))
+
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 8.8 kB each) for M
 
 
@@ -1076,7 +1177,7 @@ def train_bco(args, run):
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     expert = expert_transitions(args)
-    inverse = TransitionNet(len(ACTIONS))
+    inverse = InverseModel()
     policy = TransitionNet(len(ACTIONS), channels=STACK)
 
     def player(obs, hc):  # the policy, called as ActorCritic is (no LSTM)
@@ -1085,7 +1186,7 @@ def train_bco(args, run):
     env = make_env(args)
     obs, _ = env.reset()
     own = deque(maxlen=BCO_MEMORY)  # (transition, action)
-    log = runner.MetricsLog(run.out, ["step", "score", "flag"])
+    log = runs.MetricsLog(run.out, ["step", "score", "flag"])
     evaluations = set(range(0, args.total_timesteps, args.eval_every)) | {args.total_timesteps}
     for step in range(args.total_timesteps + 1):
         if step in evaluations:
@@ -1113,7 +1214,7 @@ def train_bco(args, run):
         next_obs, _, terminated, truncated, _ = env.step(action)
         own.append((transition(np.stack([obs, next_obs]))[0], action))
         obs = env.reset()[0] if terminated or truncated else next_obs
-        runner.report_progress(1)
+        runs.report_progress(1)
     env.close()
     if args.job.gif:
         save_gif(player, args, Path(run.out) / "policy.gif")
@@ -1128,9 +1229,11 @@ def save_gif(ac, args, path, seconds=60):
     greedy_episode(env, ac, frames=frames)
     env.close()
     fps = 60 / args.action_repeat
-    runner.save_gif(path, frames[:int(seconds * fps)], fps)
+    common.save_gif(path, frames[:int(seconds * fps)], fps)
 
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main, PRESETS)
+    args = runs.cli(Args, PRESETS, __doc__)
+    with runs.one_line_errors(args):  # a bad file, a full disk or Ctrl-C: one line, not a traceback
+        main(args)

@@ -8,7 +8,7 @@ records your own demonstrations with the mouse. docs/mover.md explains the curve
 
 How this file runs (its sections are in this order): 1. `main`: the demonstrator's
 state-only demonstrations (`expert_data`); 2. `train_models`: Algorithm 1, step 1, theta
-and theta' (cached) and each one's sigma; 3. `runner.run_curves` -> `train_curve` for each
+and theta' (cached) and each one's sigma; 3. `runs.launch` -> `train_curve` for each
 (curve, seed) -> `train_run`: step 2, DDPG on the reward r_t of `ShapedReward` (equations
 (9)-(11)); 4. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the
 reward analysis and maps, GAIfO, BCO and the GIF.
@@ -20,7 +20,7 @@ import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
@@ -35,7 +35,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import runner
+import plots
+import runs
 
 Curve = Literal["dense", "proposed", "proposed_pos", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
@@ -55,7 +56,7 @@ STATE_ONLY = ("proposed", "proposed_pos", "contrast", "gaifo", "bco")  # learn f
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
-    preset: runner.Preset = "default"
+    preset: runs.Preset = "default"
     """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
     README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "mover"
@@ -113,14 +114,19 @@ class Args:
     """environment steps between greedy evaluations"""
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
-    job: runner.Job = field(default_factory=runner.RunOptions)
-    """how the runs are run (runner.RunOptions): the same flags in every script"""
+    job: Annotated[runs.RunOptions, runs.RUN_FLAGS] = field(default_factory=runs.RunOptions)
+    """how the runs are run (runs.RunOptions): the same flags in every script"""
+    not_in_config: ClassVar = ("record_demos",)  # not in a run's config.json either (runs.settings)
 
     def __post_init__(self):
-        runner.check_args(self, CURVES)
-        for name in ("n_demos", "model_window", "model_epochs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        runs.check_run_options(self, CURVES)
+        runs.check_ranges(self, at_least_1=("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos",
+                                            "model_window", "model_epochs"),
+                          positive=("actor_lr", "critic_lr", "tau"), at_least_0=("ou_theta", "ou_sigma"))
+        if self.tau > 1:
+            raise ValueError("--tau must be at most 1 (the fraction of the way to the network each update)")
+        if not 0 <= self.gamma < 1:
+            raise ValueError("--gamma must be in [0, 1)")
         if not 0 < self.sigma_quantile < 1:
             raise ValueError("--sigma-quantile must be in (0, 1)")
 
@@ -133,9 +139,6 @@ PRESETS = {
     "default": {},
     "paper": dict(model_input="history"),  # the paper's input; its sigmas belong to its units (docs/mover.md)
 }
-
-NOT_IN_CONFIG = {"record_demos"}  # not in a run's config.json either (runner.settings)
-
 
 # ---------------------------------------------------------------------------
 # Environment: a point agent in a walled arena, a target and a circular obstacle (pymunk)
@@ -466,9 +469,9 @@ def expert_data(args, cache):
     """Generated (or --demos) expert states, their cache key and their file."""
     if args.demos:
         states = common.load_demos(args.demos, "states", dim=12)
-        return states, "file-" + runner.file_hash(args.demos), args.demos
-    key = runner.config_hash("demos", args.n_demos, args.episode_len)
-    path = runner.cached(cache / f"demos_{key}.npz", lambda: expert_demos(args))
+        return states, "file-" + runs.file_hash(args.demos), args.demos
+    key = runs.config_hash("demos", args.n_demos, args.episode_len)
+    path = runs.cached(cache / f"demos_{key}.npz", lambda: expert_demos(args))
     return common.load_demos(path, "states", dim=12), key, str(path)
 
 
@@ -482,7 +485,7 @@ def expert_demos(args):
 
 def train_models(args, cache, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
-    Returns {curve: what its runs read, as runner.Run's fields}: theta's (theta''s) file and sigma of
+    Returns {curve: what its runs read, as runs.Run's fields}: theta's (theta''s) file and sigma of
     the Gaussian, from held-out expert errors; the contrast curve's theta, theta_0 and sigma^2."""
     episodes, demo_key, demo_file = expert_data(args, cache)
     held_out = max(1, len(episodes) // 10)  # the last 10 % pick sigma and are not trained on
@@ -491,14 +494,14 @@ def train_models(args, cache, needed):
     inputs = {}
     names = needed & {"proposed", "proposed_pos"} | ({"proposed"} if "contrast" in needed else set())
     for name in sorted(names):
-        key = runner.config_hash(name, demo_key, args.model_epochs, args.model_input, args.model_window)
-        file = runner.cached(cache / f"{name}_{key}.pt", lambda: train_theta(args, train, name))
+        key = runs.config_hash(name, demo_key, args.model_epochs, args.model_input, args.model_window)
+        file = runs.cached(cache / f"{name}_{key}.pt", lambda: train_theta(args, train, name))
         inputs[name] = dict(model_file=file, sigma=held_out_sigma(args, load_model(file), test, name))
     if "contrast" in needed:
         inputs["contrast"] = train_reference(args, cache, inputs["proposed"]["model_file"], train, test)
     for name in ("gaifo", "bco"):  # the state-only peers (Beyond the paper) read the expert states in RL
         if name in needed:
-            inputs[name] = dict(model_file=demo_file)
+            inputs[name] = dict(demo_file=demo_file)
     return inputs
 
 
@@ -527,8 +530,8 @@ def held_out_sigma(args, model, test, name):
 
 def load_model(path, fast=False):
     """An internal model from its file (common.model_file); fast: for a reward's one window a step,
-    ATen's LSTM kernel (runner.native_lstm_forward)."""
-    return runner.native_lstm_forward(common.load_model(path, InternalModel), fast)
+    ATen's LSTM kernel (runs.native_lstm_forward)."""
+    return runs.native_lstm_forward(common.load_model(path, InternalModel), fast)
 
 
 # ---------------------------------------------------------------------------
@@ -595,7 +598,8 @@ def make_env(args, run=None, learnt=None):
     env = gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    model, reference = runner.reward_models(run, functools.partial(load_model, fast=args.job.fast), learnt)
+    model = learnt if learnt is not None else load_model(run.model_file, args.job.fast) if run.model_file else None
+    reference = load_model(run.reference_file, args.job.fast) if run.reference_file else None
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)
 
@@ -676,7 +680,7 @@ def train_run(args, run, learnt_reward=None):
     """Step 2 of Algorithm 1 for one (reward, seed) run: DDPG on the run's reward r_t (make_env), a greedy
     evaluation every eval_every steps. learnt_reward(args, run, device): for a reward that is learnt during
     the run (gaifo_for, Beyond the paper), that reward: the env pays it, each replayed batch is paid anew."""
-    device = runner.pick_device(args.job.device)
+    device = runs.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     learnt = learnt_reward(args, run, device) if learnt_reward else None
@@ -696,7 +700,7 @@ def train_run(args, run, learnt_reward=None):
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
-    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
+    log = runs.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
                         actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
                         actor_target=actor_target, critic_target=critic_target, rng=rng,
                         **(learnt.modules() if learnt else {}))
@@ -716,7 +720,7 @@ def train_run(args, run, learnt_reward=None):
         log.step(reward, info)
         obs = next_obs
         if terminated or truncated:
-            obs, _ = log.reset(env)  # env.reset()
+            obs, _ = log.env_reset(env)  # env.reset()
             noise.reset()
 
         if global_step >= args.learning_starts:
@@ -805,20 +809,23 @@ def train_curve(args, run):
 def main(args):
     if args.record_demos:
         return DemoRecorder(args.record_demos, args).run()
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields); --plot-only: none
+    exp_dir = runs.experiment_dir(args, "mover.py")  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runs.Run's fields); --plot-only: none
     if not args.job.plot_only:
-        torch.set_num_threads(runner.cpus())
+        torch.set_num_threads(runs.cpus())
         run_inputs = train_models(args, Path(args.job.run_dir) / "cache" / "mover", set(args.rewards))
         analyse_rewards(args, run_inputs, exp_dir)
         if args.job.plot_reward:
             reward_maps(args, run_inputs, exp_dir)
             print(f"wrote {exp_dir / 'reward_maps.png'}")
             return
-    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve)
-    if finished is None:
-        return  # submitted to SLURM
-    text = runner.plot_and_summarise(
+    planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
+    if not runs.launch(args, planned, train_curve, args.exp_name):
+        return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
+    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    if not finished:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
+    text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
         "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
         compare=("dense", STATE_ONLY, 0.0),  # doing nothing never reaches the target
@@ -837,10 +844,10 @@ def train_reference(args, cache, theta_path, train, test):
     """theta_0 of the contrast curve (train_theta0), and sigma^2 from theta's errors on the held-out expert
     episodes (common.contrast_sigma2)."""
     n_transitions = sum(len(e) - 1 for e in train)
-    key = runner.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs,
+    key = runs.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs,
                              args.model_input, args.model_window)
     theta = load_model(theta_path)
-    path = runner.cached(cache / f"contrast_theta0_{key}.pt",
+    path = runs.cached(cache / f"contrast_theta0_{key}.pt",
                          lambda: train_theta0(args, cache, n_transitions, theta))
     x, y = model_windows(args, test)
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
@@ -854,8 +861,8 @@ def train_reference(args, cache, theta_path, train, test):
 def train_theta0(args, cache, n_transitions, theta):
     """theta_0: theta's network, input, target (the next state), statistics and training, on uniformly
     random position commands, as many transitions as theta had (cached like the demos)."""
-    random_key = runner.config_hash("random", n_transitions, args.episode_len)
-    path = runner.cached(cache / f"random_states_{random_key}.npz",
+    random_key = runs.config_hash("random", n_transitions, args.episode_len)
+    path = runs.cached(cache / f"random_states_{random_key}.npz",
                          lambda: random_states(args, n_transitions))
     episodes = common.load_demos(path, "states", dim=12)
     common.seed_everything(0)
@@ -911,7 +918,7 @@ def analyse_rewards(args, run_inputs, exp_dir, episodes=60, seed=30_000):
     setting = (f"Model input: {args.model_input}; {episodes} fresh episodes each of the demonstrator, "
                "uniformly random commands and doing nothing (the command is the agent's own position); "
                "reward per transition.")
-    return runner.write_reward_analysis(exp_dir, "Mover", setting, rewards, nothing="doing nothing")
+    return common.write_reward_analysis(exp_dir, "Mover", setting, rewards, nothing="doing nothing")
 
 
 def reward_maps(args, run_inputs, exp_dir, points=((0, 10), (1, 10), (2, 30)), seed=30_000, n=21):
@@ -949,7 +956,7 @@ def reward_maps(args, run_inputs, exp_dir, points=((0, 10), (1, 10), (2, 30)), s
             expert_rewards[i] = env.branch().step(experts[i])[1]
         maps[label] = (rewards, experts, expert_rewards)
     titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
-    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
+    common.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "command x", "command y",
                             "Mover: the reward of every position command in states of fresh demonstrator "
                             "episodes")
     return maps
@@ -973,7 +980,7 @@ class Discriminator(nn.Module):
 
 def gaifo_for(args, run, device):
     """GAIfO's reward for train_run (common.GAIfO): this D and the expert's transitions (s_t, s_{t+1})."""
-    expert_states = common.load_demos(run.model_file, "states", dim=12)
+    expert_states = common.load_demos(run.demo_file, "states", dim=12)
     obs = np.concatenate([s[:-1] for s in expert_states])
     next_obs = np.concatenate([s[1:] for s in expert_states])
     d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
@@ -1006,7 +1013,7 @@ def train_bco(args, run):
     networks go on from their last fit, model_epochs epochs each. total_timesteps counts the steps played."""
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    expert = common.load_demos(run.model_file, "states", dim=12)
+    expert = common.load_demos(run.demo_file, "states", dim=12)
     expert_obs = np.concatenate([s[:-1] for s in expert])
     expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
     inverse = InverseModel(expert_obs.mean(0), expert_obs.std(0) + 1e-6)
@@ -1015,7 +1022,7 @@ def train_bco(args, run):
     obs, _ = env.reset(seed=run.seed)
     pairs = []
     actions = []
-    log = runner.MetricsLog(run.out, METRICS)
+    log = runs.MetricsLog(run.out, METRICS)
     for step in range(args.total_timesteps):
         if step < args.eval_every:  # before the first fit: uniformly random commands
             action = rng.uniform(-1, 1, 2).astype(np.float32)
@@ -1035,7 +1042,7 @@ def train_bco(args, run):
             common.fit(policy, expert_obs, labels, args.model_epochs, seed=step, desc="BCO policy")
             score, steps, collisions = evaluate(policy, args, "cpu")
             log.log(step=step + 1, score=score, steps_to_target=steps, collisions=collisions)
-            runner.report_progress((step + 1) % args.eval_every or args.eval_every)
+            runs.report_progress((step + 1) % args.eval_every or args.eval_every)
     if args.job.gif:
         save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
     log.finish()
@@ -1057,9 +1064,11 @@ def save_gif(actor, args, device, path, episodes=3):
             frames.append(env.render(path=path_so_far))
             if done:
                 break
-    runner.save_gif(path, frames, env.metadata["render_fps"])
+    common.save_gif(path, frames, env.metadata["render_fps"])
 
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main, PRESETS)
+    args = runs.cli(Args, PRESETS, __doc__)
+    with runs.one_line_errors(args):  # a bad file, a full disk or Ctrl-C: one line, not a traceback
+        main(args)

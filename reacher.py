@@ -9,9 +9,9 @@ How this file runs (its sections are in this order):
 1. `main`: the expert's state-only demonstrations (`expert_data`);
 2. `train_models`: Algorithm 1, step 1, theta and the figure's baseline models (cached);
 3. `calibrated`: psi's constant c, from uniformly random actions;
-4. `runner.run_curves` -> `train_curve` for each (curve, seed) -> `train_run`: step 2,
+4. `runs.plan_runs` and `runs.launch` -> `train_curve` for each (curve, seed) -> `train_run`: step 2,
    DDPG on the reward r_t of `ShapedReward` (the paper's equations (4)-(8));
-5. the figure and its summary (`runner.plot_and_summarise`).
+5. the figure and its summary (`plots.gather_runs`, `plots.plot_and_summarise`).
 "Beyond the paper", after `main`: the reward analysis and maps, the contrast's models,
 GAIfO, BCO and the GIF.
 """
@@ -22,7 +22,7 @@ import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
@@ -36,7 +36,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
-import runner
+import plots
+import runs
 
 Curve = Literal["dense", "sparse", "pm", "gm", "proposed", "contrast", "bc", "gaifo", "bco"]
 CURVES = get_args(Curve)
@@ -60,7 +61,7 @@ STATE_ONLY = ("proposed", "contrast", "gaifo", "bco")  # the methods that learn 
 # ---------------------------------------------------------------------------
 @dataclass
 class Args:
-    preset: runner.Preset = "default"
+    preset: runs.Preset = "default"
     """starting settings, which any other flag overrides: smoke (seconds: the tests' run), lab (minutes:
     README, "Presets"), default (the figure), paper (the paper's settings where this script deviates)"""
     exp_name: str = "reacher"
@@ -122,14 +123,18 @@ class Args:
     """environment steps between greedy evaluations"""
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
-    job: runner.Job = field(default_factory=runner.RunOptions)
-    """how the runs are run (runner.RunOptions): the same flags in every script"""
+    job: Annotated[runs.RunOptions, runs.RUN_FLAGS] = field(default_factory=runs.RunOptions)
+    """how the runs are run (runs.RunOptions): the same flags in every script"""
 
     def __post_init__(self):
-        runner.check_args(self, CURVES)
-        for name in ("n_demos", "model_window", "model_epochs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        runs.check_run_options(self, CURVES)
+        runs.check_ranges(self, at_least_1=("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos",
+                                            "model_window", "model_epochs"),
+                          positive=("actor_lr", "critic_lr", "tau"), at_least_0=("action_cost", "ou_theta", "ou_sigma"))
+        if self.tau > 1:
+            raise ValueError("--tau must be at most 1 (the fraction of the way to the network each update)")
+        if not 0 <= self.gamma < 1:
+            raise ValueError("--gamma must be in [0, 1)")
         if not 0 < self.expert_gain <= 1:
             raise ValueError("--expert-gain must be in (0, 1]: the fraction of the joint error closed a step")
 
@@ -279,9 +284,9 @@ def expert_data(args, cache):
         with np.load(args.demos, allow_pickle=False) as data:
             has_actions = "actions" in data.files
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
-        return states, actions, "file-" + runner.file_hash(args.demos), args.demos
-    key = runner.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
-    path = runner.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
+        return states, actions, "file-" + runs.file_hash(args.demos), args.demos
+    key = runs.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
+    path = runs.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
     return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key, str(path)
 
 def expert_demos(args):
@@ -349,7 +354,7 @@ class BCPolicy(nn.Module):
 
 def train_models(args, cache, needed):
     """Step 1 of Algorithm 1 for the chosen curves, each model loaded from the cache where it is there.
-    Returns {curve, or ("bc", seed): the files and constants its runs read, as runner.Run's fields}."""
+    Returns {curve, or ("bc", seed): the files and constants its runs read, as runs.Run's fields}."""
     states, actions, demo_key, demo_file = expert_data(args, cache)
     if actions is not None and [len(a) for a in actions] != [len(s) - 1 for s in states]:
         raise common.DemoError("expert actions do not match the states (need one action per transition)")
@@ -362,26 +367,26 @@ def train_models(args, cache, needed):
     std = flat.std(0) + 1e-6
 
     def path(name, *settings):  # a model's file: its name carries what it was trained on and with
-        return cache / f"{name}_{runner.config_hash(name, demo_key, args.model_epochs, *settings)}.pt"
+        return cache / f"{name}_{runs.config_hash(name, demo_key, args.model_epochs, *settings)}.pt"
 
     inputs = {}
     if "proposed" in needed:
-        theta = runner.cached(path("proposed", args.model_input, args.model_window),
+        theta = runs.cached(path("proposed", args.model_input, args.model_window),
                               lambda: train_theta(args, states, mean, std))
         inputs["proposed"] = dict(model_file=theta)
     if "pm" in needed:
-        pm = runner.cached(path("pm", args.model_window), lambda: train_pm(args, states, actions, mean, std))
+        pm = runs.cached(path("pm", args.model_window), lambda: train_pm(args, states, actions, mean, std))
         inputs["pm"] = dict(model_file=pm)
     if "gm" in needed:
-        inputs["gm"] = dict(model_file=runner.cached(path("gm"), lambda: train_gm(args, states, mean, std)))
+        inputs["gm"] = dict(model_file=runs.cached(path("gm"), lambda: train_gm(args, states, mean, std)))
     for seed in args.seeds if "bc" in needed else ():  # one BC policy per seed
-        bc = runner.cached(path("bc", args.model_input, seed), lambda: train_bc(args, states, actions, seed))
+        bc = runs.cached(path("bc", args.model_input, seed), lambda: train_bc(args, states, actions, seed))
         inputs["bc", seed] = dict(model_file=bc)
     if "contrast" in needed:  # ours (Beyond the paper): theta and theta_0
         inputs["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
     for name in ("gaifo", "bco"):  # the state-only peers (Beyond the paper) read the expert states in RL
         if name in needed:
-            inputs[name] = dict(model_file=demo_file)
+            inputs[name] = dict(demo_file=demo_file)
     return inputs
 
 
@@ -435,8 +440,8 @@ MODELS = {"proposed": InternalModel, "contrast": InternalModel, "pm": InternalMo
 
 def load_model(name, path, fast=False):
     """Curve `name`'s model from its file (common.model_file). fast: for a reward's one window a step,
-    ATen's LSTM kernel (runner.native_lstm_forward)."""
-    return runner.native_lstm_forward(common.load_model(path, MODELS[name]), fast)
+    ATen's LSTM kernel (runs.native_lstm_forward)."""
+    return runs.native_lstm_forward(common.load_model(path, MODELS[name]), fast)
 
 
 # ---------------------------------------------------------------------------
@@ -523,8 +528,8 @@ def make_env(args, run=None, learnt=None):
     env = gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    load = functools.partial(load_model, run.reward, fast=args.job.fast)
-    model, reference = runner.reward_models(run, load, learnt)
+    model = learnt if learnt is not None else load_model(run.reward, run.model_file, args.job.fast) if run.model_file else None
+    reference = load_model(run.reward, run.reference_file, args.job.fast) if run.reference_file else None
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)
 
@@ -627,7 +632,7 @@ def train_run(args, run, learnt_reward=None):
     """Step 2 of Algorithm 1 for one (reward, seed) run: DDPG on the run's reward r_t (make_env), a greedy
     evaluation every eval_every steps. learnt_reward(args, run, device): for a reward that is learnt during
     the run (gaifo_for, Beyond the paper), that reward: the env pays it, each replayed batch is paid anew."""
-    device = runner.pick_device(args.job.device)
+    device = runs.pick_device(args.job.device)
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
     learnt = learnt_reward(args, run, device) if learnt_reward else None
@@ -647,7 +652,7 @@ def train_run(args, run, learnt_reward=None):
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim)
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
-    log = runner.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
+    log = runs.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
                         actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
                         actor_target=actor_target, critic_target=critic_target, rng=rng,
                         **(learnt.modules() if learnt else {}))
@@ -667,7 +672,7 @@ def train_run(args, run, learnt_reward=None):
         log.step(reward, info)
         obs = next_obs
         if terminated or truncated:
-            obs, _ = log.reset(env)  # env.reset()
+            obs, _ = log.env_reset(env)  # env.reset()
             noise.reset()
 
         if global_step >= args.learning_starts:
@@ -742,16 +747,16 @@ def train_curve(args, run):
     is train_run's DDPG, GAIfO's with its discriminator learnt alongside (both peers: Beyond the paper)."""
     if run.reward == "bc":  # behaviour cloning needs no RL: its greedy policy is evaluated once
         policy = load_model("bc", run.model_file)
-        score, dense_return = evaluate(policy, args, runner.pick_device(args.job.device))
-        return runner.log_once(run.out, METRICS, step=0, score=score, dense_return=dense_return)
+        score, dense_return = evaluate(policy, args, runs.pick_device(args.job.device))
+        return runs.log_once(run.out, METRICS, step=0, score=score, dense_return=dense_return)
     if run.reward == "bco":
         return train_bco(args, run)
     return train_run(args, run, gaifo_for if run.reward == "gaifo" else None)
 
 
 def main(args):
-    exp_dir = runner.experiment_dir(args)  # this script's (script.txt): another's is refused
-    run_inputs = {}  # curve -> the files and constants its runs read (runner.Run's fields); --plot-only: none
+    exp_dir = runs.experiment_dir(args, "reacher.py")  # this script's (script.txt): another's is refused
+    run_inputs = {}  # curve -> the files and constants its runs read (runs.Run's fields); --plot-only: none
     if not args.job.plot_only:
         # one thread: the small LSTMs fit as fast as on two idle, far faster beside other work, and to the
         # same bytes (benchmarks/README.md, "Threads")
@@ -763,11 +768,14 @@ def main(args):
             reward_maps(args, run_inputs, exp_dir)
             print(f"wrote {exp_dir / 'reward_maps.png'}")
             return
-    finished = runner.run_curves(exp_dir, args, run_inputs, train_curve)
-    if finished is None:
-        return  # submitted to SLURM
+    planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
+    if not runs.launch(args, planned, train_curve, args.exp_name):
+        return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
+    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    if not finished:
+        raise SystemExit(f"error: no finished runs under {exp_dir}")
     levels = reference_levels(args)
-    text = runner.plot_and_summarise(
+    text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, levels, "final distance to target",
         "Reacher: performance of RL with each reward", lower_is_better=True, bounds=(0.0, np.inf),
         compare=("dense", STATE_ONLY, levels["no action"]),
@@ -788,16 +796,16 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
     held_out = max(1, len(states) // 10)
     train = states[:-held_out] or states
     test = states[-held_out:]
-    random_key = runner.config_hash("random", len(train), args.episode_len)
-    random_path = runner.cached(cache / f"random_states_{random_key}.npz",
+    random_key = runs.config_hash("random", len(train), args.episode_len)
+    random_path = runs.cached(cache / f"random_states_{random_key}.npz",
                                 lambda: dict(states=generate_random_play(args, len(train), seed=54321)))
     random_play = common.load_demos(random_path, "states", dim=7)
     files = []
     for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
-        key = runner.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
+        key = runs.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
                                  args.model_epochs)
         file = cache / f"contrast_{name}_{key}.pt"
-        files.append(runner.cached(file, lambda: train_theta(args, episodes, mean, std, f"contrast {name}")))
+        files.append(runs.cached(file, lambda: train_theta(args, episodes, mean, std, f"contrast {name}")))
     x, y = model_windows(args, test)
     theta = load_model("contrast", files[0])
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y, args.standardize))
@@ -840,7 +848,7 @@ def analyse_rewards(args, run_inputs, exp_dir, episodes=20, seed=30_000):
     setting = (f"Model input: {args.model_input}; {episodes} fresh episodes of {args.episode_len} steps "
                "each of the analytic expert, uniformly random actions and doing nothing (a = 0); reward per "
                "transition, model term only (r_env left out).")
-    return runner.write_reward_analysis(exp_dir, "Reacher", setting, rewards, nothing="doing nothing")
+    return common.write_reward_analysis(exp_dir, "Reacher", setting, rewards, nothing="doing nothing")
 
 
 def reward_maps(args, run_inputs, exp_dir, points=((0, 15), (1, 15), (0, 200)), seed=30_000, n=21):
@@ -884,7 +892,7 @@ def reward_maps(args, run_inputs, exp_dir, points=((0, 15), (1, 15), (0, 200)), 
             expert_rewards[i] = model_term(env, experts[i].astype(np.float32))
         maps[label] = (rewards, experts, expert_rewards)
     titles = [f"episode {episode + 1}, step {step}" for episode, step in points]
-    runner.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
+    common.plot_reward_maps(Path(exp_dir) / "reward_maps.png", maps, grid, titles, "a_1 (shoulder)",
                             "a_2 (elbow)", "Reacher: the reward of every action in states of fresh expert "
                             "episodes")
     return maps
@@ -908,7 +916,7 @@ class Discriminator(nn.Module):
 
 def gaifo_for(args, run, device):
     """GAIfO's reward for train_run (common.GAIfO): this D and the expert's transitions (s_t, s_{t+1})."""
-    expert_states = common.load_demos(run.model_file, "states", dim=7)
+    expert_states = common.load_demos(run.demo_file, "states", dim=7)
     obs = np.concatenate([s[:-1] for s in expert_states])
     next_obs = np.concatenate([s[1:] for s in expert_states])
     d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
@@ -941,7 +949,7 @@ def train_bco(args, run):
     played."""
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    expert = common.load_demos(run.model_file, "states", dim=7)
+    expert = common.load_demos(run.demo_file, "states", dim=7)
     expert_obs = np.concatenate([s[:-1] for s in expert])
     expert_pairs = np.concatenate([np.concatenate([s[:-1], s[1:]], 1) for s in expert])
     inverse = InverseModel(expert_obs.mean(0), expert_obs.std(0) + 1e-6)
@@ -950,7 +958,7 @@ def train_bco(args, run):
     obs, _ = env.reset(seed=run.seed)
     pairs = []
     actions = []
-    log = runner.MetricsLog(run.out, METRICS)
+    log = runs.MetricsLog(run.out, METRICS)
     for step in range(args.total_timesteps):
         if step < args.eval_every:  # before the first fit: uniformly random actions
             action = rng.uniform(-1, 1, JOINTS).astype(np.float32)
@@ -970,7 +978,7 @@ def train_bco(args, run):
             common.fit(policy, expert_obs, labels, args.model_epochs, seed=step, desc="BCO policy")
             score, dense_return = evaluate(policy, args, "cpu")
             log.log(step=step + 1, score=score, dense_return=dense_return)
-            runner.report_progress((step + 1) % args.eval_every or args.eval_every)
+            runs.report_progress((step + 1) % args.eval_every or args.eval_every)
     if args.job.gif:
         save_gif(policy, args, "cpu", Path(run.out) / "policy.gif")
     log.finish()
@@ -986,9 +994,11 @@ def save_gif(actor, args, device, path):
             frames.append(env.render())
         with torch.no_grad():
             obs, *_ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
-    runner.save_gif(path, frames, env.metadata["render_fps"] / 2)
+    common.save_gif(path, frames, env.metadata["render_fps"] / 2)
 
 
 
 if __name__ == "__main__":
-    runner.run_main(Args, main, PRESETS)
+    args = runs.cli(Args, PRESETS, __doc__)
+    with runs.one_line_errors(args):  # a bad file, a full disk or Ctrl-C: one line, not a traceback
+        main(args)

@@ -193,7 +193,7 @@ def small_model(tmp_path_factory):
     args = replace(flappy.Args(), n_demos=5, episode_len=400, model_epochs=5)
     demos, key = flappy.expert_data(args, cache)
     path = flappy.train_models(args, cache, demos, key, {"proposed"})["proposed"]["model_file"]
-    return args, demos, flappy.load_internal_model(path), cache, path
+    return args, demos, flappy.load_model(path), cache, path
 
 
 @pytest.mark.slow
@@ -430,7 +430,7 @@ def flap_model():
     """BCO's inverse model M fitted on 60 episodes of uniformly random flapping (about 3000 transitions)."""
     x, actions, _ = random_flapping(60, seed=1)
     common.seed_everything(0)
-    inverse = flappy.TransitionNet(2)
+    inverse = flappy.InverseModel()
     common.fit(inverse, x, actions, 10, batch_size=64, lr=1e-3, loss_fn=flappy.F.cross_entropy)
     return inverse
 

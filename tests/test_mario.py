@@ -236,9 +236,9 @@ def small_analysis(tmp_path_factory):
                    random_episodes=2, episode_len=400)
     cache = tmp_path_factory.mktemp("cache")
     demos, key, report, videos = mario.expert_data(args, cache)
-    model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key))
-    reference = mario.load_internal_model(mario.train_reference(args, cache, demos))
-    analysis = mario.analyse_reward(args, model, demos, reference, picture=cache / "reward_series.png")
+    model = mario.load_model(mario.train_internal_model(args, cache, demos, key))
+    reference = mario.load_model(mario.train_reference(args, cache, demos))
+    analysis = mario.analyse_rewards(args, model, demos, reference, picture=cache / "reward_series.png")
     return dict(analysis, picture=cache / "reward_series.png", demos=demos, report=report,
                 videos=Path(videos), args=args)
 
@@ -270,8 +270,8 @@ def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_pa
                         lengths=np.array([len(v) for v in videos]))
         args = replace(small_analysis["args"], demos=str(path), random_episodes=1)
         demos, key, _, _ = mario.expert_data(args, cache)
-        model = mario.load_internal_model(mario.train_internal_model(args, cache, demos, key))
-        gap = mario.analyse_reward(args, model, demos, this_game=this_game)["renderer_gap"]
+        model = mario.load_model(mario.train_internal_model(args, cache, demos, key))
+        gap = mario.analyse_rewards(args, model, demos, this_game=this_game)["renderer_gap"]
         ratios[name] = gap["ratio"]
         errors = [row["error"] for row in gap["rows"].values()]
         print(f"{name}: median frame against this emulator's {gap['look']:.4f}; theta's error, median: "
@@ -390,7 +390,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(s
     (agent, _), (fresh, _) = random_play
     common.seed_everything(0)
     train = mario.torch.cat([mario.transition(mario.stack(d)) for d in demos[:-1]])
-    gaifo = common.GAIfO(mario.TransitionNet(1), (train,), mario.Args().gaifo_gp)
+    gaifo = common.GAIfO(mario.Discriminator(), (train,), mario.Args().gaifo_gp)
     rng = np.random.default_rng(0)
     for _ in range(150):
         gaifo.update((agent[rng.integers(0, len(agent), 32)],), rng)
@@ -411,7 +411,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(s
 def test_bco_inverse_model_recovers_marios_actions_on_fresh_random_transitions(random_play):
     (x, actions), (fresh, truth) = random_play
     common.seed_everything(0)
-    inverse = mario.TransitionNet(len(mario.ACTIONS))
+    inverse = mario.InverseModel()
     common.fit(inverse, x, actions, 10, batch_size=64, loss_fn=mario.F.cross_entropy)
     with mario.torch.no_grad():
         accuracy = float((inverse(fresh).argmax(1) == truth).float().mean())

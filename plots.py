@@ -1,0 +1,226 @@
+"""The figure and summary of a run folder: each curve's finished runs read back, their mean and 95 % t-interval
+across seeds, figure.png and summary.md, and the table of the state-only methods against the hand-crafted
+reward. The scripts call it at their end; docs/overview.py reads runs through it; on its own it redraws a
+folder's figure from its metrics.csv files:
+
+    python plots.py runs/reacher_smoke --lower-is-better
+"""
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import scipy.stats
+
+import common
+
+
+def read_metrics(path):
+    """{column: values} of a metrics.csv."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+def _numbers(row, header):
+    try:
+        return len(row) == len(header) and all(isinstance(float(v), float) for v in row)
+    except ValueError:
+        return False
+
+
+def metrics_problem(path, config):
+    """Why a finished run's metrics.csv cannot stand for the run (None where it can): it does not read as
+    numbers under one header, has no row, or does not end at the run's last evaluation, step
+    total_timesteps of its config (behaviour cloning's one row: step 0)."""
+    try:
+        with open(path, newline="") as fh:
+            header, *rows = list(csv.reader(fh)) or [[]]
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        return f"cannot be read ({type(err).__name__})"
+    if header[:2] != ["step", "score"]:
+        return "has no header of step and score"
+    if not rows:
+        return "has no row"
+    if not all(_numbers(r, header) for r in rows):
+        return "holds a row that is not one number a column"
+    last = float(rows[-1][0])
+    want = 0 if config.get("reward") == "bc" else config.get("total_timesteps")
+    if want is not None and last != want:
+        return f"ends at step {last:g}, not at the last evaluation ({want})"
+    return None
+
+
+def gather_runs(exp_dir, names, wanted=None, column="score"):
+    """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/; with
+    `wanted` (runs.settings()), only the runs made with those settings: the others are named and left out,
+    as is a run whose config.json or metrics.csv does not read or does not reach its last evaluation."""
+    out = {}
+    for name in names:
+        curves = []
+        for path in sorted(Path(exp_dir, name).glob("seed*/metrics.csv")):
+            try:
+                config = json.loads(path.with_name("config.json").read_text()) if wanted is not None else {}
+            except (OSError, ValueError) as err:
+                print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out (the "
+                      "same command without --plot-only runs it again)")
+                continue
+            differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
+            problem = metrics_problem(path, config)
+            if differ:
+                print(f"{path.parent}: made with other settings ({', '.join(sorted(differ))}), not plotted")
+            elif problem:
+                print(f"{path.parent}: its metrics.csv {problem}, left out (the same command without "
+                      "--plot-only runs it again)")
+            else:
+                curves.append(read_metrics(path))
+        if curves:
+            n = min(len(c["step"]) for c in curves)
+            out[name] = (curves[0]["step"][:n], np.stack([c[column][:n] for c in curves]))
+    return out
+
+
+def mean_ci(values, axis=0):
+    """Mean and half-width of the 95 % t-interval across seeds (0 for a single seed)."""
+    values = np.asarray(values, dtype=float)
+    n = values.shape[axis]
+    mean = values.mean(axis=axis)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    return mean, scipy.stats.t.ppf(0.975, n - 1) * values.std(axis=axis, ddof=1) / math.sqrt(n)
+
+
+def state_only_table(runs, labels, reference, methods, start, lower_is_better, fraction=0.9):
+    """Markdown: each state-only method's final score and the first evaluation step at which it gets
+    `fraction` of the way from `start` (doing nothing's score) to the `reference` curve's final mean
+    score (the hand-crafted reward's), each seed's and their mean +- 95 % CI where every seed gets there."""
+    steps, scores = runs[reference]
+    goal = start + fraction * (scores[:, -1].mean() - start)
+    rows = [f"Goal: {goal:.4g}, {fraction * 100:.0f} % of the way from doing nothing ({start:.4g}) to the "
+            f"final mean score of {labels.get(reference, reference)} ({scores[:, -1].mean():.4g}).", "",
+            "| state-only method | final score (mean ± 95 % CI) | first step at the goal, per seed | "
+            "mean ± 95 % CI |", "|---|---|---|---|"]
+    for name in [m for m in methods if m in runs]:
+        steps, scores = runs[name]
+        reached = scores <= goal if lower_is_better else scores >= goal
+        first = [int(steps[row.argmax()]) if row.any() else None for row in reached]
+        mean, ci = mean_ci(scores[:, -1])
+        final = f"{mean:.4f} ± {ci:.4f}" if len(scores) > 1 else f"{mean:.4f}"
+        if None in first:
+            at_goal = f"{len(first) - first.count(None)} of {len(first)} seeds get there"
+        elif len(first) == 1:
+            at_goal = "—"  # one seed has no interval
+        else:
+            step_mean, step_ci = mean_ci(first)
+            at_goal = f"{step_mean:.0f} ± {step_ci:.0f}"
+        per_seed = ", ".join("never" if f is None else str(f) for f in first)
+        rows.append(f"| {labels.get(name, name)} | {final} | {per_seed} | {at_goal} |")
+    return "\n".join(rows)
+
+
+def _draw_levels(ax, levels, shown):
+    """Dotted levels near the curves, to scale; one far outside them named at the edge it lies beyond."""
+    low, high = min(shown), max(shown)
+    span = max(high - low, 1e-9)
+    for label, value in levels.items():
+        if low - 0.5 * span <= value <= high + 0.5 * span:
+            ax.axhline(value, color="gray", ls=":", lw=1)
+            ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
+                        ha="left", va="bottom")
+            shown.append(value)
+        else:
+            above = value > high
+            ax.annotate(f"{label}: {value:.4g} ({'above' if above else 'below'} this axis)",
+                        (0.01, 0.98 if above else 0.02), xycoords="axes fraction", fontsize=8, color="gray",
+                        ha="left", va="top" if above else "bottom")
+
+
+def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
+                       bounds=(-np.inf, np.inf), compare=None):
+    """figure.png: mean learning curve and 95 % band per reward (with fewer than 3 seeds, where a
+    t-interval means nothing, each seed's curve thinly instead), dotted levels; summary.md: final
+    score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`.
+    compare: (reference curve, state-only curves, doing nothing's score) for summary.md's
+    state_only_table, where the reference curve was run; the figure then has two panels, the paper's
+    curves and the state-only methods beside the reference curve. The legend sits below the panels."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    exp_dir = Path(exp_dir)
+    palette = [f"C{k}" for k in range(10) if k != 7] + ["black"]  # C7 is gray, the levels' colour
+    colors = {name: palette[k % len(palette)] for k, name in enumerate(runs)}
+    panels = [(title, list(runs))]
+    if compare and compare[0] in runs and any(m in runs for m in compare[1]):
+        reference, methods = compare[0], [m for m in compare[1] if m in runs]
+        paper = [name for name in runs if name not in methods or name.startswith("proposed")]
+        peers = [reference, *[m for m in methods if m != reference]]
+        panels = [("the paper's curves", paper), ("state-only methods, " + labels.get(reference, reference), peers)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.6), squeeze=False)
+    rows = ["| curve | final score (mean ± 95 % CI) | seeds | per seed |", "|---|---|---|---|"]
+    for name, (steps, scores) in runs.items():
+        mean, ci = mean_ci(scores)
+        per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
+        interval = f"{ci[-1]:.4f}" if len(scores) > 1 else "—"  # one seed has no interval
+        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
+    handles = {}
+    for ax, (panel_title, names) in zip(axes[0], panels):
+        shown = []
+        for name in names:
+            steps, scores = runs[name]
+            mean, ci = mean_ci(scores)
+            color = colors[name]
+            if len(steps) == 1:  # a level (no learning curve): behaviour cloning
+                handles[name] = ax.axhline(mean[0], ls="--", lw=1.5, color=color)
+                if ci[0] > 0:
+                    ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=color, alpha=0.08)
+            else:
+                (handles[name],) = ax.plot(steps, mean, lw=1.8, color=color)
+                if len(scores) >= 3:
+                    ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
+                                    color=color, alpha=0.15 if len(names) <= 4 else 0.07, lw=0)
+                elif len(scores) == 2:
+                    for seed_scores in scores:
+                        ax.plot(steps, seed_scores, lw=0.7, alpha=0.5, color=color)
+            shown += [scores.min(), scores.max()]
+        _draw_levels(ax, levels, shown)
+        low, high = min(shown), max(shown)
+        pad = 0.06 * max(high - low, 1e-9)
+        ax.set_ylim(low - pad, high + pad)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
+        ax.set_title(panel_title if len(panels) > 1 else title, fontsize=10)
+        ax.grid(alpha=0.3)
+    if len(panels) > 1:
+        fig.suptitle(title)
+    fig.legend([handles[name] for name in runs], [labels.get(name, name) for name in runs], fontsize=8,
+               loc="lower center", ncol=min(len(runs), 3), frameon=False)
+    fig.tight_layout(rect=(0, 0.045 * ((len(runs) + 2) // 3), 1, 1))
+    common.atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+    levels_md = "".join(f"\n- {k}: {v:.4f}" for k, v in levels.items())
+    text = f"# {title}\n\n{note}\n\n" + "\n".join(rows) + ("\n\nReference levels:" + levels_md if levels else "") + "\n"
+    if compare and compare[0] in runs:
+        reference, methods, start = compare
+        text += ("\n## The state-only methods against the hand-crafted reward\n\n"
+                 + state_only_table(runs, labels, reference, methods, start, lower_is_better) + "\n")
+    common.atomic_write(exp_dir / "summary.md", lambda tmp: Path(tmp).write_text(text))
+    return text
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description="figure.png and summary.md of a run folder's finished runs "
+                                     "(its curves: the folders that hold seed*/metrics.csv)")
+    parser.add_argument("exp_dir", type=Path, help="an experiment folder, e.g. runs/reacher")
+    parser.add_argument("--lower-is-better", action="store_true", help="the score is a distance or a cost")
+    parser.add_argument("--ylabel", default="score")
+    opts = parser.parse_args()
+    curves = sorted(p.name for p in opts.exp_dir.iterdir() if any(p.glob("seed*/metrics.csv")))
+    finished = gather_runs(opts.exp_dir, curves)
+    if not finished:
+        raise SystemExit(f"error: no finished runs under {opts.exp_dir}")
+    print(plot_and_summarise(opts.exp_dir, finished, {}, {}, opts.ylabel, opts.exp_dir.name,
+                             opts.lower_is_better))
