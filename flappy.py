@@ -22,7 +22,7 @@ import warnings
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal, get_args
+from typing import Annotated, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,

@@ -15,7 +15,6 @@ reward analysis and maps, GAIfO, BCO and the GIF.
 """
 
 import copy
-import functools
 import os
 from collections import deque
 from dataclasses import dataclass, field

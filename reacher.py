@@ -17,12 +17,11 @@ GAIfO, BCO and the GIF.
 """
 
 import copy
-import functools
 import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal, get_args
+from typing import Annotated, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,

@@ -29,7 +29,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from queue import Empty
-from typing import Annotated, Literal, get_args
+from typing import Literal, get_args
 
 import filelock
 import numpy as np

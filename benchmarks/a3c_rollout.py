@@ -6,7 +6,7 @@ the shared model after its one Adam step, saved to compare two checkouts bit for
     python benchmarks/a3c_rollout.py --compare A.pt B.pt          # bit-identical, curve by curve?
 
 The worker runs in this process (no Hogwild race): 20 agent steps, one update. Checkouts from before
-runner.Run's named fields (model, reference, zeta, sigma2) are given (model, calibration) instead; those
+runs.Run's named fields (model, reference, zeta, sigma2) are given (model, calibration) instead; those
 from before GAIfO take the shared model and its Adam state as two arguments, not `nets`.
 """
 
@@ -28,34 +28,34 @@ def rollout(run_dir, folder):
     os.chdir(folder)
     import common
     import mario
-    import runner
+    import runs
 
     analysis = json.loads((Path(run_dir) / "mario_smoke" / "reward_analysis.json").read_text())
     theta, theta0 = (str(Path(run_dir) / "cache" / "mario" / name) for name in analysis["models"])
-    run_fields = {f.name for f in dataclasses.fields(runner.Run)}
+    run_fields = {f.name for f in dataclasses.fields(runs.Run)}
     named = bool({"reference", "reference_file"} & run_fields)
     model, reference = ("model", "reference")
     if "model_file" in run_fields:  # since the fields name files
         model, reference = ("model_file", "reference_file")
     args = dataclasses.replace(mario.Args(), rollout_len=20, total_timesteps=20, eval_every=20,
-                               model_filters=4, job=runner.RunOptions(workers=1))
+                               model_filters=4, job=runs.RunOptions(workers=1))
     results = {}
     for reward in CURVES:
         if named:
             fields = {"proposed": {model: theta, "zeta": analysis["zeta"]},
                       "contrast": {model: theta, reference: theta0, "sigma2": analysis["sigma2"]}}
-            run = runner.Run(reward, 1, str(Path(run_dir) / "rollout"), **fields.get(reward, {}))
+            run = runs.Run(reward, 1, str(Path(run_dir) / "rollout"), **fields.get(reward, {}))
         else:
             fields = {"proposed": (theta, {"zeta": analysis["zeta"]}),
                       "contrast": ((theta, theta0), {"sigma2": analysis["sigma2"]})}
-            run = runner.Run(reward, 1, str(Path(run_dir) / "rollout"), *fields.get(reward, (None, {})))
+            run = runs.Run(reward, 1, str(Path(run_dir) / "rollout"), *fields.get(reward, (None, {})))
         common.seed_everything(1)
         shared = mario.ActorCritic(reward == "curiosity").share_memory()
         state = mario.shared_adam_state(shared)
         ctx = mp.get_context("fork")
         counter, stats, stop, errors = ctx.Value("l", 0), ctx.Array("d", 5), ctx.Event(), ctx.Queue()
         worker = inspect.signature(mario.a3c_worker).parameters
-        if "errors" not in worker:  # since runner.run_processes: errors are the caller's
+        if "errors" not in worker:  # since runs.run_processes: errors are the caller's
             mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop)
         elif "nets" in worker:  # since GAIfO: {name: (net, Adam state)}
             mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop, errors)

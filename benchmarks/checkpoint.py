@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import runner  # noqa: E402
+import runs  # noqa: E402
 
 HAND_CRAFTED = {"reacher": "dense", "mover": "dense", "flappy": "game"}
 
@@ -34,7 +34,7 @@ def measure_rl(name):
     module = __import__(name)
     args = module.Args()
     torch.set_num_threads(1)
-    save = runner.save_checkpoint
+    save = runs.save_checkpoint
     timed = {}
 
     def save_and_stop(out, step, *rest, **values):
@@ -44,20 +44,20 @@ def measure_rl(name):
         timed["step"] = step
         raise Stop
 
-    runner.save_checkpoint = save_and_stop  # the run stops once it has written its first checkpoint
+    runs.save_checkpoint = save_and_stop  # the run stops once it has written its first checkpoint
     with tempfile.TemporaryDirectory() as tmp:
-        run = runner.Run(HAND_CRAFTED[name], 1, tmp)
+        run = runs.Run(HAND_CRAFTED[name], 1, tmp)
         start = time.perf_counter()
         try:
             module.train_run(args, run)
         except Stop:
             pass
         train = time.perf_counter() - start
-        runner.save_checkpoint = save
+        runs.save_checkpoint = save
         out = Path(tmp)
         replay = sum(p.stat().st_size for p in (out / "replay").glob("*.npz"))
         checkpoint = (out / "checkpoint.pt").stat().st_size
-        load = runner.load_checkpoint
+        load = runs.load_checkpoint
 
         def load_and_stop(*given):  # the same run again, stopped once it has read its checkpoint back
             start = time.perf_counter()
@@ -65,13 +65,13 @@ def measure_rl(name):
             timed["read"] = time.perf_counter() - start
             raise Stop
 
-        runner.load_checkpoint = load_and_stop
+        runs.load_checkpoint = load_and_stop
         try:
             module.train_run(args, run)
         except Stop:
             pass
         finally:
-            runner.load_checkpoint = load
+            runs.load_checkpoint = load
     intervals = args.total_timesteps // args.eval_every
     print(f"| {name} | {timed['step']} | {checkpoint / 1e6:.1f} MB | {replay / 1e6:.2f} MB | "
           f"{replay * intervals / 1e6:.1f} MB ({intervals} intervals) | {timed['write']:.2f} s | "
@@ -86,12 +86,12 @@ def measure_mario():
         adam = mario.shared_adam_state(model)
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            runner.save_checkpoint(tmp, args.eval_every, {"model": model}, {}, adam=adam, counter=0,
+            runs.save_checkpoint(tmp, args.eval_every, {"model": model}, {}, adam=adam, counter=0,
                                    seconds=0.0)
             write = time.perf_counter() - start
             size = (Path(tmp) / "checkpoint.pt").stat().st_size
             start = time.perf_counter()
-            runner.load_checkpoint(tmp, {"model": model}, {})
+            runs.load_checkpoint(tmp, {"model": model}, {})
             read = time.perf_counter() - start
         print(f"| mario ({curve}) | every {args.eval_every} | {size / 1e6:.1f} MB | none | none | "
               f"{write:.2f} s | {read:.2f} s | |")

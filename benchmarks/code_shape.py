@@ -45,10 +45,10 @@ def code_lines(source, first, last):
 
 
 def is_plumbing(node):
-    """A statement that names a plumbing variable, or calls runner's plumbing (runner.save_checkpoint)."""
+    """A statement that names a plumbing variable, or calls the run library's plumbing (runs.save_checkpoint)."""
     names = {n.id for n in ast.walk(node) if isinstance(n, ast.Name)}
     names |= {n.attr for n in ast.walk(node) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
-              and n.value.id in ("runner", "signal")}
+              and n.value.id in ("runs", "signal")}
     return bool(names & PLUMBING)
 
 

@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import runner  # noqa: E402
+import plots  # noqa: E402
+import runs  # noqa: E402
 
 HAND_CRAFTED = {"reacher": "dense", "mover": "dense", "flappy": "game"}
 
@@ -166,7 +167,7 @@ def dqn_update_rate(module, args, seconds, device):
 
 
 def proposed_run(name, module, args, cache):
-    """The proposed curve's fields of runner.Run: its internal model from the cache (trained if missing)."""
+    """The proposed curve's fields of runs.Run: its internal model from the cache (trained if missing)."""
     if name == "reacher":
         return module.calibrated(args, module.train_models(args, cache, {"proposed"}))["proposed"]
     if name == "mover":
@@ -180,7 +181,7 @@ def end_to_end(module, args, run):
     start = time.perf_counter()
     module.train_run(args, run)
     wall = time.perf_counter() - start
-    return runner.read_metrics(Path(run.out) / "timing.csv")["sps"][-1], wall
+    return plots.read_metrics(Path(run.out) / "timing.csv")["sps"][-1], wall
 
 
 def main():
@@ -206,7 +207,7 @@ def main():
         torch.set_num_threads(1)  # as in a run: one core each
         steps = opts.steps or module.Args().eval_every
         args = replace(module.Args(), total_timesteps=steps, eval_every=steps, learning_starts=200,
-                       job=runner.RunOptions(device=opts.device, fast=opts.fast))
+                       job=runs.RunOptions(device=opts.device, fast=opts.fast))
         env = env_rate(module, args, opts.seconds)
         measure = dqn_update_rate if name == "flappy" else ddpg_update_rate
         updates, per_step = measure(module, args, opts.seconds, torch.device(opts.device))
@@ -214,8 +215,8 @@ def main():
         proposed_fields = proposed_run(name, module, args, Path("runs") / "cache" / name)
         torch.set_num_threads(1)
         with tempfile.TemporaryDirectory() as tmp:
-            hand, _ = end_to_end(module, args, runner.Run(HAND_CRAFTED[name], 1, f"{tmp}/hand"))
-            proposed, _ = end_to_end(module, args, runner.Run("proposed", 1, f"{tmp}/proposed",
+            hand, _ = end_to_end(module, args, runs.Run(HAND_CRAFTED[name], 1, f"{tmp}/hand"))
+            proposed, _ = end_to_end(module, args, runs.Run("proposed", 1, f"{tmp}/proposed",
                                                               **proposed_fields))
         print(f"| {name} | {env:.0f} | {updates:.0f} | {bound:.0f} | {hand:.0f} | {proposed:.0f} | "
               f"{hand / bound:.2f} | {proposed / hand:.2f} |", flush=True)

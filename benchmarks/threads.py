@@ -8,9 +8,9 @@ on every core, with 1 thread and with one a CPU (torch's default wait policy, an
 Each measurement is a fresh process (OpenMP reads its wait policy when torch is loaded). A fit is timed
 from its first epoch to its last (its data made and cached first, untimed); "weights" is a digest of the
 trained model, to see whether the thread count changes the rounding. An RL interval is train_run of the
-hand-crafted curve for one evaluation interval in one thread, as every run has (runner.init_worker, and
-one BLAS thread for numpy: runner.one_blas_thread_per_child). The busy machine: one Python busy loop per
-CPU of this process (runner.cpus()), started before the step and stopped after it: two processes per
+hand-crafted curve for one evaluation interval in one thread, as every run has (runs.init_worker, and
+one BLAS thread for numpy: runs.one_blas_thread_per_child). The busy machine: one Python busy loop per
+CPU of this process (runs.cpus()), started before the step and stopped after it: two processes per
 core. A script's own runs sleep while they wait (the OMP_WAIT_POLICY it sets); "default" is torch's.
 flappy_resize: Flappy Bird frames made 80 x 80 gray (common.gray_resize, two matrix products in numpy),
 with numpy's BLAS (OpenBLAS) on 1 thread and on one a CPU; every script sets it to one before numpy loads.
@@ -82,7 +82,7 @@ def fit(task):
 
 def rl(task):
     """(seconds, metrics digest) of train_run of the hand-crafted curve for one evaluation interval."""
-    import runner
+    import runs
 
     name = task.removesuffix("_rl")
     module = __import__(name)
@@ -92,7 +92,7 @@ def rl(task):
                    eval_episodes=2)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        module.train_run(args, runner.Run(reward, 1, tmp))
+        module.train_run(args, runs.Run(reward, 1, tmp))
         seconds = time.perf_counter() - start
         return seconds, hashlib.md5((Path(tmp) / "metrics.csv").read_bytes()).hexdigest()[:10]
 
@@ -137,7 +137,7 @@ def measure(task, threads, policy, busy):
     env.pop("OMP_WAIT_POLICY", None)
     if policy:
         env["OMP_WAIT_POLICY"] = policy
-    if task in RL:  # as every run's worker has them (runner.one_blas_thread_per_child): numpy's BLAS too
+    if task in RL:  # as every run's worker has them (runs.one_blas_thread_per_child): numpy's BLAS too
         env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     if task in RESIZE:  # here the thread count is numpy's BLAS's
         env["OPENBLAS_NUM_THREADS"] = str(threads)
@@ -156,14 +156,14 @@ def measure(task, threads, policy, busy):
 
 def cpus():
     sys.path.insert(0, str(ROOT))
-    import runner
+    import runs
 
-    return runner.cpus()
+    return runs.cpus()
 
 
 def main(tasks):
     n = cpus()
-    print(f"{n} CPUs (runner.cpus()); busy: {n} busy loops beside the step\n")
+    print(f"{n} CPUs (runs.cpus()); busy: {n} busy loops beside the step\n")
     print("| step | threads | wait policy | idle, s | busy, s | busy / idle | weights or metrics |")
     print("|---|---|---|---|---|---|---|")
     for task in tasks:

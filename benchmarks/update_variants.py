@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import flappy  # noqa: E402
 import mover  # noqa: E402
 import reacher  # noqa: E402
-import runner  # noqa: E402
+import runs  # noqa: E402
 from speed import ddpg_update, dqn_update, rate  # noqa: E402  (benchmarks/speed.py, beside this file)
 
 STEPS = 50  # updates compared bit for bit
@@ -53,7 +53,7 @@ def ddpg(module, form):
 
 def dqn(form):
     """(update, batches, nets): benchmarks/speed.py's DQN update in the given form, on random frames."""
-    args = flappy.Args(job=runner.RunOptions(fast=form != "default"))
+    args = flappy.Args(job=runs.RunOptions(fast=form != "default"))
     update, nets = dqn_update(flappy, args, CPU, bfloat16=form == "bfloat16")
     generator = torch.Generator().manual_seed(1)
     n = args.batch_size

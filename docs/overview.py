@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import common  # noqa: E402
-import runner  # noqa: E402
+import plots  # noqa: E402
 
 # each task: its figure's hand-crafted reward, the paper's internal-model curve, and the names of its levels
 TASKS = {
@@ -57,7 +57,7 @@ def final_scores(exp_dir, curve, seeds):
     for seed in seeds:
         path = Path(exp_dir) / curve / f"seed{seed}" / "metrics.csv"
         if path.exists():
-            out[seed] = float(runner.read_metrics(path)["score"][-1])
+            out[seed] = float(plots.read_metrics(path)["score"][-1])
     return out
 
 

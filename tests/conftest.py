@@ -79,7 +79,7 @@ def smoke_run(repo_root, tmp_path):
     exit 0. Returns the experiment folder and each curve's metrics (seed 1), for the test's own checks."""
     import subprocess
 
-    import runner
+    import plots
 
     def run(module):
         script = Path(module.__file__).name
@@ -87,7 +87,7 @@ def smoke_run(repo_root, tmp_path):
                               str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
         exp = tmp_path / f"{Path(script).stem}_smoke"
-        curves = {name: runner.read_metrics(exp / name / "seed1" / "metrics.csv") for name in module.CURVES}
+        curves = {name: plots.read_metrics(exp / name / "seed1" / "metrics.csv") for name in module.CURVES}
         for name, metrics in curves.items():  # TensorBoard has each evaluation, at the CSV's steps
             board = board_scalars(exp / name / "seed1")
             assert [step for step, _ in board["charts/score"]] == [int(s) for s in metrics["step"]], name
@@ -102,13 +102,14 @@ def assert_resumes_identically(monkeypatch, capsys):
     """check(train_run, args, reward, tmp_path): a run stopped as a kill would at the worst moment (its
     second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first
     checkpoint and ends with the metrics.csv of a run that was never stopped. stop_at=k: stopped at its
-    k-th checkpoint, it resumes from the one before. model: the Run's model file, where the curve reads one."""
+    k-th checkpoint, it resumes from the one before. model, demos: the Run's model file, its demo file (GAIfO's), where the curve reads one."""
     import common
-    import runner
+    import plots
+    import runs
 
-    def check(train_run, args, reward, tmp_path, seed=3, stop_at=2, model=None):
-        whole = runner.Run(reward, seed, str(tmp_path / "whole"), model_file=model)
-        stopped = runner.Run(reward, seed, str(tmp_path / "stopped"), model_file=model)
+    def check(train_run, args, reward, tmp_path, seed=3, stop_at=2, model=None, demos=None):
+        whole = runs.Run(reward, seed, str(tmp_path / "whole"), model_file=model, demo_file=demos)
+        stopped = runs.Run(reward, seed, str(tmp_path / "stopped"), model_file=model, demo_file=demos)
         train_run(args, whole)
         save_torch = common.save_torch
         checkpoints = []
@@ -132,7 +133,7 @@ def assert_resumes_identically(monkeypatch, capsys):
         train_run(args, stopped)
         assert f"resumed from step {checkpoints[-2]}" in capsys.readouterr().out
         assert (out / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
-        steps = [int(s) for s in runner.read_metrics(out / "metrics.csv")["step"]]
+        steps = [int(s) for s in plots.read_metrics(out / "metrics.csv")["step"]]
         assert [step for step, _ in board_scalars(out)["charts/score"]] == steps  # each step once
         assert not (out / "checkpoint.pt").exists() and not (out / "replay").exists()  # finished: removed
         return checkpoints

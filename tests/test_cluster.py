@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-import runner
+import plots
 
 pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
 from test_reacher import run_cli
@@ -61,7 +61,7 @@ def test_jobs_through_submitit_killed_mid_run_and_resubmitted_end_as_local_runs_
     for run in runs:
         local = local_runs / run.name
         assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
-        assert list(runner.read_metrics(run / "metrics.csv")["step"]) == list(range(300, 901, 300))
+        assert list(plots.read_metrics(run / "metrics.csv")["step"]) == list(range(300, 901, 300))
         assert (run / "metrics.csv").read_bytes() == (local / "metrics.csv").read_bytes()
     gathered = run_cli(*CLUSTER, "--run-dir", str(tmp_path), "--plot-only", cwd=repo_root)
     assert gathered.returncode == 0 and "| dense (4) |" in gathered.stdout and "| 2 |" in gathered.stdout

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 import common
-import runner
+import plots
+import runs
 
 
 def test_the_psi_family_returns_the_reward():
@@ -78,13 +79,13 @@ def test_native_lstm_computes_what_onednn_does_and_switches_it_back_after_an_err
     x = torch.randn(1, 4, 7)
     with torch.no_grad():
         default = lstm(x)[0]
-        with runner.native_lstm():
+        with runs.native_lstm():
             assert not torch.backends.mkldnn.enabled
             native = lstm(x)[0]
-        with runner.native_lstm(on=False):
+        with runs.native_lstm(on=False):
             assert torch.backends.mkldnn.enabled
     assert torch.allclose(default, native, atol=1e-6)
-    with pytest.raises(KeyError), runner.native_lstm():
+    with pytest.raises(KeyError), runs.native_lstm():
         raise KeyError
     assert torch.backends.mkldnn.enabled
 
@@ -165,17 +166,17 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
 
 
 def test_mean_ci():
-    mean, ci = runner.mean_ci([[1.0], [2.0], [3.0]])
-    assert mean[0] == 2.0 and np.isclose(ci[0], 4.303 * 1.0 / np.sqrt(3))
-    assert runner.mean_ci([[5.0, 6.0]])[1].tolist() == [0.0, 0.0]
+    mean, ci = plots.mean_ci([[1.0], [2.0], [3.0]])
+    assert mean[0] == 2.0 and np.isclose(ci[0], 4.303 * 1.0 / np.sqrt(3), rtol=1e-4)  # t(0.975, 2) = 4.303
+    assert plots.mean_ci([[5.0, 6.0]])[1].tolist() == [0.0, 0.0]
 
 
 def test_unfinished_runs_are_not_gathered(tmp_path):
-    log = runner.MetricsLog(tmp_path / "dense" / "seed1", ["step", "score"])
+    log = runs.MetricsLog(tmp_path / "dense" / "seed1", ["step", "score"])
     log.log(step=10, score=0.5)
-    assert runner.gather_runs(tmp_path, ["dense"]) == {}  # interrupted: only metrics.partial.csv
+    assert plots.gather_runs(tmp_path, ["dense"]) == {}  # interrupted: only metrics.partial.csv
     log.finish()
-    steps, scores = runner.gather_runs(tmp_path, ["dense"])["dense"]
+    steps, scores = plots.gather_runs(tmp_path, ["dense"])["dense"]
     assert steps.tolist() == [10] and scores.tolist() == [[0.5]]
 
 
@@ -184,11 +185,11 @@ class _PlanArgs:
     rewards: tuple = ("proposed",)
     seeds: tuple = (1,)
     learning_rate: float = 0.1
-    job: runner.RunOptions = dataclasses.field(default_factory=runner.RunOptions)
+    job: runs.RunOptions = dataclasses.field(default_factory=runs.RunOptions)
 
 
 def finish(run):
-    log = runner.MetricsLog(run.out, ["step", "score"])
+    log = runs.MetricsLog(run.out, ["step", "score"])
     log.log(step=0, score=1.0)
     log.finish()
 
@@ -197,11 +198,11 @@ def test_a_finished_run_is_reused_whatever_path_names_its_model_and_redone_when_
     model = Path("cache") / "model_0123abcd.pt"
 
     def plan(model, sigma, args=_PlanArgs()):
-        return runner.plan_runs(tmp_path / "exp", args, lambda name, seed: dict(model_file=model, sigma=sigma))
+        return runs.plan_runs(tmp_path / "exp", args, {"proposed": dict(model_file=model, sigma=sigma)})
 
     first = plan(model, 0.5)
     out = str(tmp_path / "exp" / "proposed" / "seed1")
-    assert first == [runner.Run("proposed", 1, out, model, sigma=0.5)]
+    assert first == [runs.Run("proposed", 1, out, model, sigma=0.5)]
     finish(first[0])
     # the same run, its model named by an absolute path (another --run-dir spelling): reused
     assert plan(tmp_path / model, 0.5) == []
@@ -214,27 +215,27 @@ def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(t
     import mover
     import reacher
 
-    here = runner.RunOptions(run_dir=str(tmp_path))
+    here = runs.RunOptions(run_dir=str(tmp_path))
     first = reacher.Args(exp_name="check", job=here)
-    exp = runner.experiment_dir(first)
+    exp = runs.experiment_dir(first, "reacher.py")
     assert exp == tmp_path / "check" and (exp / "script.txt").read_text() == "reacher.py"
     (exp / "reward_analysis.md").write_text("reacher's")
     for job in (here, dataclasses.replace(here, plot_only=True)):
         second = mover.Args(exp_name="check", job=job)
         with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of reacher.py: give mover.py "
                                              "another --exp-name"):
-            runner.experiment_dir(second)
+            runs.experiment_dir(second, "mover.py")
     assert sorted(p.name for p in exp.iterdir()) == ["reward_analysis.md", "script.txt"]
-    assert runner.experiment_dir(first) == exp  # its own script's again
-    assert runner.experiment_dir(mover.Args(exp_name="other", job=here)) == tmp_path / "other"
+    assert runs.experiment_dir(first, "reacher.py") == exp  # its own script's again
+    assert runs.experiment_dir(mover.Args(exp_name="other", job=here), "mover.py") == tmp_path / "other"
 
 
 def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):
     """An interrupted rerun (a changed setting, --force) leaves the previous finished result whole, and a
     second command planning a run that the first one holds skips it with one line."""
     model = Path("cache") / "model_0123abcd.pt"
-    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), lambda name, seed: dict(model_file=model))
-    log = runner.MetricsLog(run.out, ["step", "score", "sps"])
+    (run,) = runs.plan_runs(tmp_path / "exp", _PlanArgs(), {"proposed": dict(model_file=model)})
+    log = runs.MetricsLog(run.out, ["step", "score", "sps"])
     log.log(step=1, score=0.5, sps=100.0)
     log.finish()
     out = Path(run.out)
@@ -244,27 +245,27 @@ def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_ski
     other = subprocess.run([sys.executable, "-c", PLAN_AGAIN, str(tmp_path / "exp")], capture_output=True,
                            text=True, cwd=Path(__file__).parent.parent, timeout=60)
     assert other.returncode == 0 and "another command is running it now" in other.stdout, other.stderr
-    runner.release_lock(out)  # the first command ends
+    runs.release_lock(out)  # the first command ends
     changed = _PlanArgs(learning_rate=0.2)
-    (rerun,) = runner.plan_runs(tmp_path / "exp", changed, lambda name, seed: dict(model_file=model))
-    runner.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
+    (rerun,) = runs.plan_runs(tmp_path / "exp", changed, {"proposed": dict(model_file=model)})
+    runs.MetricsLog(rerun.out, ["step", "score", "sps"]).log(step=1, score=0.9, sps=1.0)  # then Ctrl-C
     assert (out / "metrics.csv").read_text() == "step,score\n1,0.5\n"  # the old result, whole
     assert (out / "config.json").read_text() == first_config
     capsys.readouterr()
-    wanted = runner.settings(changed)
-    assert runner.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
+    wanted = runs.settings(changed)
+    assert plots.gather_runs(tmp_path / "exp", ["proposed"], wanted) == {}  # not plotted as the new one
     assert "made with other settings (learning_rate)" in capsys.readouterr().out
-    runner.release_lock(out)
+    runs.release_lock(out)
 
 
 PLAN_AGAIN = """
 import sys
 from pathlib import Path
-import runner
+import runs
 from tests.test_common import _PlanArgs
 model = Path("cache") / "model_0123abcd.pt"
-runs = runner.plan_runs(sys.argv[1], _PlanArgs(), lambda name, seed: dict(model_file=model))
-assert runs == []
+planned = runs.plan_runs(sys.argv[1], _PlanArgs(), {"proposed": dict(model_file=model)})
+assert planned == []
 """
 
 
@@ -274,21 +275,21 @@ SCRIPTS = ("reacher", "mover", "flappy", "mario")
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp_path):
     module = __import__(script)
-    assert set(module.PRESETS) == set(runner.PRESET_NAMES)
-    figure = runner.parse_args(module.Args, module.PRESETS, [])
+    assert set(module.PRESETS) == set(runs.PRESET_NAMES)
+    figure = runs.cli(module.Args, module.PRESETS, module.__doc__, [])
     assert figure == module.Args() and figure.exp_name == script  # `python reacher.py`: the figure's settings
-    assert runner.settings(figure) == runner.settings(module.Args())  # no new key in config.json
+    assert runs.settings(figure) == runs.settings(module.Args())  # no new key in config.json
     for name in ("smoke", "lab", "paper"):
-        args = runner.parse_args(module.Args, module.PRESETS, ["--preset", name])
+        args = runs.cli(module.Args, module.PRESETS, module.__doc__, ["--preset", name])
         assert args.exp_name == f"{script}_{name}" and args.preset == name
         for key, value in module.PRESETS[name].items():
             assert getattr(args, key) == value, (name, key)
     lab = module.PRESETS["lab"]
-    args = runner.parse_args(module.Args, module.PRESETS, ["--preset", "lab", "--total-timesteps",
+    args = runs.cli(module.Args, module.PRESETS, module.__doc__, ["--preset", "lab", "--total-timesteps",
                                                            str(lab["total_timesteps"] * 2), "--exp-name", "mine"])
     assert args.total_timesteps == lab["total_timesteps"] * 2 and args.exp_name == "mine"
     assert args.rewards == lab["rewards"]  # the preset's other settings stay
-    assert runner.settings(args) == runner.settings(dataclasses.replace(args, preset="default"))
+    assert runs.settings(args) == runs.settings(dataclasses.replace(args, preset="default"))
 
 
 def test_an_unknown_preset_is_refused_in_one_line(repo_root, tmp_path):
@@ -302,7 +303,7 @@ def test_an_unknown_preset_is_refused_in_one_line(repo_root, tmp_path):
 def test_one_seed_has_no_interval_in_the_summary(tmp_path):
     runs = {"dense": (np.array([1, 2]), np.array([[0.2, 0.05]])),
             "sparse": (np.array([1, 2]), np.array([[0.2, 0.1], [0.3, 0.2], [0.1, 0.15]]))}
-    text = runner.plot_and_summarise(tmp_path, runs, {}, {}, "distance", "title", lower_is_better=True)
+    text = plots.plot_and_summarise(tmp_path, runs, {}, {}, "distance", "title", lower_is_better=True)
     assert "| dense | 0.0500 ± — | 1 | 0.05 |" in text
     assert "| sparse | 0.1500 ± 0.1242 | 3 |" in text
 
@@ -311,7 +312,7 @@ def test_a_finished_run_removes_its_checkpoint_with_what_a_kill_left_half_writte
     """A kill while replay/<n>.npz or checkpoint.pt was written leaves atomic_write's .tmp file: the run's
     end (and --force) must still remove the checkpoint, not stop with "Directory not empty"."""
     out = tmp_path / "run"
-    log = runner.MetricsLog(out, ["step", "score"])
+    log = runs.MetricsLog(out, ["step", "score"])
     common.save_npz(out / "replay" / "100.npz", slots=np.arange(3))
     (out / "replay" / ".200.npzk3j2.tmp").write_bytes(b"half")
     common.save_torch(out / "checkpoint.pt", {"step": 100})
@@ -326,7 +327,7 @@ def test_a_run_whose_folder_is_removed_while_it_goes_stops_in_one_line(tmp_path,
     import shutil
 
     out = tmp_path / "run"
-    log = runner.MetricsLog(out, ["step", "score"])
+    log = runs.MetricsLog(out, ["step", "score"])
     log.log(step=1, score=0.5)
     if clean_up == "rows removed":
         (out / "metrics.partial.csv").unlink()
@@ -342,18 +343,19 @@ def test_a_run_whose_folder_is_removed_while_it_goes_stops_in_one_line(tmp_path,
 
 
 def test_the_lock_of_a_running_run_is_not_a_file_a_clean_up_can_remove(tmp_path):
-    (run,) = runner.plan_runs(tmp_path / "exp", _PlanArgs(), lambda name, seed: {})
+    (run,) = runs.plan_runs(tmp_path / "exp", _PlanArgs(), {})
     for path in Path(run.out).iterdir():  # a user cleaning up while the run goes
         path.unlink()
     code = f"""
-import sys; sys.path.insert(0, {str(Path(runner.__file__).parent)!r})
-import runner
+import sys; sys.path.insert(0, {str(Path(runs.__file__).parent)!r})
+import plots
+import runs
 from test_common import _PlanArgs
-print(len(runner.plan_runs({str(tmp_path / "exp")!r}, _PlanArgs(), lambda name, seed: {{}})))
+print(len(runs.plan_runs({str(tmp_path / "exp")!r}, _PlanArgs(), {{}})))
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent)
     assert out.stdout.split()[-1] == "0" and "another command is running it now" in out.stdout
-    runner.release_lock(run.out)
+    runs.release_lock(run.out)
 
 
 @pytest.mark.parametrize("suffix", [".pt", ".npz"])
@@ -367,13 +369,13 @@ def test_a_damaged_cache_file_is_made_again_in_one_line(tmp_path, capsys, suffix
             return dict(states=np.arange(10_000.0))
         return common.model_file(torch.nn.Linear(30, 30), in_dim=30)
 
-    path = runner.cached(tmp_path / f"model{suffix}", build)
+    path = runs.cached(tmp_path / f"model{suffix}", build)
     whole = path.read_bytes()
     path.write_bytes(whole[:len(whole) // 2] if damage == "cut short" else damage)
-    assert runner.cached(path, build) == path and len(builds) == 2
+    assert runs.cached(path, build) == path and len(builds) == 2
     assert capsys.readouterr().out.strip().endswith("a damaged cache file (it does not read), made again")
     assert path.read_bytes() == whole or suffix == ".pt"  # torch.save's zip records differ by nothing else
-    assert runner.cached(path, build) == path and len(builds) == 2  # whole now: kept
+    assert runs.cached(path, build) == path and len(builds) == 2  # whole now: kept
 
 
 @pytest.mark.parametrize("damage", ["object array", "a byte changed"])
@@ -389,10 +391,10 @@ def test_a_cached_npz_that_reads_but_is_not_whole_is_made_again(tmp_path, capsys
     if damage == "object array":
         np.savez(path, states=np.array([{"a": 1}], dtype=object))
     else:
-        whole = bytearray(runner.cached(path, build).read_bytes())
+        whole = bytearray(runs.cached(path, build).read_bytes())
         whole[len(whole) // 2] ^= 0xFF  # in the compressed array, far from the zip's directory at the end
         path.write_bytes(bytes(whole))
-    runner.cached(path, build)
+    runs.cached(path, build)
     assert "a damaged cache file (it does not read), made again" in capsys.readouterr().out
     assert len(builds) == (1 if damage == "object array" else 2)
     with np.load(path, allow_pickle=False) as data:
@@ -423,14 +425,14 @@ def test_the_cpu_count_is_the_cpus_this_process_may_use(repo_root):
 import os, sys
 os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 sys.path.insert(0, ".")
-import torch, mover, runner
-torch.set_num_threads(runner.cpus())  # as mover's main
-print(runner.cpus(), mover.Args().job.workers, torch.get_num_threads())
+import torch, mover, runs
+torch.set_num_threads(runs.cpus())  # as mover's main
+print(runs.cpus(), mover.Args().job.workers, torch.get_num_threads())
 """
     out = subprocess.run([sys.executable, "-c", code], cwd=repo_root, capture_output=True, text=True)
     assert out.stdout.split() == ["1", "1", "1"], out.stderr[-1000:]
     env = dict(os.environ, SLURM_CPUS_PER_TASK="1")
-    out = subprocess.run([sys.executable, "-c", "import runner; print(runner.cpus())"], cwd=repo_root, env=env,
+    out = subprocess.run([sys.executable, "-c", "import runs; print(runs.cpus())"], cwd=repo_root, env=env,
                          capture_output=True, text=True)
     assert out.stdout.split() == ["1"], out.stderr[-1000:]
 
@@ -439,19 +441,19 @@ def test_a_finished_run_reused_drops_what_a_stopped_rerun_with_force_left(tmp_pa
     """--force reruns a finished run; stopped, it leaves a checkpoint and partial rows; the command
     without --force keeps the finished result, and those files go (they stayed for good before)."""
     def plan(force=False):
-        args = _PlanArgs(job=runner.RunOptions(force=force))
-        return runner.plan_runs(tmp_path / "exp", args, lambda name, seed: {})
+        args = _PlanArgs(job=runs.RunOptions(force=force))
+        return runs.plan_runs(tmp_path / "exp", args, {})
 
     (run,) = plan()
     finish(run)
     (rerun,) = plan(force=True)
     out = Path(rerun.out)
-    runner.MetricsLog(out, ["step", "score"]).log(step=0, score=2.0)
-    runner.save_checkpoint(out, 0, {"net": torch.nn.Linear(2, 2)}, {})
+    runs.MetricsLog(out, ["step", "score"]).log(step=0, score=2.0)
+    runs.save_checkpoint(out, 0, {"net": torch.nn.Linear(2, 2)}, {})
     assert (out / "checkpoint.pt").exists() and (out / "config.partial.json").exists()
     assert plan() == []  # reused
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "metrics.csv", "tensorboard", "timing.csv"]
-    assert runner.read_metrics(out / "metrics.csv")["score"].tolist() == [1.0]
+    assert plots.read_metrics(out / "metrics.csv")["score"].tolist() == [1.0]
 
 
 @pytest.mark.parametrize("force", [False, True])
@@ -461,10 +463,12 @@ def test_ctrl_c_says_how_the_runs_resume(monkeypatch, force):
     def interrupted(args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(sys, "argv", ["reacher.py", "--rewards", "dense"] + (["--force"] if force else []))
-    monkeypatch.setattr(runner.signal, "signal", lambda *a: None)  # pytest's own SIGINT handler stays
-    with pytest.raises(SystemExit) as stop:
-        runner.run_main(reacher.Args, interrupted, reacher.PRESETS)
+    argv = ["--rewards", "dense"] + (["--force"] if force else [])
+    monkeypatch.setattr(runs.signal, "signal", lambda *a: None)  # pytest's own SIGINT handler stays
+    monkeypatch.setattr(sys.stdout, "reconfigure", lambda **kw: None, raising=False)
+    args = runs.cli(reacher.Args, reacher.PRESETS, reacher.__doc__, argv)
+    with pytest.raises(SystemExit) as stop, runs.one_line_errors(args):
+        interrupted(args)
     message = str(stop.value.code)
     assert message.startswith("interrupted: finished runs are kept")
     assert ("without --force" in message) == force
@@ -475,14 +479,14 @@ def test_the_state_only_table_finds_the_first_step_at_the_goal():
     runs = {"dense": (steps, np.array([[0.2, 0.5, 0.8], [0.2, 0.6, 1.0]])),  # final mean 0.9
             "a": (steps, np.array([[0.1, 0.85, 0.9], [0.9, 0.9, 0.9]])),
             "b": (steps, np.array([[0.0, 0.1, 0.2], [0.0, 0.9, 0.0]]))}
-    text = runner.state_only_table(runs, {"a": "method a"}, "dense", ["a", "b", "missing"], 0.0, False, 0.9)
+    text = plots.state_only_table(runs, {"a": "method a"}, "dense", ["a", "b", "missing"], 0.0, False, 0.9)
     rows = {r.split(" | ")[0].strip("| "): r for r in text.splitlines() if r.startswith("| ")}
     assert "Goal: 0.81" in text and "missing" not in rows
     assert "| 2000, 1000 | 1500 ± " in rows["method a"]  # each seed's first step at >= 0.81
     assert "| never, 2000 | 1 of 2 seeds get there |" in rows["b"]  # a seed that gets there and leaves counts
     # lower is better: the goal lies below doing nothing's score
     low = {"dense": (steps, np.array([[0.2, 0.1, 0.0]])), "a": (steps, np.array([[0.3, 0.05, 0.2]]))}
-    assert "| 2000 | —" in runner.state_only_table(low, {}, "dense", ["a"], 0.2, True, 0.5)
+    assert "| 2000 | —" in plots.state_only_table(low, {}, "dense", ["a"], 0.2, True, 0.5)
 
 
 def test_a_runs_tensorboard_events_hold_its_rows_and_a_resume_writes_no_step_twice(tmp_path):
@@ -491,17 +495,17 @@ def test_a_runs_tensorboard_events_hold_its_rows_and_a_resume_writes_no_step_twi
     from conftest import board_scalars
 
     columns = ["step", "score", "critic_loss", "train_return", "sps"]
-    log = runner.MetricsLog(tmp_path, columns)
+    log = runs.MetricsLog(tmp_path, columns)
     for step in (100, 200, 300):
         log.log(step=step, score=step / 1000, critic_loss=1.0 / step, train_return=float("nan"), sps=50.0)
     board = board_scalars(tmp_path)
     assert [s for s, _ in board["charts/score"]] == [100, 200, 300]
     assert board["losses/critic_loss"][0][1] == pytest.approx(0.01) and "charts/episodic_return" not in board
     assert [s for s, _ in board["charts/SPS"]] == [100, 200, 300]
-    resumed = runner.MetricsLog(tmp_path, columns, resume_step=200)  # the run stopped after row 300
+    resumed = runs.MetricsLog(tmp_path, columns, resume_step=200)  # the run stopped after row 300
     resumed.log(step=300, score=0.5, critic_loss=0.1, train_return=2.0, sps=40.0)
     resumed.finish()
     board = board_scalars(tmp_path)
     assert board["charts/score"] == [(100, pytest.approx(0.1)), (200, pytest.approx(0.2)), (300, 0.5)]
     assert [s for s, _ in board["charts/episodic_return"]] == [300]
-    assert list(runner.read_metrics(tmp_path / "metrics.csv")["step"]) == [100, 200, 300]
+    assert list(plots.read_metrics(tmp_path / "metrics.csv")["step"]) == [100, 200, 300]

@@ -10,7 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 import common
 import torch
-import runner
+import plots
+import runs
 from conftest import gif_frames
 import flappy
 
@@ -257,7 +258,7 @@ def never_flap_video(seed, steps=5):
 def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
     frames = never_flap_video(0)
     common.save_npz(tmp_path / "video.npz", frames=frames)
-    args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
+    args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runs.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="needs the expert's actions"):
         flappy.main(args)
 
@@ -271,7 +272,7 @@ def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_p
     with pytest.raises(common.DemoError, match="the yellow found moves in 0% of the frames"):
         flappy.process_videos([still], source="still.npz")
     np.savez(tmp_path / "video.npz", frames=never_flap_video(0), actions=np.array([None] * 5, dtype=object))
-    args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runner.RunOptions(run_dir=str(tmp_path)))
+    args = flappy.Args(demos=str(tmp_path / "video.npz"), job=runs.RunOptions(run_dir=str(tmp_path)))
     with pytest.raises(common.DemoError, match="holds Python objects"):
         flappy.expert_data(args, tmp_path)
 
@@ -302,7 +303,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "flappy"
     for name in curves:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == 2 and (metrics["score"] >= 1).all()
         frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # every other frame of one episode,
         assert 1 <= frames <= 76 and size == (flappy.WIDTH // 2, flappy.HEIGHT // 2)  # half size
@@ -335,7 +336,7 @@ def test_the_channels_last_q_network_of_fast_gives_the_same_q_values_and_gradien
     torch.manual_seed(0)
     default, *_ = flappy.q_networks(flappy.Args(), "cpu")
     torch.manual_seed(0)
-    fast, *_ = flappy.q_networks(flappy.Args(job=runner.RunOptions(fast=True)), "cpu")
+    fast, *_ = flappy.q_networks(flappy.Args(job=runs.RunOptions(fast=True)), "cpu")
     assert fast.net[0].weight.is_contiguous(memory_format=torch.channels_last)
     assert not default.net[0].weight.is_contiguous(memory_format=torch.channels_last)
     obs = torch.randint(0, 256, (8, flappy.STACK, 80, 80), dtype=torch.uint8)
@@ -413,7 +414,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(s
     train = tmp_path / "demos.npz"
     common.save_npz(train, **flappy.video_file(demos["frames"][:-1], demos["heights"][:-1]))
     common.seed_everything(0)
-    gaifo = flappy.gaifo_for(args, runner.Run("gaifo", 1, str(tmp_path), model_file=str(train)), "cpu")
+    gaifo = flappy.gaifo_for(args, runs.Run("gaifo", 1, str(tmp_path), demo_file=str(train)), "cpu")
     agent, *_ = random_flapping(20, seed=1)
     rng = np.random.default_rng(0)
     for _ in range(150):

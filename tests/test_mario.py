@@ -107,7 +107,7 @@ def test_curves_that_read_no_internal_model_train_none_and_analyse_nothing(tmp_p
     monkeypatch.setattr(mario, "train_reference", lambda *a: pytest.fail("theta_0 was trained"))
     args = replace(mario.Args(), rewards=("position", "gaifo", "bco"))
     models, report = mario.prepare_reward(args, tmp_path / "cache", tmp_path)
-    assert models == {"gaifo": {"model_file": videos}, "bco": {"model_file": videos}} and report == [{"x": 3161}]
+    assert models == {"gaifo": {"demo_file": videos}, "bco": {"demo_file": videos}} and report == [{"x": 3161}]
     assert not list(tmp_path.iterdir())  # no reward_analysis.md
     with pytest.raises(pytest.fail.Exception, match="theta' was trained"):  # a curve that reads it does
         mario.prepare_reward(replace(args, rewards=("position", "proposed")), tmp_path / "cache", tmp_path)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import common
-import runner
+import plots
+import runs
 from conftest import gif_frames, needs_game
 import mario
 
@@ -23,8 +24,8 @@ pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
 def test_a_failing_worker_stops_the_run_with_its_error(tmp_path):
     bad = tmp_path / "internal_model.pt"
     bad.write_bytes(b"not a model")
-    args = replace(mario.Args(), job=runner.RunOptions(workers=2), total_timesteps=10 ** 6, rollout_len=5)
-    run = runner.Run("proposed", 1, str(tmp_path / "run"), bad, zeta=0.02)
+    args = replace(mario.Args(), job=runs.RunOptions(workers=2), total_timesteps=10 ** 6, rollout_len=5)
+    run = runs.Run("proposed", 1, str(tmp_path / "run"), bad, zeta=0.02)
     with pytest.raises(
         RuntimeError, match="(?s)proposed seed 1: worker .*internal_model.pt: not a readable model"
     ):
@@ -53,7 +54,7 @@ def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo
     assert (exp / "figure.png").stat().st_size > 0 and "proposed" in (exp / "summary.md").read_text()
     assert "zeta" in (exp / "reward_analysis.md").read_text()
     for name in curves:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
         assert (exp / name / "seed1" / "config.json").exists()
         if name != "bco":  # BCO clones: no A3C, no losses
@@ -79,7 +80,7 @@ def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tin
     for seed in (1, 2):
         run = tiny_dir / "cluster" / "position" / f"seed{seed}"
         assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
-        assert list(runner.read_metrics(run / "metrics.csv")["step"]) == [0, 20, 40]
+        assert list(plots.read_metrics(run / "metrics.csv")["step"]) == [0, 20, 40]
     gathered = subprocess.run([*argv, "--plot-only"], cwd=repo_root, capture_output=True, text=True,
                               timeout=400)
     assert gathered.returncode == 0 and "| 2 |" in gathered.stdout
@@ -118,7 +119,7 @@ def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_e
     assert set(checkpoint["modules"]) == {"model", "d"} and float(checkpoint["values"]["adam"]["d"][0]["step"]) > 0
     out = interrupt_after_rows(argv, repo_root, partial, len(first))
     assert f"resumed from step {checkpoint['step']}" in out
-    rows = runner.read_metrics(partial)
+    rows = plots.read_metrics(partial)
     assert list(rows["step"]) == list(range(0, int(rows["step"][-1]) + 1, 20))  # none lost, none twice
     kept = [r for r in first if r[0].isdigit() and int(r.split(",")[0]) <= checkpoint["step"]]
     assert partial.read_text().splitlines()[1:len(kept) + 1] == kept  # the rows up to the checkpoint stay

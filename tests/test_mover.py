@@ -11,7 +11,8 @@ from gymnasium.utils.env_checker import check_env
 
 import common
 import torch
-import runner
+import plots
+import runs
 from conftest import gif_frames
 import mover
 
@@ -194,7 +195,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "mover"
     for name in curves:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert (
             metrics["step"].tolist() == [300, 600]
             and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
@@ -270,7 +271,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
     auc = {}
     for gp_weight in (args.gaifo_gp, 0.0):
         common.seed_everything(0)
-        run = runner.Run("gaifo", 1, str(tmp_path), model_file=str(demos))
+        run = runs.Run("gaifo", 1, str(tmp_path), demo_file=str(demos))
         gaifo = mover.gaifo_for(replace(args, gaifo_gp=gp_weight), run, "cpu")
         rng = np.random.default_rng(0)
         for _ in range(1500):
@@ -322,8 +323,8 @@ def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
     args = replace(mover.Args(), total_timesteps=6000, eval_every=2000, eval_episodes=20)
     states, lengths = mover.pad(demonstrations(200, 1))
     common.save_npz(tmp_path / "demos.npz", states=states, lengths=lengths)
-    mover.train_curve(args, runner.Run("bco", 1, str(tmp_path / "bco"), model_file=str(tmp_path / "demos.npz")))
-    metrics = runner.read_metrics(tmp_path / "bco" / "metrics.csv")
+    mover.train_curve(args, runs.Run("bco", 1, str(tmp_path / "bco"), demo_file=str(tmp_path / "demos.npz")))
+    metrics = plots.read_metrics(tmp_path / "bco" / "metrics.csv")
     rng = np.random.default_rng(0)
 
     def random_policy(obs):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-import runner
+import plots
 from conftest import HAVE_GAME
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -29,16 +29,15 @@ def as_on_windows(tmp_path):
 
 
 def test_without_fcntl_a_run_folder_is_locked_by_a_file_lock_that_a_second_process_respects(tmp_path):
-    """runner's fallback lock (filelock, Windows' way): held by one process, another skips the run."""
+    """The run folder's lock (filelock) where there is no fcntl: held by one process, another skips the run."""
     env = {**__import__("os").environ, **as_on_windows(tmp_path)}
     code = f"""
 import sys; sys.path.insert(0, {str(ROOT)!r})
 from pathlib import Path
-import runner
-assert runner.fcntl is None
+import runs
 out = Path({str(tmp_path / "run")!r})
 out.mkdir(exist_ok=True)
-print(runner._lock(out))
+print(runs.lock(out))
 sys.stdout.flush()
 sys.stdin.readline()
 """
@@ -68,4 +67,4 @@ def test_a_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_p
     exp = tmp_path / f"{script}_smoke"
     assert (exp / "figure.png").stat().st_size > 0 and (exp / "summary.md").exists()
     for metrics in exp.glob("*/seed1/metrics.csv"):
-        assert len(runner.read_metrics(metrics)["step"]) >= 1
+        assert len(plots.read_metrics(metrics)["step"]) >= 1

@@ -10,7 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 import common
 import torch
-import runner
+import plots
+import runs
 import reacher
 
 
@@ -160,16 +161,16 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
     (dict(expert_gain=2.0), "--expert-gain must be in"),
     (dict(ou_sigma=-0.2), "--ou-sigma must be at least 0"),
     (dict(tau=5.0), "--tau must be at most 1"),
-    (dict(job=runner.RunOptions(slurm=runner.Slurm(time=0))), "--slurm.time must be at least 1"),
-    (dict(job=runner.RunOptions(slurm=runner.Slurm(parallel=0))), "--slurm.parallel must be at least 1"),
-    (dict(job=runner.RunOptions(slurm=runner.Slurm(mem_gb=float("inf")))), "--slurm.mem-gb must be a finite"),
+    (dict(job=runs.RunOptions(slurm=runs.Slurm(time=0))), "--slurm.time must be at least 1"),
+    (dict(job=runs.RunOptions(slurm=runs.Slurm(parallel=0))), "--slurm.parallel must be at least 1"),
+    (dict(job=runs.RunOptions(slurm=runs.Slurm(mem_gb=float("inf")))), "--slurm.mem-gb must be a finite"),
     (dict(exp_name="../escaped"), "--exp-name '../escaped': one folder name inside --run-dir"),
     (dict(exp_name="/tmp/elsewhere"), "one folder name"),
     (dict(exp_name=""), "one folder name"),
     (dict(exp_name="cache"), "one folder name"),
     (dict(demos=str(Path(__file__).parent)), "a folder: give one file in it"),
-    (dict(job=runner.RunOptions(run_dir=__file__)), "a file, not a folder"),
-    (dict(job=runner.RunOptions(run_dir=f"{__file__}/runs")), "is not a folder that can be written to"),
+    (dict(job=runs.RunOptions(run_dir=__file__)), "a file, not a folder"),
+    (dict(job=runs.RunOptions(run_dir=f"{__file__}/runs")), "is not a folder that can be written to"),
 ])
 def test_bad_settings_are_refused_before_anything_is_built(bad, message):
     with pytest.raises(ValueError, match=message):
@@ -179,7 +180,7 @@ def test_bad_settings_are_refused_before_anything_is_built(bad, message):
 @pytest.mark.skipif(reacher.torch.cuda.is_available(), reason="a GPU is here")
 def test_device_cuda_without_a_gpu_is_refused_at_once():
     with pytest.raises(ValueError, match="no CUDA device"):
-        reacher.Args(job=runner.RunOptions(device="cuda"))
+        reacher.Args(job=runs.RunOptions(device="cuda"))
 
 
 def test_repeated_curves_and_seeds_count_once():
@@ -263,7 +264,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
     demos = tmp_path / "demos.npz"
     common.save_npz(demos, states=reacher.generate_demos(args, episodes=200)[0])
     common.seed_everything(0)
-    gaifo = reacher.gaifo_for(args, runner.Run("gaifo", 1, str(tmp_path), model_file=str(demos)), "cpu")
+    gaifo = reacher.gaifo_for(args, runs.Run("gaifo", 1, str(tmp_path), demo_file=str(demos)), "cpu")
     agent = [torch.as_tensor(v) for v in transitions(reacher.generate_random_play(args, 200, seed=1))]
     rng = np.random.default_rng(0)
     for _ in range(2000):
@@ -299,8 +300,8 @@ def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
     args = replace(reacher.Args(), episode_len=60, total_timesteps=1200, eval_every=600, eval_episodes=10)
     states, _, _ = reacher.generate_demos(args, episodes=100)
     common.save_npz(tmp_path / "demos.npz", states=states)
-    reacher.train_curve(args, runner.Run("bco", 1, str(tmp_path / "bco"), model_file=str(tmp_path / "demos.npz")))
-    score = runner.read_metrics(tmp_path / "bco" / "metrics.csv")["score"]
+    reacher.train_curve(args, runs.Run("bco", 1, str(tmp_path / "bco"), demo_file=str(tmp_path / "demos.npz")))
+    score = plots.read_metrics(tmp_path / "bco" / "metrics.csv")["score"]
     rng = np.random.default_rng(0)
     def random_policy(obs):
         return torch.as_tensor(rng.uniform(-1, 1, (len(obs), 2)))

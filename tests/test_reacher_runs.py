@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import common
-import runner
+import plots
+import runs
 from conftest import gif_frames, stop_at_first_checkpoint
 import reacher
 from test_reacher import run_cli
@@ -25,9 +26,9 @@ from test_reacher import run_cli
 @pytest.mark.parametrize("fast", [False, True])
 def test_same_seed_gives_identical_metrics(tmp_path, fast):
     args = replace(reacher.Args(), total_timesteps=800, learning_starts=200, eval_every=400, eval_episodes=2,
-                   episode_len=100, job=runner.RunOptions(fast=fast))
+                   episode_len=100, job=runs.RunOptions(fast=fast))
     for out in ("a", "b"):
-        reacher.train_run(args, runner.Run("dense", 3, str(tmp_path / out)))
+        reacher.train_run(args, runs.Run("dense", 3, str(tmp_path / out)))
     a, b = ((tmp_path / out / "metrics.csv").read_bytes() for out in ("a", "b"))
     assert a == b and len(a.splitlines()) == 3  # byte-identical: the wall-clock sps is in timing.csv
 
@@ -46,7 +47,7 @@ def test_a_stopped_gaifo_run_resumes_to_the_same_metrics(tmp_path, assert_resume
                    episode_len=120)
     common.save_npz(tmp_path / "demos.npz", states=reacher.generate_demos(args, episodes=5)[0])
     demos = str(tmp_path / "demos.npz")
-    assert assert_resumes_identically(reacher.train_curve, args, "gaifo", tmp_path, model=demos) == [360, 600]
+    assert assert_resumes_identically(reacher.train_curve, args, "gaifo", tmp_path, demos=demos) == [360, 600]
 
 
 DAMAGE_ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_every=300, eval_episodes=1,
@@ -57,8 +58,8 @@ DAMAGE_ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, 
 def whole_and_stopped(tmp_path_factory):
     """A run never stopped, and the same run stopped as a kill would, right after its first checkpoint."""
     tmp = tmp_path_factory.mktemp("damage")
-    whole = runner.Run("dense", 3, str(tmp / "whole"))
-    stopped = runner.Run("dense", 3, str(tmp / "stopped"))
+    whole = runs.Run("dense", 3, str(tmp / "whole"))
+    stopped = runs.Run("dense", 3, str(tmp / "stopped"))
     reacher.train_run(DAMAGE_ARGS, whole)
     with pytest.MonkeyPatch.context() as patch:
         stop_at_first_checkpoint(patch)
@@ -83,7 +84,7 @@ def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(whole_and_
     never stopped (no traceback on every rerun, no rows silently changed or missing)."""
     whole, stopped_once = whole_and_stopped
     shutil.copytree(stopped_once, tmp_path / "stopped")  # each damage to a copy of the one stopped run
-    stopped = runner.Run("dense", 3, str(tmp_path / "stopped"))
+    stopped = runs.Run("dense", 3, str(tmp_path / "stopped"))
     (replay,) = (Path(stopped.out) / "replay").glob("*.npz")
     rows = Path(stopped.out) / "metrics.partial.csv"
     if damage == "misfit":  # a readable file whose arrays do not fit the memory
@@ -112,7 +113,7 @@ def test_end_to_end_tiny_run(repo_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     exp = tmp_path / "reacher"
     for name in curves:
-        metrics = runner.read_metrics(exp / name / "seed1" / "metrics.csv")
+        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
         assert len(metrics["step"]) == 2 and np.isfinite(metrics["score"]).all()
     assert (exp / "figure.png").stat().st_size > 10_000
     frames, size = gif_frames(exp / "proposed" / "seed1" / "policy.gif")  # every other step of 100 (pillow

@@ -14,7 +14,8 @@ import torch
 
 import common
 import reacher
-import runner
+import plots
+import runs
 from conftest import stop_at_first_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,20 +27,20 @@ ARGS = replace(reacher.Args(), total_timesteps=600, learning_starts=200, eval_ev
 
 @pytest.mark.slow
 def test_metrics_partial_deleted_mid_run_stops_the_run_and_the_next_one_loses_no_row(tmp_path, monkeypatch):
-    whole = runner.Run("dense", 3, str(tmp_path / "whole"))
+    whole = runs.Run("dense", 3, str(tmp_path / "whole"))
     reacher.train_run(ARGS, whole)
-    run = runner.Run("dense", 3, str(tmp_path / "cut"))
-    log = runner.MetricsLog.log
+    run = runs.Run("dense", 3, str(tmp_path / "cut"))
+    log = runs.MetricsLog.log
 
     def log_then_delete(self, **row):
         log(self, **row)
         (Path(run.out) / "metrics.partial.csv").unlink()  # a clean-up, right after the first row
 
-    monkeypatch.setattr(runner.MetricsLog, "log", log_then_delete)
+    monkeypatch.setattr(runs.MetricsLog, "log", log_then_delete)
     with pytest.raises(OSError, match="metrics.partial.csv"):
         reacher.train_run(ARGS, run)
     assert not (Path(run.out) / "checkpoint.pt").exists()  # no checkpoint records the lost row as written
-    monkeypatch.setattr(runner.MetricsLog, "log", log)
+    monkeypatch.setattr(runs.MetricsLog, "log", log)
     reacher.train_run(ARGS, run)
     assert (Path(run.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
 
@@ -48,9 +49,9 @@ def test_metrics_partial_deleted_mid_run_stops_the_run_and_the_next_one_loses_no
 @pytest.mark.parametrize("damage", ["header changed", "emptied"])
 def test_a_changed_or_emptied_metrics_partial_makes_the_resumed_run_start_anew_in_one_line(
         tmp_path, monkeypatch, capsys, damage):
-    whole = runner.Run("dense", 3, str(tmp_path / "whole"))
+    whole = runs.Run("dense", 3, str(tmp_path / "whole"))
     reacher.train_run(ARGS, whole)
-    run = runner.Run("dense", 3, str(tmp_path / "stopped"))
+    run = runs.Run("dense", 3, str(tmp_path / "stopped"))
     saved = stop_at_first_checkpoint(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         reacher.train_run(ARGS, run)
@@ -64,7 +65,7 @@ def test_a_changed_or_emptied_metrics_partial_makes_the_resumed_run_start_anew_i
 
 
 def test_a_metrics_partial_emptied_while_the_run_goes_stops_it_at_the_next_row(tmp_path):
-    log = runner.MetricsLog(tmp_path, ["step", "score", "sps"])
+    log = runs.MetricsLog(tmp_path, ["step", "score", "sps"])
     log.log(step=100, score=0.5, sps=1.0)
     (tmp_path / "metrics.partial.csv").write_text("")  # `: > metrics.partial.csv`
     with pytest.raises(OSError, match=r"lost rows or was changed .*0 of 1 rows"):
@@ -79,11 +80,11 @@ class _Args:
         self.seeds = (1, 2)
         self.total_timesteps = 300
         self.eval_every = 100
-        self.job = runner.RunOptions(**job)
+        self.job = runs.RunOptions(**job)
 
 
 def finished_run(out, steps, scores):
-    log = runner.MetricsLog(out, ["step", "score", "sps"])
+    log = runs.MetricsLog(out, ["step", "score", "sps"])
     for step, score in zip(steps, scores):
         log.log(step=step, score=score, sps=1.0)
     log.finish()
@@ -91,20 +92,20 @@ def finished_run(out, steps, scores):
 
 def test_a_finished_run_short_of_its_last_evaluation_is_run_again_and_left_out_of_the_figure(tmp_path, capsys,
                                                                                            monkeypatch):
-    monkeypatch.setattr(runner, "settings", lambda args: {"total_timesteps": args.total_timesteps,
+    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps,
                                                           "eval_every": args.eval_every})
-    for run in runner.plan_runs(tmp_path, _Args(), lambda name, seed: {}):
+    for run in runs.plan_runs(tmp_path, _Args(), {}):
         finished_run(run.out, [100, 200, 300], [0.3, 0.2, 0.1 * run.seed])
-        runner.release_lock(run.out)
+        runs.release_lock(run.out)
     cut = tmp_path / "dense" / "seed2" / "metrics.csv"
     cut.write_text("step,score\n100,0.3\n")  # cut to its first row
     capsys.readouterr()
-    (rerun,) = runner.plan_runs(tmp_path, _Args(), lambda name, seed: {})
+    (rerun,) = runs.plan_runs(tmp_path, _Args(), {})
     out = capsys.readouterr().out
     assert rerun.seed == 2 and "seed 2: its metrics.csv ends at step 100, not at the last evaluation (300)" in out
     assert "seed 1: finished earlier with the same settings, reused" in out
-    runs = runner.gather_runs(tmp_path, ["dense"], runner.settings(_Args()))
-    assert runs["dense"][1].tolist() == [[0.3, 0.2, 0.1]]  # seed 1 alone, not seed 2's step-100 value
+    gathered = plots.gather_runs(tmp_path, ["dense"], runs.settings(_Args()))
+    assert gathered["dense"][1].tolist() == [[0.3, 0.2, 0.1]]  # seed 1 alone, not seed 2's step-100 value
     assert "seed2: its metrics.csv ends at step 100" in capsys.readouterr().out
 
 
@@ -114,7 +115,7 @@ def test_plot_only_names_an_empty_or_junk_metrics_csv_and_leaves_it_out(tmp_path
     finished_run(tmp_path / "dense" / "seed1", [100], [0.5])
     (tmp_path / "dense" / "seed2").mkdir(parents=True)
     (tmp_path / "dense" / "seed2" / "metrics.csv").write_text(content)
-    runs = runner.gather_runs(tmp_path, ["dense"])
+    runs = plots.gather_runs(tmp_path, ["dense"])
     assert runs["dense"][1].tolist() == [[0.5]]
     assert "seed2: its metrics.csv" in capsys.readouterr().out
 
@@ -122,15 +123,15 @@ def test_plot_only_names_an_empty_or_junk_metrics_csv_and_leaves_it_out(tmp_path
 def test_plot_only_names_a_broken_config_json_and_leaves_the_run_out(tmp_path, capsys):
     finished_run(tmp_path / "dense" / "seed1", [300], [0.5])
     (tmp_path / "dense" / "seed1" / "config.json").write_text("{broken")
-    assert runner.gather_runs(tmp_path, ["dense"], {"total_timesteps": 300}) == {}
+    assert plots.gather_runs(tmp_path, ["dense"], {"total_timesteps": 300}) == {}
     assert "its config.json does not read (JSONDecodeError), left out" in capsys.readouterr().out
 
 
 @pytest.mark.slow
 def test_a_last_shorter_interval_is_evaluated(tmp_path):
     args = replace(ARGS, total_timesteps=650)
-    reacher.train_run(args, runner.Run("dense", 3, str(tmp_path)))
-    assert runner.read_metrics(tmp_path / "metrics.csv")["step"].tolist() == [300, 600, 650]
+    reacher.train_run(args, runs.Run("dense", 3, str(tmp_path)))
+    assert plots.read_metrics(tmp_path / "metrics.csv")["step"].tolist() == [300, 600, 650]
 
 
 # --- every file read back is checked whole --------------------------------------------------------------------
@@ -149,16 +150,16 @@ def test_a_cached_model_with_one_changed_weight_byte_is_made_again(tmp_path, cap
     path = tmp_path / "model.pt"
     common.save_torch(path, common.model_file(torch.nn.Linear(50, 50), in_features=50, out_features=50))
     change_a_weight_byte(path)
-    runner.cached(path, lambda: common.model_file(torch.nn.Linear(2, 2), in_features=2, out_features=2))
+    runs.cached(path, lambda: common.model_file(torch.nn.Linear(2, 2), in_features=2, out_features=2))
     assert "a damaged cache file (it does not read), made again" in capsys.readouterr().out
     assert common.load_model(path, torch.nn.Linear).in_features == 2
 
 
 def test_a_checkpoint_with_one_changed_byte_is_named_and_the_run_starts_anew(tmp_path, capsys):
     net = torch.nn.Linear(50, 50)
-    runner.save_checkpoint(tmp_path, 100, {"net": net}, {})
+    runs.save_checkpoint(tmp_path, 100, {"net": net}, {})
     change_a_weight_byte(tmp_path / "checkpoint.pt")
-    assert runner.load_checkpoint(tmp_path, {"net": net}, {}) is None
+    assert runs.load_checkpoint(tmp_path, {"net": net}, {}) is None
     assert "checkpoint.pt cannot be read (ValueError), the run starts anew" in capsys.readouterr().out
 
 
@@ -172,12 +173,12 @@ def test_a_model_file_of_another_version_is_named_with_what_to_do(tmp_path):
 # --- work thrown away, and what is said -----------------------------------------------------------------------
 
 def test_gif_on_a_finished_run_says_how_to_get_one(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(runner, "settings", lambda args: {"total_timesteps": args.total_timesteps})
-    for run in runner.plan_runs(tmp_path, _Args(), lambda name, seed: {}):
+    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    for run in runs.plan_runs(tmp_path, _Args(), {}):
         finished_run(run.out, [300], [0.1])
-        runner.release_lock(run.out)
+        runs.release_lock(run.out)
     capsys.readouterr()
-    assert runner.plan_runs(tmp_path, _Args(gif=True), lambda name, seed: {}) == []
+    assert runs.plan_runs(tmp_path, _Args(gif=True), {}) == []
     assert "without a GIF; a finished run keeps no policy to draw one from: --force runs it again with --gif" in (
         capsys.readouterr().out)
 
@@ -188,7 +189,7 @@ def test_an_interrupt_ignores_the_signals_that_follow_it_while_it_cleans_up():
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
         with pytest.raises(KeyboardInterrupt):
-            runner.interrupt()
+            runs.interrupt()
         assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN == signal.getsignal(signal.SIGTERM)
     finally:
         signal.signal(signal.SIGINT, before[0])
