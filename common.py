@@ -2,9 +2,9 @@
 
 In the order a reader of a script meets them: seeding; the reward r_t = -psi(||s_{t+1} - theta(s_t)||)
 of the paper and ours, the contrast; demonstration files (npz, no pickle, validated) and atomic writes;
-the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms); the loss of
-GAIfO's discriminator, the state-only peer. How the runs of a figure are planned, run, resumed and plotted
-is runner.py's.
+the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms, the ranking
+table and reward maps); the loss of GAIfO's discriminator, the state-only peer. How the runs of a figure
+are planned, run and resumed is runs.py's; their figure and summary, plots.py's.
 """
 
 import functools

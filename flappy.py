@@ -115,9 +115,9 @@ class Args:
 
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
-        runs.check_ranges(self, at_least_1=("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos",
-                                            "model_epochs", "bc_epochs", "train_frequency", "target_update"),
-                          positive=("learning_rate",))
+        at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_epochs",
+                      "bc_epochs", "train_frequency", "target_update")
+        runs.check_ranges(self, at_least_1, positive=("learning_rate",))
         if not 0 <= self.gamma < 1:
             raise ValueError("--gamma must be in [0, 1)")
         if self.learning_starts < 0:
@@ -693,7 +693,9 @@ def make_env(args, run=None, learnt=None):
     env = gym.make("InternalModelFlappyBird-v0", max_episode_steps=args.episode_len)
     if run is None:
         return env
-    model = learnt if learnt is not None else load_model(run.model_file) if run.model_file else None
+    model = learnt
+    if model is None and run.model_file:
+        model = load_model(run.model_file)
     reference = load_model(run.reference_file) if run.reference_file else None
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)

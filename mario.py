@@ -109,16 +109,16 @@ class Args:
     """agent steps between greedy evaluations of the shared model (a separate process)"""
     job: Annotated[runs.RunOptions, runs.RUN_FLAGS] = field(default_factory=runs.RunOptions)
     """how the runs are run (runs.RunOptions): the same flags in every script"""
-    not_in_config: ClassVar = ("random_episodes",)  # theta_0's data: not in a run's config.json (runs.settings)
+    not_in_config: ClassVar = ("random_episodes",)  # theta_0's data: not in a run's config.json
     job_in_config: ClassVar = ("workers",)  # in it: A3C's worker processes change a run's result
 
     def __post_init__(self):
         if self.job.launcher == "slurm" and self.job.slurm.cpus:  # a job's CPUs are its run's A3C workers
             self.job.workers = self.job.slurm.cpus
         runs.check_run_options(self, CURVES)
-        runs.check_ranges(self, at_least_1=("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
-                                            "model_filters", "model_epochs", "random_episodes", "rollout_len"),
-                          positive=("learning_rate",),
+        at_least_1 = ("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
+                      "model_filters", "model_epochs", "random_episodes", "rollout_len")
+        runs.check_ranges(self, at_least_1, positive=("learning_rate",),
                           at_least_0=("entropy_coef", "icm_eta", "icm_loss_scale", "gaifo_gp"))
         if not 0 <= self.gamma < 1:
             raise ValueError("--gamma must be in [0, 1)")
@@ -743,7 +743,9 @@ def train_run(args, run):
     counter = ctx.Value("l", 0)
     # a stopped run resumes from the shared nets and Adams of its last evaluation (docs/engineering.md,
     # "Resume"); the workers' emulators start the level again
-    resumed = runs.load_checkpoint(run.out, {name: net for name, (net, _) in nets.items()}, {})
+    written = [c for c in EVALUATIONS if c not in ("seconds", "sps")]  # metrics.csv's header, checked
+    modules = {name: net for name, (net, _) in nets.items()}
+    resumed = runs.load_checkpoint(run.out, modules, {}, columns=written)
     if resumed:
         for name, (_, state) in nets.items():
             for s, saved in zip(state, resumed[1]["adam"][name]):
@@ -773,9 +775,9 @@ def train_run(args, run):
                 raise RuntimeError(f"{name}: {errors.get()}")
             died = [p.exitcode for p in processes if p.exitcode not in (None, 0)]  # killed: it said nothing
             if died:  # the others would wait for it for good (the evaluator, for steps that never come)
-                raise SystemExit(f"error: {name}: an A3C process died (exit code {died[0]}: killed, or out of "
-                                 "memory?); finished runs are kept, the same command resumes this one from its "
-                                 "last checkpoint")
+                raise SystemExit(f"error: {name}: an A3C process died (exit code {died[0]}: killed, or "
+                                 "out of memory?); finished runs are kept, the same command resumes this one "
+                                 "from its last checkpoint")
             if not running:
                 break
     finally:

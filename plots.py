@@ -10,6 +10,7 @@ import argparse
 import csv
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -47,27 +48,38 @@ def metrics_problem(path, config):
         return "has no row"
     if not all(_numbers(r, header) for r in rows):
         return "holds a row that is not one number a column"
-    last = float(rows[-1][0])
-    want = 0 if config.get("reward") == "bc" else config.get("total_timesteps")
-    if want is not None and last != want:
-        return f"ends at step {last:g}, not at the last evaluation ({want})"
+    steps = [float(r[0]) for r in rows]
+    total = config.get("total_timesteps")
+    want = 0 if config.get("reward") == "bc" else total
+    if want is not None and steps[-1] != want:
+        return f"ends at step {steps[-1]:g}, not at the last evaluation ({want})"
+    every = config.get("eval_every")
+    if every and total and config.get("reward") != "bc":  # every eval_every steps and the last: from 0 (A3C) or not
+        grid = sorted(set(range(every, total, every)) | {total})
+        if steps not in (grid, [0, *grid]):
+            return "does not hold each evaluation step once (a row missing or repeated)"
     return None
 
 
 def gather_runs(exp_dir, names, wanted=None, column="score"):
     """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/; with
     `wanted` (runs.settings()), only the runs made with those settings: the others are named and left out,
-    as is a run whose config.json or metrics.csv does not read or does not reach its last evaluation."""
+    as is a run whose config.json or metrics.csv does not read, or does not hold each of its evaluations
+    once. A seed's score is its own row at each evaluation step: a seed whose steps are not its curve's
+    others' (the most common, then the longest) is named and left out, never cut to the others' length."""
     out = {}
     for name in names:
         curves = []
         for path in sorted(Path(exp_dir, name).glob("seed*/metrics.csv")):
             try:
-                config = json.loads(path.with_name("config.json").read_text()) if wanted is not None else {}
-            except (OSError, ValueError) as err:
-                print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out (the "
-                      "same command without --plot-only runs it again)")
-                continue
+                config = json.loads(path.with_name("config.json").read_text())
+            except (OSError, ValueError) as err:  # UnicodeDecodeError is a ValueError
+                if wanted is None and not path.with_name("config.json").exists():
+                    config = {}
+                else:
+                    print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out (the "
+                          "same command without --plot-only runs it again)")
+                    continue
             differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
             problem = metrics_problem(path, config)
             if differ:
@@ -76,10 +88,15 @@ def gather_runs(exp_dir, names, wanted=None, column="score"):
                 print(f"{path.parent}: its metrics.csv {problem}, left out (the same command without "
                       "--plot-only runs it again)")
             else:
-                curves.append(read_metrics(path))
+                curves.append((path.parent, read_metrics(path)))
         if curves:
-            n = min(len(c["step"]) for c in curves)
-            out[name] = (curves[0]["step"][:n], np.stack([c[column][:n] for c in curves]))
+            counts = Counter(tuple(c["step"]) for _, c in curves)
+            steps = max(counts, key=lambda k: (counts[k], len(k)))
+            for folder, c in curves:
+                if tuple(c["step"]) != steps:
+                    print(f"{folder}: its evaluation steps are not those of the curve's other seeds, left out")
+            kept = [c[column] for _, c in curves if tuple(c["step"]) == steps]
+            out[name] = (np.array(steps), np.stack(kept))
     return out
 
 

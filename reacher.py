@@ -127,9 +127,10 @@ class Args:
 
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
-        runs.check_ranges(self, at_least_1=("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos",
-                                            "model_window", "model_epochs"),
-                          positive=("actor_lr", "critic_lr", "tau"), at_least_0=("action_cost", "ou_theta", "ou_sigma"))
+        at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_window",
+                      "model_epochs")
+        runs.check_ranges(self, at_least_1, positive=("actor_lr", "critic_lr", "tau"),
+                          at_least_0=("action_cost", "ou_theta", "ou_sigma"))
         if self.tau > 1:
             raise ValueError("--tau must be at most 1 (the fraction of the way to the network each update)")
         if not 0 <= self.gamma < 1:
@@ -527,7 +528,9 @@ def make_env(args, run=None, learnt=None):
     env = gym.make("InternalModelReacher-v0", max_episode_steps=args.episode_len, render_mode="rgb_array")
     if run is None:
         return env
-    model = learnt if learnt is not None else load_model(run.reward, run.model_file, args.job.fast) if run.model_file else None
+    model = learnt
+    if model is None and run.model_file:
+        model = load_model(run.reward, run.model_file, args.job.fast)
     reference = load_model(run.reward, run.reference_file, args.job.fast) if run.reference_file else None
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)

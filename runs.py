@@ -48,19 +48,11 @@ Preset = Literal["smoke", "lab", "default", "paper"]
 PRESET_NAMES = get_args(Preset)
 
 
-def preset_args(cls, presets, name):
-    """The Args a preset starts from: the script's defaults with that preset's settings in place (README,
-    "Presets"); every preset but `default` writes to its own experiment folder, <exp-name>_<preset>."""
-    changes = presets[name]
-    if name != "default":
-        changes = {"exp_name": f"{cls.exp_name}_{name}", **changes}
-    return cls(preset=name, **changes)
-
-
 def cli(cls, presets, doc, argv=None):
-    """Args from a command line (sys.argv), starting from the settings of its --preset: any other flag
-    overrides them. tyro's own presets (overridable_config_cli) are a subcommand, `reacher.py smoke`: the
-    pages and tests say `--preset smoke`, so the preset is read first and handed to tyro as the default."""
+    """Args from a command line (sys.argv), starting from the settings of its --preset (README, "Presets"):
+    any other flag overrides them, and every preset but `default` writes to <exp-name>_<preset>. tyro's own
+    presets (overridable_config_cli) are a subcommand, `reacher.py smoke`: the pages and tests say
+    `--preset smoke`, so the preset is read first and handed to tyro as the default."""
     argv = sys.argv[1:] if argv is None else argv
     name = "default"
     for i, word in enumerate(argv):  # the last --preset given
@@ -71,8 +63,9 @@ def cli(cls, presets, doc, argv=None):
     if name not in PRESET_NAMES:
         print(f"error: --preset {name}: choose one of {', '.join(PRESET_NAMES)}", file=sys.stderr)
         raise SystemExit(2)
+    changes = presets[name] if name == "default" else {"exp_name": f"{cls.exp_name}_{name}", **presets[name]}
     description = (doc or "").strip().splitlines()[0]
-    return tyro.cli(cls, args=argv, default=preset_args(cls, presets, name), description=description)
+    return tyro.cli(cls, args=argv, default=cls(preset=name, **changes), description=description)
 
 
 def interrupt(*_):
@@ -108,10 +101,6 @@ def one_line_errors(args):
                          f"their checkpoints{restart}") from None
 
 
-def flag(name):
-    return "--" + name.replace("_", "-")
-
-
 def _float_options(options, prefix=""):
     """(flag, value) of every float option of an Args, its run options and their SLURM options."""
     for f in dataclasses.fields(options):
@@ -124,15 +113,11 @@ def _float_options(options, prefix=""):
 
 def check_ranges(args, at_least_1=(), positive=(), at_least_0=()):
     """Raise ValueError for the first named option out of its range (for Args.__post_init__)."""
-    for name in at_least_1:
-        if getattr(args, name) < 1:
-            raise ValueError(f"{flag(name)} must be at least 1")
-    for name in positive:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"{flag(name)} must be positive")
-    for name in at_least_0:
-        if getattr(args, name) < 0:
-            raise ValueError(f"{flag(name)} must be at least 0")
+    for names, ok, what in ((at_least_1, lambda v: v >= 1, "at least 1"), (positive, lambda v: v > 0, "positive"),
+                            (at_least_0, lambda v: v >= 0, "at least 0")):
+        for name in names:
+            if not ok(getattr(args, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must be {what}")
 
 
 def check_run_options(args, curves):

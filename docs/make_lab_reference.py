@@ -19,7 +19,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 HANDOUT = ROOT / "docs" / "lab.md"
-SCRIPTS = ("reacher.py", "mover.py", "flappy.py", "mario.py", "common.py", "runs.py")
+SCRIPTS = ("reacher.py", "mover.py", "flappy.py", "mario.py", "common.py", "runs.py", "plots.py")
 KEPT = ("figure.png", "summary.md", "reward_analysis.md", "reward_maps.png", "reward_series.png", "script.txt")
 
 

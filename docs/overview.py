@@ -12,6 +12,7 @@ same runs give the same bytes.
 """
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -42,22 +43,42 @@ SEEDS = (1, 2)  # the seeds every task has (Mario was run with two): the aggrega
 REPS = 2000  # bootstrap replications of the IQM; of the probability of improvement and the profile, a fifth
 
 
-def levels(summary):
-    """(doing nothing, {level: value}) from a figure's summary.md: its state-only table's "from doing
-    nothing (x)" and its reference levels."""
-    text = summary.read_text()
-    nothing = float(re.search(r"from doing nothing \((-?[\d.]+)\)", text).group(1))
+def levels(summary, expert):
+    """(doing nothing, the expert's level) from a figure's summary.md: its state-only table's "from doing
+    nothing (x)" and its reference levels; one line (exit 1) where the file does not hold them."""
+    try:
+        text = summary.read_text()
+    except (OSError, ValueError) as err:  # missing, a folder, or bytes that are not text
+        raise SystemExit(f"error: {summary} does not read ({type(err).__name__}): the script's command "
+                         "without --plot-only writes it again") from None
+    nothing = re.search(r"from doing nothing \((-?[\d.]+)\)", text)
     found = dict(re.findall(r"^- (.+): (-?[\d.]+)$", text, flags=re.M))
-    return nothing, {k: float(v) for k, v in found.items()}
+    if nothing is None or expert not in found:
+        what = "doing nothing's score" if nothing is None else f"the level '{expert}'"
+        raise SystemExit(f"error: {summary} holds no {what}: the script's command without --plot-only writes "
+                         "it again")
+    return float(nothing.group(1)), float(found[expert])
 
 
 def final_scores(exp_dir, curve, seeds):
-    """{seed: the final score} of a curve's finished runs."""
+    """{seed: the final score} of a curve's finished runs, each its row at its last evaluation; a run whose
+    config.json or metrics.csv does not read, or does not hold each of its evaluations once, is named in a
+    line and left out (plots.metrics_problem, as the scripts' figures read them)."""
     out = {}
     for seed in seeds:
         path = Path(exp_dir) / curve / f"seed{seed}" / "metrics.csv"
-        if path.exists():
-            out[seed] = float(plots.read_metrics(path)["score"][-1])
+        if not path.exists():
+            continue
+        try:  # without one (a made-up run), its steps are not checked
+            config = json.loads(path.with_name("config.json").read_text()) if path.with_name("config.json").exists() else {}
+        except (OSError, ValueError) as err:
+            print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out")
+            continue
+        problem = plots.metrics_problem(path, config)
+        if problem:
+            print(f"{path.parent}: its metrics.csv {problem}, left out")
+            continue
+        out[seed] = float(plots.read_metrics(path)["score"][-1])
     return out
 
 
@@ -68,8 +89,7 @@ def normalised(runs_dir, tasks=TASKS, methods=METHODS, seeds=SEEDS):
     per_task = {}
     for j, (task, spec) in enumerate(tasks.items()):
         exp = Path(runs_dir) / task
-        nothing, found = levels(exp / "summary.md")
-        expert = found[spec["expert"]]
+        nothing, expert = levels(exp / "summary.md", spec["expert"])
         curves = sorted(p.parent.parent.name for p in exp.glob("*/seed*/metrics.csv"))
         per_task[task] = {}
         for curve in dict.fromkeys(curves):
