@@ -14,7 +14,6 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import scipy.stats
 
 import common
 
@@ -107,6 +106,8 @@ def mean_ci(values, axis=0):
     mean = values.mean(axis=axis)
     if n < 2:
         return mean, np.zeros_like(mean)
+    import scipy.stats  # (0.9 s to import: only where an interval is drawn)
+
     return mean, scipy.stats.t.ppf(0.975, n - 1) * values.std(axis=axis, ddof=1) / math.sqrt(n)
 
 
