@@ -815,15 +815,18 @@ def one_blas_thread_per_child():
 
 
 def launch(args, runs, train_curve, exp_name, one_at_a_time=False):
-    """Step 2 of Algorithm 1 for each planned Run: train_curve(args, run), in parallel processes here
-    (one_at_a_time: one after another, for runs that start processes of their own, Mario's A3C), or as one
-    SLURM job array. Returns False when they were submitted to SLURM and not waited for (--plot-only draws
-    the figure once the jobs have finished), else True."""
+    """Step 2 of Algorithm 1 for each planned Run: train_curve(args, run), in parallel processes here, or
+    one after another in this process (one_at_a_time, for runs that start processes of their own, Mario's
+    A3C; or --workers 1), or as one SLURM job array. Returns False when they were submitted to SLURM and not
+    waited for (--plot-only draws the figure once the jobs have finished), else True."""
     global _progress
     if args.job.launcher == "slurm":  # a job's CPUs: its run's A3C workers, or --slurm.cpus (1)
         return run_on_cluster(args, runs, train_curve, exp_name,
                               args.job.workers if one_at_a_time else args.job.slurm.cpus or 1)
-    if one_at_a_time:
+    if one_at_a_time or args.job.workers == 1:
+        threads = torch.get_num_threads()
+        if not one_at_a_time:
+            torch.set_num_threads(1)  # as a worker process has: the same bytes as with --workers 2
         _progress = tqdm(total=len(runs) * args.total_timesteps, desc=f"{len(runs)} runs", unit="step",
                          mininterval=2 if sys.stderr.isatty() else 30)
         try:
@@ -833,6 +836,7 @@ def launch(args, runs, train_curve, exp_name, one_at_a_time=False):
         finally:
             _progress.close()
             _progress = None
+            torch.set_num_threads(threads)
     elif runs:
         total = args.total_timesteps * sum(run.reward != "bc" for run in runs)  # BC has no steps
         run_parallel(train_curve, args, runs, min(args.job.workers, len(runs)), total)
