@@ -369,10 +369,14 @@ def experiment_dir(args, script):
     the same name with the other's settings and overwritten its reward analysis: one line, exit 1."""
     exp_dir = Path(args.job.run_dir) / args.exp_name
     owner = exp_dir / "script.txt"
-    if owner.exists() and owner.read_text() != script:
-        raise SystemExit(f"error: {exp_dir} holds the runs of {owner.read_text()}: give {script} another "
+    there = owner.read_bytes().decode(errors="replace") if owner.is_file() else None
+    if there is not None and not (there.endswith(".py") and there.isprintable() and len(there) < 100):
+        print(f"{owner}: damaged (it names no script), written anew for {script}")
+        there = None
+    if there is not None and there != script:
+        raise SystemExit(f"error: {exp_dir} holds the runs of {there}: give {script} another "
                          "--exp-name (or --run-dir)")
-    if not owner.exists() and not args.job.plot_only:  # atomic_write makes the folder
+    if there is None and not args.job.plot_only:  # atomic_write makes the folder
         common.atomic_write(owner, lambda tmp: Path(tmp).write_text(script))
     return exp_dir
 
@@ -461,13 +465,20 @@ def _number_row(row, columns):
         return False
 
 
-def _metrics_rows(out):
-    """The header and rows of a run's metrics.partial.csv: [] where there is none."""
+def _csv_rows(path):
+    """The rows of a csv file: [] where there is none, [["damaged"]] where it does not read as text."""
     try:
-        with open(Path(out) / "metrics.partial.csv", newline="") as fh:
+        with open(path, newline="") as fh:
             return list(csv.reader(fh))
     except FileNotFoundError:
         return []
+    except (UnicodeDecodeError, csv.Error):
+        return [["damaged"]]
+
+
+def _metrics_rows(out):
+    """The header and rows of a run's metrics.partial.csv (_csv_rows)."""
+    return _csv_rows(Path(out) / "metrics.partial.csv")
 
 
 def _write_rows(path, rows):
@@ -504,8 +515,7 @@ class MetricsLog:
             path = self.dir / f"{name}.partial.csv"
             rows = [cols]
             if resume_step is not None and path.exists():  # a resumed run keeps the rows of its checkpoint
-                with open(path, newline="") as fh:
-                    old = list(csv.reader(fh))
+                old = _csv_rows(path) or [[]]
                 rows += [r for r in old[1:] if old[0] == cols and _number_row(r, cols) and
                          float(r[0]) <= resume_step]
             common.atomic_write(path, lambda tmp: _write_rows(tmp, rows))
@@ -668,7 +678,7 @@ def load_checkpoint(out, modules, rngs, replay=None, columns=None):
                     np.array_equal(slots, want) for (slots, _), want in zip(saved, chain)):
                 raise ValueError(f"replay/ holds {len(files)} files, not the slots of {writes} writes: "
                                  "one is missing")
-        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        except Exception as err:  # a damaged file raises many kinds (zipfile, zlib, numpy): never a traceback
             return _starts_anew(out, f"its replay memory cannot be read ({type(err).__name__}: {err})")
     for k, m in modules.items():
         m.load_state_dict(state["modules"][k])

@@ -227,6 +227,8 @@ def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(t
             runs.experiment_dir(second, "mover.py")
     assert sorted(p.name for p in exp.iterdir()) == ["reward_analysis.md", "script.txt"]
     assert runs.experiment_dir(first, "reacher.py") == exp  # its own script's again
+    (exp / "script.txt").write_bytes(bytes(range(128, 256)))  # damaged: it names no script
+    assert runs.experiment_dir(first, "reacher.py") == exp and (exp / "script.txt").read_text() == "reacher.py"
     assert runs.experiment_dir(mover.Args(exp_name="other", job=here), "mover.py") == tmp_path / "other"
 
 

@@ -69,6 +69,39 @@ def whole_and_stopped(tmp_path_factory):
 
 
 @pytest.mark.slow
+def test_a_replay_file_changed_at_any_byte_is_read_whole_or_refused_in_one_line(whole_and_stopped, tmp_path,
+                                                                                 capsys):
+    """Round four: bytes spread over the checkpoint's replay file (every len/60th) changed in turn (a byte inside the compressed
+    data makes zlib, not the CRC, complain; the compression-method byte, NotImplementedError): the checkpoint is
+    read whole or the run starts anew, in one line, never a traceback; one such run, given again, ends with
+    the metrics.csv of a run never stopped."""
+    whole, stopped_once = whole_and_stopped
+    (replay,) = (stopped_once / "replay").glob("*.npz")
+    original = replay.read_bytes()
+    memory = reacher.ReplayBuffer(min(DAMAGE_ARGS.buffer_size, DAMAGE_ARGS.total_timesteps), 7, 2)
+    kinds = set()
+    for offset in range(0, len(original), len(original) // 60 + 1):
+        copy = tmp_path / f"at{offset}"
+        shutil.copytree(stopped_once, copy, ignore=shutil.ignore_patterns("tensorboard*"))
+        damaged = bytearray(original)
+        damaged[offset] ^= 0xFF
+        (copy / "replay" / replay.name).write_bytes(bytes(damaged))
+        capsys.readouterr()
+        resumed = runs.load_checkpoint(copy, {}, {}, memory, columns=[c for c in reacher.METRICS if c != "sps"])
+        said = capsys.readouterr().out
+        assert (resumed is None and "its replay memory cannot be read" in said) or "resumed from step" in said
+        if resumed is None:
+            kinds.add(said.split("(")[1].split(":")[0])
+        shutil.rmtree(copy)
+    assert {"BadZipFile", "error"} <= kinds, kinds  # zipfile's and zlib's
+    stopped = runs.Run("dense", 3, str(tmp_path / "stopped"))
+    shutil.copytree(stopped_once, stopped.out)
+    (Path(stopped.out) / "replay" / replay.name).write_bytes(original[:60] + bytes([original[60] ^ 0xFF]) + original[61:])
+    reacher.train_run(DAMAGE_ARGS, stopped)
+    assert (Path(stopped.out) / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("damage, message", [
     (b"", "its replay memory cannot be read"),
     (b"PK\x03\x04 not a zip", "its replay memory cannot be read"),

@@ -46,7 +46,7 @@ def test_metrics_partial_deleted_mid_run_stops_the_run_and_the_next_one_loses_no
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("damage", ["header changed", "emptied"])
+@pytest.mark.parametrize("damage", ["header changed", "emptied", "random bytes", "timing: random bytes"])
 def test_a_changed_or_emptied_metrics_partial_makes_the_resumed_run_start_anew_in_one_line(
         tmp_path, monkeypatch, capsys, damage):
     whole = runs.Run("dense", 3, str(tmp_path / "whole"))
@@ -56,11 +56,15 @@ def test_a_changed_or_emptied_metrics_partial_makes_the_resumed_run_start_anew_i
     with pytest.raises(KeyboardInterrupt):
         reacher.train_run(ARGS, run)
     monkeypatch.setattr(common, "save_torch", saved)
-    rows = Path(run.out) / "metrics.partial.csv"
-    rows.write_text(rows.read_text().replace("score", "sc0re", 1) if damage == "header changed" else "")
+    rows = Path(run.out) / ("timing.partial.csv" if damage.startswith("timing") else "metrics.partial.csv")
+    if damage.endswith("random bytes"):  # round four: a UnicodeDecodeError on every rerun before
+        rows.write_bytes(bytes(range(128, 256)) * 8)
+    else:
+        rows.write_text(rows.read_text().replace("score", "sc0re", 1) if damage == "header changed" else "")
     capsys.readouterr()
     reacher.train_run(ARGS, run)
-    assert "the run starts anew" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert ("resumed from step" if damage.startswith("timing") else "the run starts anew") in said
     assert (Path(run.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
 
 
