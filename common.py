@@ -198,7 +198,8 @@ def load_videos(path):
     """Gameplay videos as a list of uint8 frame arrays (T_i, H, W, 3), frames only.
 
     An .npz holds 'frames' (E, T, H, W, 3), (T, H, W, 3) or gray (E, T, H, W) / (T, H, W),
-    uint8, with optional 'lengths' (E,); a .gif or .mp4 (one episode) needs the optional
+    uint8, with optional 'lengths' (E,): of padded episodes, or of episodes one after another in
+    (T, H, W, 3) frames (a recorder's layout); a .gif or .mp4 (one episode) needs the optional
     imageio package. Raises DemoError with a one-line reason for anything else."""
     path = Path(path)
     _require_file(path)
@@ -220,6 +221,14 @@ def load_videos(path):
     if frames.dtype != np.uint8:
         raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
     rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
+    if frames.ndim == (4 if rgb else 3) and lengths is not None:  # a recorder's: the episodes one after another
+        if lengths.ndim != 1 or lengths.dtype.kind not in "iu" or lengths.sum() != len(frames):
+            raise DemoError(f"{path}: frames {frames.shape} of episodes one after another need 'lengths' that sum "
+                            f"to {len(frames)}, got {lengths.shape} summing to {lengths.sum()}; or give frames "
+                            "(episodes, steps, height, width, 3) with one length an episode")
+        episodes = np.split(frames, np.cumsum(lengths)[:-1])
+        lengths = np.array([len(e) for e in episodes])
+        frames = pad_episodes(episodes) if len(episodes) else frames[None]
     if frames.ndim == (4 if rgb else 3):  # one episode
         frames = frames[None]
     if not rgb and frames.ndim == 4:

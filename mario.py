@@ -116,6 +116,8 @@ class Args:
         if self.job.launcher == "slurm" and self.job.slurm.cpus:  # a job's CPUs are its run's A3C workers
             self.job.workers = self.job.slurm.cpus
         runs.check_run_options(self, CURVES)
+        if self.episode_len < 2:  # checked first: the demonstrations are made with it too
+            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one transition")
         at_least_1 = ("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
                       "model_filters", "model_epochs", "random_episodes", "rollout_len")
         runs.check_ranges(self, at_least_1, positive=("learning_rate",),

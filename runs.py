@@ -244,7 +244,8 @@ def config_hash(*parts):
 
 
 def file_hash(path):
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    with open(path, "rb") as fh:  # streamed: Mario's videos are gigabytes
+        return hashlib.file_digest(fh, "sha256").hexdigest()[:12]
 
 
 def _check_zip(path):
@@ -358,8 +359,11 @@ class Run:
         return {k: getattr(self, k) for k in ("c", "sigma", "sigma2", "zeta") if getattr(self, k) is not None}
 
     def inputs(self):
-        """The files this run reads, as its config.json names them (their names carry their hash)."""
-        files = [Path(f).name for f in (self.model_file or self.demo_file, self.reference_file) if f]
+        """The files this run reads, as its config.json names them: the name of a cached file (it carries its
+        settings' hash), and the content hash of the demonstrations read during the run (a --demos file may
+        be rewritten at the same path)."""
+        demos = f"{Path(self.demo_file).name} {file_hash(self.demo_file)}" if self.demo_file else None
+        files = [Path(f).name for f in (self.model_file, self.reference_file) if f] + [demos] * bool(demos)
         return files[0] if len(files) == 1 else files or ""
 
 
@@ -607,7 +611,7 @@ def save_checkpoint(out, step, modules, rngs, replay=None, **values):
         saved = max([n for n in _replay_files(out) if n <= replay.writes], default=0)
         if replay.writes > saved:
             slots = _replay_slots(saved, replay.writes, replay.size)
-            common.save_npz(out / "replay" / f"{replay.writes}.npz", slots=slots,
+            common.save_npz(out / "replay" / f"{replay.writes}.npz", slots=slots, run_id=_run_id(out),
                             **{k: v[slots] for k, v in vars(replay).items() if isinstance(v, np.ndarray)})
         state["replay"] = {k: v for k, v in vars(replay).items() if not isinstance(v, np.ndarray)}
     common.save_torch(out / "checkpoint.pt", state)
@@ -625,11 +629,19 @@ def _replay_files(out):
     return [int(p.stem) for p in (Path(out) / "replay").glob("*.npz") if p.stem.isdigit()]
 
 
+def _run_id(out):
+    """The identity of the run in `out`: its settings' hash (config.partial.json: seed and inputs included)."""
+    return np.frombuffer(hashlib.sha256(_config_text(out).encode()).digest(), np.uint8)
+
+
 def _read_replay(path, replay):
-    """(slots, {array name: rows}) of one replay file, checked against the memory it goes into."""
+    """(slots, {array name: rows}) of one replay file, checked against the run and the memory it goes into."""
     with np.load(path, allow_pickle=False) as data:
         slots = data["slots"]
-        arrays = {k: data[k] for k in data.files if k != "slots"}
+        run_id = data["run_id"] if "run_id" in data.files else None
+        arrays = {k: data[k] for k in data.files if k not in ("slots", "run_id")}
+    if run_id is None or not np.array_equal(run_id, _run_id(path.parent.parent)):
+        raise ValueError(f"{path.name}: written by another run (other settings, seed or inputs)")
     if slots.ndim != 1 or len(slots) and not 0 <= slots.min() <= slots.max() < replay.size:
         raise ValueError(f"{path.name}: slots outside the replay memory")
     for k, v in arrays.items():

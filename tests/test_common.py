@@ -294,6 +294,19 @@ def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp
     assert runs.settings(args) == runs.settings(dataclasses.replace(args, preset="default"))
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_an_episode_of_one_step_is_refused_before_any_work(script, repo_root, tmp_path):
+    """Round four: refused at parse time in every script, not after demos of one step were made and cached."""
+    module = __import__(script)
+    with pytest.raises(ValueError, match="--episode-len must be at least 2"):
+        module.Args(episode_len=1)
+    if script == "reacher":  # the one line of the command line, and nothing made
+        out = subprocess.run([sys.executable, "reacher.py", "--preset", "smoke", "--episode-len", "1", "--run-dir",
+                              str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2 and "--episode-len must be at least 2" in out.stderr
+        assert list(tmp_path.iterdir()) == []
+
+
 def test_an_unknown_preset_is_refused_in_one_line(repo_root, tmp_path):
     out = subprocess.run([sys.executable, "reacher.py", "--preset", "huge", "--run-dir", str(tmp_path)],
                          cwd=repo_root, capture_output=True, text=True, timeout=120)

@@ -179,6 +179,13 @@ def test_video_loader_accepts_other_sizes_and_refuses_bad_files(tmp_path):
     (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 not really")
     with pytest.raises(common.DemoError, match="not an .npz file"):
         common.load_videos(tmp_path / "broken.npz")
+    # a recorder's layout (round four): every episode's frames one after another, and their lengths
+    common.save_npz(tmp_path / "recorded.npz", frames=big, lengths=np.array([12, 19]))
+    first, second = common.load_videos(tmp_path / "recorded.npz")
+    assert np.array_equal(first, big[:12]) and np.array_equal(second, big[12:])
+    common.save_npz(tmp_path / "recorded.npz", frames=big, lengths=np.array([12, 20]))
+    with pytest.raises(common.DemoError, match=r"need 'lengths' that sum to 31, got \(2,\) summing to 32"):
+        common.load_videos(tmp_path / "recorded.npz")
     with pytest.raises(common.DemoError, match="no bird found"):
         flappy.process_videos([np.zeros((10, 512, 288, 3), np.uint8)])
     with pytest.raises(common.DemoError, match="0 .no flap. or 1"):

@@ -69,6 +69,35 @@ def whole_and_stopped(tmp_path_factory):
 
 
 @pytest.mark.slow
+def test_replay_files_of_another_seed_are_refused_and_each_run_ends_as_if_never_stopped(tmp_path, monkeypatch,
+                                                                                        capsys):
+    """Round four: two seeds stopped at their first checkpoint, their replay folders swapped: each refuses the
+    other's replay memory in one line (its files carry the run's identity) and starts anew."""
+    folders = {}
+    for seed in (1, 2):
+        for kind in ("whole", "stopped"):
+            out = tmp_path / f"{kind}{seed}"
+            out.mkdir()
+            (out / "config.partial.json").write_text(f'{{"seed": {seed}}}')  # as plan_runs writes it
+            folders[kind, seed] = runs.Run("dense", seed, str(out))
+        reacher.train_run(DAMAGE_ARGS, folders["whole", seed])
+        with pytest.MonkeyPatch.context() as patch:
+            stop_at_first_checkpoint(patch)
+            with pytest.raises(KeyboardInterrupt):
+                reacher.train_run(DAMAGE_ARGS, folders["stopped", seed])
+    one, two = (Path(folders["stopped", seed].out) / "replay" for seed in (1, 2))
+    one.rename(tmp_path / "swap")
+    two.rename(one)
+    (tmp_path / "swap").rename(two)
+    for seed in (1, 2):
+        capsys.readouterr()
+        reacher.train_run(DAMAGE_ARGS, folders["stopped", seed])
+        assert "written by another run" in capsys.readouterr().out
+        made, whole = (Path(folders[kind, seed].out) / "metrics.csv" for kind in ("stopped", "whole"))
+        assert made.read_bytes() == whole.read_bytes()
+
+
+@pytest.mark.slow
 def test_a_replay_file_changed_at_any_byte_is_read_whole_or_refused_in_one_line(whole_and_stopped, tmp_path,
                                                                                  capsys):
     """Round four: bytes spread over the checkpoint's replay file (every len/60th) changed in turn (a byte inside the compressed

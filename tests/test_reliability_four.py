@@ -98,3 +98,23 @@ def test_the_overview_leaves_out_a_run_whose_last_row_was_removed_and_says_so(tm
     assert f"{metrics.parent}: its metrics.csv ends at step" in said
     assert f"not at the last evaluation ({config['total_timesteps']}), left out" in said
     assert 3 not in per_task["reacher"]["dense"] and set(per_task["reacher"]["dense"]) == {1, 2}
+
+
+def test_a_finished_gaifo_run_is_made_again_when_its_demo_file_is_rewritten_at_the_same_path(tmp_path, monkeypatch,
+                                                                                            capsys):
+    """Round four: GAIfO and BCO read the demonstrations during the run: their content hash is in the run's
+    config.json, so new states at the same path rerun them (as they retrain proposed's theta)."""
+    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    demos = tmp_path / "d.npz"
+    np.savez(demos, states=np.zeros((2, 5, 7), np.float32))
+    args = _Args()
+    args.rewards, args.seeds = ("gaifo",), (1,)
+    (run,) = runs.plan_runs(tmp_path / "exp", args, {"gaifo": dict(demo_file=str(demos))})
+    finished_run(run.out, [100, 200, 300], [0.3, 0.2, 0.1])
+    runs.release_lock(run.out)
+    assert runs.plan_runs(tmp_path / "exp", args, {"gaifo": dict(demo_file=str(demos))}) == []  # reused
+    runs.release_lock(run.out)
+    np.savez(demos, states=np.ones((2, 5, 7), np.float32))
+    capsys.readouterr()
+    (rerun,) = runs.plan_runs(tmp_path / "exp", args, {"gaifo": dict(demo_file=str(demos))})
+    assert rerun.out == run.out and "reused" not in capsys.readouterr().out
