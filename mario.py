@@ -107,6 +107,8 @@ class Args:
     # evaluation
     eval_every: int = 4_000
     """agent steps between greedy evaluations of the shared model (a separate process)"""
+    eval_patience: int = 200
+    """a greedy evaluation episode ends after this many steps without a new furthest x"""
     job: Annotated[runs.RunOptions, runs.RUN_FLAGS] = field(default_factory=runs.RunOptions)
     """how the runs are run (runs.RunOptions): the same flags in every script"""
     not_in_config: ClassVar = ("random_episodes",)  # theta_0's data: not in a run's config.json
@@ -119,7 +121,7 @@ class Args:
         if self.episode_len < 2:  # checked first: the demonstrations are made with it too
             raise ValueError("--episode-len must be at least 2: a demonstration of one step is one transition")
         at_least_1 = ("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
-                      "model_filters", "model_epochs", "random_episodes", "rollout_len")
+                      "model_filters", "model_epochs", "random_episodes", "rollout_len", "eval_patience")
         runs.check_ranges(self, at_least_1, positive=("learning_rate",),
                           at_least_0=("entropy_coef", "icm_eta", "icm_loss_scale", "gaifo_gp"))
         if not 0 <= self.gamma < 1:
@@ -134,7 +136,8 @@ LABELS = {"position": "Δposition (dense)", "score": "Δscore (sparse)", "curios
 # --preset: named starting points (README, "Presets"); a flag given on the command line overrides them.
 PRESETS = {
     "smoke": dict(rollout_len=10, episode_len=60, n_videos=2, search_budget=100, model_filters=4,
-                  model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=20),
+                  model_epochs=1, random_episodes=1, seeds=(1,), total_timesteps=20, eval_every=20,
+                  eval_patience=30),
     # 4 videos (3 to train on), 16 filters, 3 epochs: the analysis and a start of A3C within 5 minutes
     "lab": dict(rewards=("position", "proposed", "contrast"), seeds=(1,), n_videos=4, model_filters=16,
                 model_epochs=3, random_episodes=2, total_timesteps=1000, eval_every=500),
@@ -685,7 +688,7 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
             stats[:] = [0.0] * len(STATS)
         steps = sums.pop("steps") or float("nan")
         means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
-        x, flag = greedy_episode(env, local["model"])
+        x, flag = greedy_episode(env, local["model"], args.eval_patience)
         seconds = now - start
         sps = (snapshot_step - last_step) / max(now - last_time, 1e-9)
         log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot_step, **means,
@@ -1204,7 +1207,7 @@ def train_bco(args, run):
                     labels = torch.cat([inverse(batch).argmax(1) for batch in expert.split(512)])
                 common.fit(policy, expert[:, :STACK], labels, epochs, batch_size=64, seed=step,
                            desc="BCO policy", loss_fn=F.cross_entropy)
-            x_reached, flag = greedy_episode(env, player)  # then its own play starts the level again
+            x_reached, flag = greedy_episode(env, player, args.eval_patience)  # then its own play starts the level again
             log.log(step=step, score=float(x_reached), flag=int(flag))
             obs, _ = env.reset()
         if step == args.total_timesteps:

@@ -75,19 +75,21 @@ def repo_root():
 
 @pytest.fixture
 def smoke_run(repo_root, tmp_path):
-    """smoke_run(module): `python <script>.py --preset smoke` in a subprocess, one worker; it must end with
-    exit 0. Returns the experiment folder and each curve's metrics (seed 1), for the test's own checks."""
+    """smoke_run(module, rewards=None): `python <script>.py --preset smoke` in a subprocess, one worker, every
+    curve or those `rewards`; it must end with exit 0. Returns the experiment folder and each curve's metrics
+    (seed 1), for the test's own checks."""
     import subprocess
 
     import plots
 
-    def run(module):
+    def run(module, rewards=None):
         script = Path(module.__file__).name
-        out = subprocess.run([sys.executable, script, "--preset", "smoke", "--workers", "1", "--run-dir",
-                              str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=600)
+        argv = [sys.executable, script, "--preset", "smoke", "--workers", "1", "--run-dir", str(tmp_path)]
+        out = subprocess.run(argv + (["--rewards", *rewards] if rewards else []), cwd=repo_root,
+                             capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
         exp = tmp_path / f"{Path(script).stem}_smoke"
-        curves = {name: plots.read_metrics(exp / name / "seed1" / "metrics.csv") for name in module.CURVES}
+        curves = {name: plots.read_metrics(exp / name / "seed1" / "metrics.csv") for name in rewards or module.CURVES}
         for name, metrics in curves.items():  # TensorBoard has each evaluation, at the CSV's steps
             board = board_scalars(exp / name / "seed1")
             assert [step for step, _ in board["charts/score"]] == [int(s) for s in metrics["step"]], name

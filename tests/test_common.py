@@ -432,6 +432,7 @@ def test_a_full_disk_names_the_file_in_one_line(tmp_path, monkeypatch):
         common.atomic_write(tmp_path / "metrics.csv", no_space)
 
 
+@pytest.mark.slow  # three interpreters that import torch
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this system")
 def test_the_cpu_count_is_the_cpus_this_process_may_use(repo_root):
     """Pinned to one CPU (a container, taskset, a cluster job), a script counts one: its default --workers

@@ -385,6 +385,16 @@ def test_a_run_stopped_later_resumes_from_its_second_checkpoint_to_the_same_metr
     assert_resumes_identically(flappy.train_run, args, "game", tmp_path, stop_at=3)
 
 
+def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smoke_run):
+    """The quick suite's run of the script, end to end (every curve: the slow suite's test below)."""
+    exp, curves = smoke_run(flappy, ("game", "proposed"))
+    for name, metrics in curves.items():
+        assert len(metrics["step"]) == 2 and (metrics["score"] >= 1).all()
+    assert "| proposed (13)" in (exp / "reward_analysis.md").read_text()
+    assert "| game reward (12) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
 def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
     exp, curves = smoke_run(flappy)
     for name, metrics in curves.items():

@@ -238,6 +238,16 @@ def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_iden
     assert_resumes_identically(mover.train_run, args, "dense", tmp_path)
 
 
+def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smoke_run):
+    """The quick suite's run of the script, end to end (every curve: the slow suite's test below)."""
+    exp, curves = smoke_run(mover, ("dense", "proposed"))
+    for metrics in curves.values():
+        assert len(metrics["step"]) == 2 and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
+    assert "| proposed, next state (10)" in (exp / "reward_analysis.md").read_text()
+    assert "| dense (9) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
 def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
     exp, curves = smoke_run(mover)
     for metrics in curves.values():

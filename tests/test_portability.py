@@ -28,6 +28,7 @@ def as_on_windows(tmp_path):
     return {"PYTHONPATH": str(site)}
 
 
+@pytest.mark.slow  # three interpreters that import torch
 def test_without_fcntl_a_run_folder_is_locked_by_a_file_lock_that_a_second_process_respects(tmp_path):
     """The run folder's lock (filelock) where there is no fcntl: held by one process, another skips the run."""
     env = {**__import__("os").environ, **as_on_windows(tmp_path)}

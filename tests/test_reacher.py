@@ -243,6 +243,16 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_about_
     assert np.median(ranks) >= 0.5 and (tmp_path / "reward_maps.png").stat().st_size > 10_000
 
 
+def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smoke_run):
+    """The quick suite's run of the script, end to end (every curve: the slow suite's test below)."""
+    exp, curves = smoke_run(reacher, ("dense", "proposed"))
+    for name, metrics in curves.items():
+        assert len(metrics["step"]) == 2 and np.isfinite(metrics["score"]).all()
+    assert "| proposed (8), as trained" in (exp / "reward_analysis.md").read_text()
+    assert "| proposed (8) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
 def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
     exp, curves = smoke_run(reacher)
     for name, metrics in curves.items():
