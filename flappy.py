@@ -11,8 +11,8 @@ only (`expert_data`; videos given with --demos are redrawn as this game draws: `
 2. `train_models`: Algorithm 1, step 1, theta' from the frames to the bird's next height
 (cached); 3. `runs.launch` -> `train_curve` for each (curve, seed)
 -> `train_run`: step 2, DQN on the reward r_t of `ShapedReward` (equations (12), (13));
-4. the figure. "Beyond the paper", after `main`: the contrast's theta_0, the reward
-analysis and series, GAIfO, BCO and the GIF.
+4. the figure. "Beyond the paper", after `main`: the redraw of another renderer's videos, the
+contrast's theta_0, the reward analysis and series, GAIfO, BCO and the GIF.
 """
 
 import copy
@@ -116,7 +116,8 @@ class Args:
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
         if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one transition")
+            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
+                             "transition")
         at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_epochs",
                       "bc_epochs", "train_frequency", "target_update")
         runs.check_ranges(self, at_least_1, positive=("learning_rate",))
@@ -399,8 +400,9 @@ def process_videos(episodes, actions=None, source="demos"):
         if not_bird > 0.05 or jump.max() > 2 * max(MAX_FALL, -FLAP_SPEED) / HEIGHT:
             raise common.DemoError(
                 f"{source}: video {k}: the yellow found is not one bird in {not_bird:.0%} of the frames, "
-                f"and it jumps by up to {jump.max() * HEIGHT:.0f} px between frames (the game allows "
-                f"{max(MAX_FALL, -FLAP_SPEED)}): is it a Flappy Bird video?")
+                f"and it jumps by up to {jump.max() * HEIGHT:.0f} px between frames (the game moves it at "
+                f"most {max(MAX_FALL, -FLAP_SPEED)} px a frame; over {2 * max(MAX_FALL, -FLAP_SPEED)} is "
+                "refused): is it a Flappy Bird video?")
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         moving = (np.diff(y) != 0).mean()  # a bird in flight moves in nearly every frame (95 % here)
@@ -421,74 +423,6 @@ def process_videos(episodes, actions=None, source="demos"):
             raise common.DemoError(f"{source}: 'actions' must be 0 (no flap) or 1 (flap)")
         actions = [actions[k, :len(v) - 1].astype(np.int64) for k, v in enumerate(episodes)]
     return gray, heights, actions
-
-
-def redraw(video, source="demos"):
-    """A video drawn elsewhere -> as this game draws its videos (256 x 144, black sky): the play area (the
-    frame's top to its ground line) scaled to this game's; the background (each pixel's median over the
-    video) removed; what moves in the play area drawn as this game's pipes, and the bird (the yellow in its
-    column band) as this game's 34 x 24 box around its centre. theta' then learns, and its reward compares,
-    heights in this game's units whatever the renderer's sprite, anchor, sky or frame size (docs/flappy.md,
-    "Your own videos"). The ground line: the lowest row in which something moves in some frames, but not
-    across the whole width (a scrolling ground does) -- the lower pipes reach it."""
-    T, _, w, _ = video.shape
-    sample = video[::max(1, T // 60)].astype(np.float32)
-    sample[_yellow(sample)] = np.nan  # the bird: where it stays for a while, still not the background
-    with warnings.catch_warnings():  # a pixel yellow in every frame sampled: all NaN, then 0
-        warnings.simplefilter("ignore", RuntimeWarning)
-        background = np.nan_to_num(np.nanmedian(sample, axis=0)).astype(np.int16)
-    # 100 frames at a time: a long video at full size does not fit in memory as int16
-    masks = [_moving_and_yellow(video[k:k + 100], background) for k in range(0, T, 100)]
-    pipes = np.concatenate([m[0] for m in masks])
-    yellow = np.concatenate([m[1] for m in masks])
-    share = pipes.mean((0, 2))  # per row: how much of the width moves
-    pipe_rows = np.flatnonzero((share > 0.02) & (share < 0.6))
-    if len(pipe_rows) == 0:
-        raise common.DemoError(
-            f"{source}: no pipes found moving across the frames: is it a Flappy Bird video?")
-    ground = pipe_rows.max() + 1
-    play = int(GROUND_Y) // VIDEO_SCALE  # this game's ground line, in its videos' rows
-    src_rows = ((np.arange(play) + 0.5) * ground / play).astype(int)
-    src_cols = ((np.arange(WIDTH // VIDEO_SCALE) + 0.5) * w / (WIDTH // VIDEO_SCALE)).astype(int)
-    out = np.zeros((T, HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE, 3), np.uint8)
-    out[:, play:] = GROUND_RGB
-    # the bird's box in this game's video pixels: a pixel it covers in part is that share as bright
-    bird_h = BIRD_H / VIDEO_SCALE
-    bird_cols, col_cover = _cover(BIRD_X / VIDEO_SCALE, BIRD_W / VIDEO_SCALE)
-    out[:, :play][pipes[:, src_rows][:, :, src_cols]] = PIPE_RGB
-    for t, bird in enumerate(yellow[:, :ground].any(2)):
-        seen = np.flatnonzero(bird)
-        if len(seen):  # its centre row, in this game's video rows; no bird seen: none drawn
-            rows, row_cover = _cover((seen.mean() + 0.5) * play / ground - bird_h / 2, bird_h)
-            keep = (rows >= 0) & (rows < play)
-            # the sprite's blended edges move too: cleared, 2 px around the box
-            out[t, max(rows[0] - 2, 0):max(rows[-1] + 3, 0), bird_cols[0] - 2:bird_cols[-1] + 3] = 0
-            box = np.outer(row_cover[keep], col_cover)[..., None] * np.array(BIRD_RGB)
-            out[t, rows[keep, None], bird_cols[None]] = box.round().astype(np.uint8)
-    return out
-
-
-def _cover(start, length):
-    """The pixels that [start, start + length) overlaps, and the share of each it covers."""
-    pixels = np.arange(int(np.floor(start)), int(np.ceil(start + length)))
-    return pixels, np.clip(np.minimum(pixels + 1, start + length) - np.maximum(pixels, start), 0, 1)
-
-
-def _moving_and_yellow(frames, background):
-    """(what moves but is not the bird, the bird's yellow): masks of frames (T, h, w, 3), given the
-    background."""
-    pixels = frames.astype(np.int16)
-    moving = sum(np.abs(pixels[..., c] - background[..., c]) for c in range(3)) > 60
-    yellow = _yellow(pixels)
-    return moving & ~yellow, yellow
-
-
-def _yellow(frames):
-    """The bird's yellow in the column band where it flies (as bird_rows sees it): (T, h, w) of frames."""
-    yellow = np.zeros(frames.shape[:3], bool)
-    band = slice(int(frames.shape[2] * 0.15), int(frames.shape[2] * 0.36))
-    yellow[:, :, band] = is_yellow(frames[:, :, band])
-    return yellow
 
 
 def expert_data(args, cache):
@@ -963,9 +897,78 @@ def main(args):
 
 
 # ---------------------------------------------------------------------------
-# Beyond the paper: the contrast curve's theta_0 (ours), the reward analysis and series, the state-only
-# peers GAIfO and BCO (Torabi, Warnell, Stone 2018), the policy's GIF
+# Beyond the paper: videos drawn by another renderer, redrawn as this game draws them; the contrast curve's
+# theta_0 (ours), the reward analysis and series, the state-only peers GAIfO and BCO (Torabi, Warnell,
+# Stone 2018), the policy's GIF
 # ---------------------------------------------------------------------------
+def redraw(video, source="demos"):
+    """A video drawn elsewhere -> as this game draws its videos (256 x 144, black sky): the play area (the
+    frame's top to its ground line) scaled to this game's; the background (each pixel's median over the
+    video) removed; what moves in the play area drawn as this game's pipes, and the bird (the yellow in its
+    column band) as this game's 34 x 24 box around its centre. theta' then learns, and its reward compares,
+    heights in this game's units whatever the renderer's sprite, anchor, sky or frame size (docs/flappy.md,
+    "Your own videos"). The ground line: the lowest row in which something moves in some frames, but not
+    across the whole width (a scrolling ground does) -- the lower pipes reach it."""
+    T, _, w, _ = video.shape
+    sample = video[::max(1, T // 60)].astype(np.float32)
+    sample[_yellow(sample)] = np.nan  # the bird: where it stays for a while, still not the background
+    with warnings.catch_warnings():  # a pixel yellow in every frame sampled: all NaN, then 0
+        warnings.simplefilter("ignore", RuntimeWarning)
+        background = np.nan_to_num(np.nanmedian(sample, axis=0)).astype(np.int16)
+    # 100 frames at a time: a long video at full size does not fit in memory as int16
+    masks = [_moving_and_yellow(video[k:k + 100], background) for k in range(0, T, 100)]
+    pipes = np.concatenate([m[0] for m in masks])
+    yellow = np.concatenate([m[1] for m in masks])
+    share = pipes.mean((0, 2))  # per row: how much of the width moves
+    pipe_rows = np.flatnonzero((share > 0.02) & (share < 0.6))
+    if len(pipe_rows) == 0:
+        raise common.DemoError(
+            f"{source}: no pipes found moving across the frames: is it a Flappy Bird video?")
+    ground = pipe_rows.max() + 1
+    play = int(GROUND_Y) // VIDEO_SCALE  # this game's ground line, in its videos' rows
+    src_rows = ((np.arange(play) + 0.5) * ground / play).astype(int)
+    src_cols = ((np.arange(WIDTH // VIDEO_SCALE) + 0.5) * w / (WIDTH // VIDEO_SCALE)).astype(int)
+    out = np.zeros((T, HEIGHT // VIDEO_SCALE, WIDTH // VIDEO_SCALE, 3), np.uint8)
+    out[:, play:] = GROUND_RGB
+    # the bird's box in this game's video pixels: a pixel it covers in part is that share as bright
+    bird_h = BIRD_H / VIDEO_SCALE
+    bird_cols, col_cover = _cover(BIRD_X / VIDEO_SCALE, BIRD_W / VIDEO_SCALE)
+    out[:, :play][pipes[:, src_rows][:, :, src_cols]] = PIPE_RGB
+    for t, bird in enumerate(yellow[:, :ground].any(2)):
+        seen = np.flatnonzero(bird)
+        if len(seen):  # its centre row, in this game's video rows; no bird seen: none drawn
+            rows, row_cover = _cover((seen.mean() + 0.5) * play / ground - bird_h / 2, bird_h)
+            keep = (rows >= 0) & (rows < play)
+            # the sprite's blended edges move too: cleared, 2 px around the box
+            out[t, max(rows[0] - 2, 0):max(rows[-1] + 3, 0), bird_cols[0] - 2:bird_cols[-1] + 3] = 0
+            box = np.outer(row_cover[keep], col_cover)[..., None] * np.array(BIRD_RGB)
+            out[t, rows[keep, None], bird_cols[None]] = box.round().astype(np.uint8)
+    return out
+
+
+def _cover(start, length):
+    """The pixels that [start, start + length) overlaps, and the share of each it covers."""
+    pixels = np.arange(int(np.floor(start)), int(np.ceil(start + length)))
+    return pixels, np.clip(np.minimum(pixels + 1, start + length) - np.maximum(pixels, start), 0, 1)
+
+
+def _moving_and_yellow(frames, background):
+    """(what moves but is not the bird, the bird's yellow): masks of frames (T, h, w, 3), given the
+    background."""
+    pixels = frames.astype(np.int16)
+    moving = sum(np.abs(pixels[..., c] - background[..., c]) for c in range(3)) > 60
+    yellow = _yellow(pixels)
+    return moving & ~yellow, yellow
+
+
+def _yellow(frames):
+    """The bird's yellow in the column band where it flies (as bird_rows sees it): (T, h, w) of frames."""
+    yellow = np.zeros(frames.shape[:3], bool)
+    band = slice(int(frames.shape[2] * 0.15), int(frames.shape[2] * 0.36))
+    yellow[:, :, band] = is_yellow(frames[:, :, band])
+    return yellow
+
+
 def train_reference(args, cache, demos, theta_path):
     """theta_0 of the contrast curve: theta's network, input (4 frames), target (the bird's next
     height found by image processing), statistics and training, on videos of uniformly random

@@ -119,7 +119,8 @@ class Args:
             self.job.workers = self.job.slurm.cpus
         runs.check_run_options(self, CURVES)
         if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one transition")
+            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
+                             "transition")
         at_least_1 = ("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
                       "model_filters", "model_epochs", "random_episodes", "rollout_len", "eval_patience")
         runs.check_ranges(self, at_least_1, positive=("learning_rate",),
@@ -1207,7 +1208,8 @@ def train_bco(args, run):
                     labels = torch.cat([inverse(batch).argmax(1) for batch in expert.split(512)])
                 common.fit(policy, expert[:, :STACK], labels, epochs, batch_size=64, seed=step,
                            desc="BCO policy", loss_fn=F.cross_entropy)
-            x_reached, flag = greedy_episode(env, player, args.eval_patience)  # then its own play starts the level again
+            # scored, then its own play starts the level again
+            x_reached, flag = greedy_episode(env, player, args.eval_patience)
             log.log(step=step, score=float(x_reached), flag=int(flag))
             obs, _ = env.reset()
         if step == args.total_timesteps:

@@ -120,7 +120,8 @@ class Args:
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
         if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one transition")
+            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
+                             "transition")
         at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_window",
                       "model_epochs")
         runs.check_ranges(self, at_least_1, positive=("actor_lr", "critic_lr", "tau"),

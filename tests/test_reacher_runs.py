@@ -101,7 +101,7 @@ def test_replay_files_of_another_seed_are_refused_and_each_run_ends_as_if_never_
 def test_a_replay_file_changed_at_any_byte_is_read_whole_or_refused_in_one_line(whole_and_stopped, tmp_path,
                                                                                  capsys):
     """Round four: bytes spread over the checkpoint's replay file (every len/60th) changed in turn (a byte inside the compressed
-    data makes zlib, not the CRC, complain; the compression-method byte, NotImplementedError): the checkpoint is
+    data makes zlib, not the CRC, complain; the compression-method byte, an unsupported method): the checkpoint is
     read whole or the run starts anew, in one line, never a traceback; one such run, given again, ends with
     the metrics.csv of a run never stopped."""
     whole, stopped_once = whole_and_stopped
