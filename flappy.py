@@ -358,7 +358,7 @@ def generate_demos(args, seed=12345):
     return frames, lengths, actions, steps
 
 
-def play_videos(args, n_transitions, seed, flap_probability):
+def random_play(args, n_transitions, seed, flap_probability):
     """Videos (half-size RGB, as the expert's) of flapping at random with this probability: 0.5 is
     uniformly random flapping (theta_0's data: no expert), 0 is never flapping; as many episodes
     as hold n_transitions transitions."""
@@ -988,16 +988,16 @@ def train_reference(args, cache, demos, theta_path):
 
 
 def train_theta0(args, cache, n_transitions, theta):
-    """theta_0 on videos of random flapping (random_videos), with theta's statistics."""
+    """theta_0 on videos of random flapping (random_play_file), with theta's statistics."""
     random_key = runs.config_hash("random", n_transitions, args.episode_len)
-    path = runs.cached(cache / f"random80_{random_key}.npz", lambda: random_videos(args, n_transitions))
-    random_play = read_cached_videos(path)
+    path = runs.cached(cache / f"random80_{random_key}.npz", lambda: random_play_file(args, n_transitions))
+    flapping = read_cached_videos(path)
     stats = dict(mean=float(theta.mean), std=float(theta.std))
-    return train_theta(args, random_play["frames"], random_play["heights"], "contrast theta_0", stats)
+    return train_theta(args, flapping["frames"], flapping["heights"], "contrast theta_0", stats)
 
-def random_videos(args, n_transitions):
+def random_play_file(args, n_transitions):
     """Gray frames and the heights found in them, of uniformly random flapping: cached like the demos."""
-    videos = play_videos(args, n_transitions, seed=54321, flap_probability=0.5)
+    videos = random_play(args, n_transitions, seed=54321, flap_probability=0.5)
     return video_file(*process_videos(videos, source="random flapping"))
 
 
@@ -1008,7 +1008,7 @@ def analyse_rewards(args, demos, run_inputs, exp_dir, seed=30_000):
     n = len(demos["frames"][-1]) - 1
     sets = [(demos["frames"][-1:], demos["heights"][-1:])]
     for k, p in enumerate((0.5, 0.0)):
-        frames, heights, _ = process_videos(play_videos(args, n, seed + 1000 * k, p), source="analysis")
+        frames, heights, _ = process_videos(random_play(args, n, seed + 1000 * k, p), source="analysis")
         sets.append((frames, heights))
     rewards = {}
     if "proposed" in run_inputs:
@@ -1047,7 +1047,7 @@ def renderer_gap(args, demos, run_inputs, exp_dir, seed=60_000):
     sets = {"the held-out video given": (demos["frames"][-1:], demos["heights"][-1:]),
             "this game's expert": process_videos([expert_frames[0, :lengths[0]]], source="this game")[:2]}
     for name, p in (("random flapping", 0.5), ("never flapping", 0.0)):
-        sets[name] = process_videos(play_videos(args, n, seed + 1 + int(p * 10), p), source="this game")[:2]
+        sets[name] = process_videos(random_play(args, n, seed + 1 + int(p * 10), p), source="this game")[:2]
     rewards = {}
     if "proposed" in run_inputs:
         model = load_model(run_inputs["proposed"]["model_file"])
@@ -1065,11 +1065,11 @@ def renderer_gap(args, demos, run_inputs, exp_dir, seed=60_000):
     rows = [f"| reward | {header} | this game's expert > random (AUC) | this game's expert, share of the "
             "video's | flagged |", "|---" * (len(sets) + 4) + "|"]
     flagged = {}
-    for label, (video, expert, random_play, never) in rewards.items():
+    for label, (video, expert, random_flaps, never) in rewards.items():
         share = float(np.mean(expert) / np.mean(video)) if np.mean(video) > 0 else float("nan")
-        ranking = common.auc(expert, random_play)
+        ranking = common.auc(expert, random_flaps)
         flagged[label] = not (share >= GAP_SHARE and ranking >= GAP_AUC)
-        means = " | ".join(f"{np.mean(v):.4g}" for v in (video, expert, random_play, never))
+        means = " | ".join(f"{np.mean(v):.4g}" for v in (video, expert, random_flaps, never))
         mark = "**yes**" if flagged[label] else "no"
         rows.append(f"| {label} | {means} | {ranking:.3f} | {share:.3f} | {mark} |")
     text = (f"# Flappy Bird: your videos' reward in the game the agent trains in\n\n{args.demos}: the "

@@ -891,15 +891,15 @@ def train_reference(args, cache, demos):
                          lambda: train_theta0(args, cache, n_transitions))
 
 def train_theta0(args, cache, n_transitions):
-    """theta_0 on frames of random play (random_play_frames, cached like the videos)."""
+    """theta_0 on frames of random play (random_play, cached like the videos)."""
     key = runs.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
                              args.demo_skip)
-    path = runs.cached(cache / f"random_frames_{key}.npz", lambda: random_play_frames(args, n_transitions))
+    path = runs.cached(cache / f"random_frames_{key}.npz", lambda: random_play(args, n_transitions))
     frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
     episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
     return train_theta(args, episodes, "contrast theta_0")
 
-def random_play_frames(args, n_transitions, seed=54321):
+def random_play(args, n_transitions, seed=54321):
     """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
     into gray 42x42 frames as the videos are, every demo-skip-th frame, until they hold n_transitions:
     the arrays of a cache file, as the videos are cached."""
@@ -955,21 +955,21 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
     env.close()
     expert = errors_of(model, sets["expert"])
     still = errors_of(model, sets["still"])
-    random_play = errors_of(model, sets["random"])
+    random_errors = errors_of(model, sets["random"])
     zeta = float(still[:100].min())
     # the error of predicting "nothing moves" (the last frame again)
     copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))
     out = {
         "zeta": zeta,
         "expert_error_median": float(np.median(expert)),
-        "random_error_median": float(np.median(random_play)),
+        "random_error_median": float(np.median(random_errors)),
         "still_error_median": float(np.median(still)),
         "expert_copy_last_median": float(np.median(copy_last)),
         "random_play_x_mean": float(np.mean(random_x)),
         "random_play_x_max": int(np.max(random_x)),
     }
-    per_step = {"proposed": [common.hinge_reward(e, zeta) for e in (expert, random_play, still)],
-                "naive": [common.linear_reward(e, 1.0) for e in (expert, random_play, still)]}  # 1 - e
+    per_step = {"proposed": [common.hinge_reward(e, zeta) for e in (expert, random_errors, still)],
+                "naive": [common.linear_reward(e, 1.0) for e in (expert, random_errors, still)]}  # 1 - e
     if reference is not None:
         sigma2 = common.contrast_sigma2(expert)
         out["sigma2"] = sigma2
@@ -978,7 +978,7 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
             k: float(np.median(v)) for k, v in zip(("expert", "random", "still"), e0)
         }
         key_of = {label: key for key, label in RANKED.items()}
-        rows = common.contrast_analysis_rows([expert, random_play, still], e0, sigma2)  # as every script's
+        rows = common.contrast_analysis_rows([expert, random_errors, still], e0, sigma2)  # as every script's
         per_step.update({key_of[label]: v for label, v in rows.items()})
     for name, (re, rr, rs) in per_step.items():
         out[name] = {"expert_mean": float(re.mean()), "random_mean": float(rr.mean()),
@@ -993,7 +993,7 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
     if this_game is not None:  # --demos: theta's error and the rewards in this emulator (renderer_gap)
         own = (stack(this_game)[:-1], this_game[1:])
         errors = {"the held-out video given": expert, "this emulator's expert": errors_of(model, own),
-                  "random play": random_play, "standing still": still}
+                  "random play": random_errors, "standing still": still}
         errors0 = None
         if reference is not None:
             errors0 = dict(zip(errors, (e0[0], errors_of(reference, own), e0[1], e0[2])))
@@ -1008,10 +1008,10 @@ def plot_reward_series(path, per_step):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(len(per_step), 1, figsize=(10, 2.3 * len(per_step)), squeeze=False, sharex=True)
-    for ax, (label, (expert, random_play, still)) in zip(axes[:, 0], per_step.items()):
+    for ax, (label, (expert, random_steps, still)) in zip(axes[:, 0], per_step.items()):
         steps = max(len(expert), len(still))
         for rewards, name, color in ((expert, "held-out expert video", "tab:green"),
-                                     (random_play, "random play", "tab:gray"),
+                                     (random_steps, "random play", "tab:gray"),
                                      (still, "standing still", "tab:red")):
             ax.plot(rewards[:steps], color=color, lw=0.8, label=f"{name} (mean {np.mean(rewards):.3f})")
         ax.set_title(label, fontsize=9)

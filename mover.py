@@ -868,7 +868,7 @@ def train_theta0(args, cache, n_transitions, theta):
     random position commands, as many transitions as theta had (cached like the demos)."""
     random_key = runs.config_hash("random", n_transitions, args.episode_len)
     path = runs.cached(cache / f"random_states_{random_key}.npz",
-                         lambda: random_states(args, n_transitions))
+                         lambda: random_play_file(args, n_transitions))
     episodes = common.load_demos(path, "states", dim=12)
     common.seed_everything(0)
     x, y = model_windows(args, episodes)
@@ -878,7 +878,7 @@ def train_theta0(args, cache, n_transitions, theta):
     y = (y - theta.mean.numpy()) / theta.std.numpy()
     return common.fit_model("contrast theta_0", model, init, x, y.astype(np.float32), args.model_epochs)
 
-def random_states(args, n_transitions, seed=54321):
+def random_play_file(args, n_transitions, seed=54321):
     """Episodes of uniformly random position commands, at least n_transitions in all."""
     episodes = []
     while sum(len(e) - 1 for e in episodes) < n_transitions:

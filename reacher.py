@@ -267,7 +267,7 @@ def generate_demos(args, seed=12345, episodes=None):
         final.append(env.distance())
     return states, actions, np.array(final)
 
-def generate_random_play(args, episodes, seed, still=False):
+def random_play(args, episodes, seed, still=False):
     """Episodes of uniformly random actions (theta_0's data: no expert), or of doing nothing
     (a = 0, `still`); states only (E, T+1, 7)."""
     env = ReacherEnv()
@@ -386,7 +386,7 @@ def train_models(args, cache, needed):
         bc = runs.cached(path("bc", args.model_input, seed), lambda: train_bc(args, states, actions, seed))
         inputs["bc", seed] = dict(model_file=bc)
     if "contrast" in needed:  # ours (Beyond the paper): theta and theta_0
-        inputs["contrast"] = train_contrast_pair(args, cache, states, demo_key, mean, std)
+        inputs["contrast"] = train_reference(args, cache, states, demo_key, mean, std)
     for name in ("gaifo", "bco"):  # the state-only peers (Beyond the paper) read the expert states in RL
         if name in needed:
             inputs[name] = dict(demo_file=demo_file)
@@ -794,7 +794,7 @@ def main(args):
 # Beyond the paper: the contrast curve's models (ours), the reward analysis and maps, the state-only
 # peers GAIfO and BCO (Torabi, Warnell, Stone 2018), the policy's GIF
 # ---------------------------------------------------------------------------
-def train_contrast_pair(args, cache, states, demo_key, mean, std):
+def train_reference(args, cache, states, demo_key, mean, std):
     """The contrast curve's theta (90 % of the expert episodes) and theta_0 (as many episodes of
     uniformly random actions, no expert): the same input, target, network and training.
     sigma^2 comes from theta's errors on the held-out 10 % (common.contrast_sigma2)."""
@@ -803,10 +803,10 @@ def train_contrast_pair(args, cache, states, demo_key, mean, std):
     test = states[-held_out:]
     random_key = runs.config_hash("random", len(train), args.episode_len)
     random_path = runs.cached(cache / f"random_states_{random_key}.npz",
-                                lambda: dict(states=generate_random_play(args, len(train), seed=54321)))
-    random_play = common.load_demos(random_path, "states", dim=7)
+                                lambda: dict(states=random_play(args, len(train), seed=54321)))
+    random_episodes = common.load_demos(random_path, "states", dim=7)
     files = []
-    for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_play, random_key)):
+    for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_episodes, random_key)):
         key = runs.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
                                  args.model_epochs)
         file = cache / f"contrast_{name}_{key}.pt"
@@ -826,8 +826,8 @@ def analyse_rewards(args, run_inputs, exp_dir, episodes=20, seed=30_000):
     the analytic expert, uniformly random actions, and doing nothing (a = 0). Model terms only
     (r_env is the same for every curve). Writes reward_analysis.md; returns its rows' numbers."""
     sets = {"expert": generate_demos(args, seed=seed, episodes=episodes)[0],
-            "random": generate_random_play(args, episodes, seed + 1000),
-            "still": generate_random_play(args, episodes, seed + 2000, still=True)}
+            "random": random_play(args, episodes, seed + 1000),
+            "still": random_play(args, episodes, seed + 2000, still=True)}
 
     def errors(model):
         out = []

@@ -55,7 +55,7 @@ def rollout(run_dir, folder):
         ctx = mp.get_context("fork")
         counter, stats, stop, errors = ctx.Value("l", 0), ctx.Array("d", 5), ctx.Event(), ctx.Queue()
         worker = inspect.signature(mario.a3c_worker).parameters
-        if "errors" not in worker:  # since runs.run_processes: errors are the caller's
+        if "errors" not in worker:  # mario.train_run starts the processes: errors are the caller's
             mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop)
         elif "nets" in worker:  # since GAIfO: {name: (net, Adam state)}
             mario.a3c_worker(0, args, run, {"model": (shared, state)}, None, counter, stats, stop, errors)

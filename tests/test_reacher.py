@@ -275,13 +275,13 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
     common.save_npz(demos, states=reacher.generate_demos(args, episodes=200)[0])
     common.seed_everything(0)
     gaifo = reacher.gaifo_for(args, runs.Run("gaifo", 1, str(tmp_path), demo_file=str(demos)), "cpu")
-    agent = [torch.as_tensor(v) for v in transitions(reacher.generate_random_play(args, 200, seed=1))]
+    agent = [torch.as_tensor(v) for v in transitions(reacher.random_play(args, 200, seed=1))]
     rng = np.random.default_rng(0)
     for _ in range(2000):
         idx = rng.integers(0, len(agent[0]), 64)
         gaifo.update((agent[0][idx], agent[1][idx]), rng)
     expert = transitions(reacher.generate_demos(args, seed=777, episodes=10)[0])
-    random_play = transitions(reacher.generate_random_play(args, 10, seed=888))
+    random_play = transitions(reacher.random_play(args, 10, seed=888))
     pays = [gaifo.reward(*t).numpy() for t in (expert, random_play)]
     print(f"GAIfO: AUC expert > random {common.auc(*pays):.3f}")
     assert common.auc(*pays) > 0.75  # chance: 0.5; 0.86 here, and without the gradient penalty 0.998
@@ -293,12 +293,12 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
 
 def test_bco_inverse_model_recovers_the_actions_of_fresh_random_transitions():
     args = replace(reacher.Args(), episode_len=60)
-    play = reacher.generate_random_play(args, 40, seed=1)
+    play = reacher.random_play(args, 40, seed=1)
     obs, next_obs = transitions(play)
     actions = next_obs[:, 3:5] / reacher.SPEED  # theta_dot = 0.05 a: the actions, away from theta2's limits
     inverse = reacher.InverseModel(obs.mean(0), obs.std(0) + 1e-6)
     common.fit(inverse, np.concatenate([obs, next_obs], 1), actions, 10)
-    fresh_obs, fresh_next = transitions(reacher.generate_random_play(args, 10, seed=999))
+    fresh_obs, fresh_next = transitions(reacher.random_play(args, 10, seed=999))
     with torch.no_grad():
         got = inverse(torch.as_tensor(np.concatenate([fresh_obs, fresh_next], 1))).numpy()
     error = np.abs(got - fresh_next[:, 3:5] / reacher.SPEED).mean()
