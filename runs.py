@@ -288,14 +288,19 @@ def cached(path, build):
     arrays for an .npz. A file already there is kept (its name carries its settings' hash), unless it does
     not read: then it is made again, in a line."""
     path = Path(path)
-    if path.exists() and not _readable(path):
-        print(f"{path}: a damaged cache file (it does not read), made again")
-        path.unlink()
-    if not path.exists():
-        if path.suffix == ".npz":
-            common.save_npz(path, **build())
-        else:
-            common.save_torch(path, build())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # one command builds it at a time (another waits, then reads it); what a kill left half written goes
+    with filelock.FileLock(path.parent / f".{path.name}.lock"):
+        for stale in path.parent.glob(f".{path.name}*.tmp"):
+            stale.unlink()
+        if path.exists() and not _readable(path):
+            print(f"{path}: a damaged cache file (it does not read), made again")
+            path.unlink()
+        if not path.exists():
+            if path.suffix == ".npz":
+                common.save_npz(path, **build())
+            else:
+                common.save_torch(path, build())
     return path
 
 
@@ -422,6 +427,8 @@ def plan_runs(exp_dir, args, run_inputs):
                 print(f"{name} seed {seed}: another command is running it now, skipped (give this command "
                       "again when that one has ended to plot it)")
                 continue
+            for stale in [*out.glob(".*.tmp"), *out.glob("replay/.*.tmp")]:  # a kill while it was written
+                stale.unlink()
             run = Run(name, seed, str(out), **run_inputs.get((name, seed), run_inputs.get(name, {})))
             config = dict(settings(args), reward=name, seed=seed, model=run.inputs(),
                           calibration=run.constants())

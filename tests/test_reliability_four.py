@@ -118,3 +118,26 @@ def test_a_finished_gaifo_run_is_made_again_when_its_demo_file_is_rewritten_at_t
     capsys.readouterr()
     (rerun,) = runs.plan_runs(tmp_path / "exp", args, {"gaifo": dict(demo_file=str(demos))})
     assert rerun.out == run.out and "reused" not in capsys.readouterr().out
+
+
+def test_what_a_kill_left_half_written_is_removed_by_the_next_command_that_writes_there(tmp_path, monkeypatch):
+    """Round four: a kill -9 while a model was saved or config.partial.json written leaves atomic_write's .tmp
+    file; the next command that builds that cache file, or plans that run, removes it."""
+    import common
+
+    model = tmp_path / "cache" / "model_0123.pt"
+    model.parent.mkdir()
+    (model.parent / ".model_0123.ptx81k.tmp").write_bytes(b"half a model")
+    runs.cached(model, lambda: common.model_file(__import__("torch").nn.Linear(2, 2), in_features=2, out_features=2))
+    assert sorted(p.name for p in model.parent.iterdir() if p.suffix != ".lock") == ["model_0123.pt"]
+    out = tmp_path / "exp" / "dense" / "seed1"
+    (out / "replay").mkdir(parents=True)
+    for leftover in (out / ".config.partial.jsonq2.tmp", out / "replay" / ".300.npzk3.tmp"):
+        leftover.write_bytes(b"half")
+    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    args = _Args()
+    args.seeds = (1,)
+    (run,) = runs.plan_runs(tmp_path / "exp", args, {})
+    assert sorted(p.name for p in out.iterdir()) == ["config.partial.json", "replay"]
+    assert list((out / "replay").iterdir()) == []
+    runs.release_lock(run.out)
