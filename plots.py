@@ -25,7 +25,8 @@ def read_metrics(path):
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
 
 
-def _numbers(row, header):
+def whole_row(row, header):
+    """Whether a csv row is whole: one number per column (a kill may leave a last row half written)."""
     try:
         return len(row) == len(header) and all(isinstance(float(v), float) for v in row)
     except ValueError:
@@ -45,7 +46,7 @@ def metrics_problem(path, config):
         return "has no header of step and score"
     if not rows:
         return "has no row"
-    if not all(_numbers(r, header) for r in rows):
+    if not all(whole_row(r, header) for r in rows):
         return "holds a row that is not one number a column"
     steps = [float(r[0]) for r in rows]
     total = config.get("total_timesteps")

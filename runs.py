@@ -433,7 +433,7 @@ def plan_runs(exp_dir, args, run_inputs):
             config = dict(settings(args), reward=name, seed=seed, model=run.inputs(),
                           calibration=run.constants())
             cfg = json.dumps(config, indent=1)
-            finished = (out / "metrics.csv").exists() and _same_config(out / "config.json", cfg)
+            finished = (out / "metrics.csv").exists() and _read_json(out / "config.json") == json.loads(cfg)
             problem = plots.metrics_problem(out / "metrics.csv", config) if finished else None
             if problem:
                 print(f"{name} seed {seed}: its metrics.csv {problem}: run again")
@@ -455,25 +455,22 @@ def plan_runs(exp_dir, args, run_inputs):
     return runs
 
 
-def _same_config(path, text):
-    """Whether a config.json holds these settings, in any order of its keys."""
+def _write_rows(path, rows):
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
+
+
+def _read_json(path):
+    """What a json file holds, or None where there is none or it does not read (damaged)."""
     try:
-        return json.loads(path.read_text()) == json.loads(text)
-    except (OSError, ValueError):  # none, or damaged: not the same
-        return False
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _config_text(out):
     path = Path(out) / "config.partial.json"
     return path.read_text() if path.exists() else ""
-
-
-def _number_row(row, columns):
-    """Whether a csv row is whole: one number per column (a kill may leave a last row half written)."""
-    try:
-        return len(row) == len(columns) and all(isinstance(float(v), float) for v in row)
-    except ValueError:
-        return False
 
 
 def _csv_rows(path):
@@ -490,15 +487,6 @@ def _csv_rows(path):
 def _metrics_rows(out):
     """The header and rows of a run's metrics.partial.csv (_csv_rows)."""
     return _csv_rows(Path(out) / "metrics.partial.csv")
-
-
-def _write_rows(path, rows):
-    with open(path, "w", newline="") as fh:
-        csv.writer(fh).writerows(rows)
-
-
-def _fmt(v):
-    return f"{v:.6g}" if isinstance(v, float) else v
 
 
 # a metrics column's TensorBoard tag, CleanRL's names where CleanRL has the column
@@ -527,7 +515,7 @@ class MetricsLog:
             rows = [cols]
             if resume_step is not None and path.exists():  # a resumed run keeps the rows of its checkpoint
                 old = _csv_rows(path) or [[]]
-                rows += [r for r in old[1:] if old[0] == cols and _number_row(r, cols) and
+                rows += [r for r in old[1:] if old[0] == cols and plots.whole_row(r, cols) and
                          float(r[0]) <= resume_step]
             common.atomic_write(path, lambda tmp: _write_rows(tmp, rows))
             if name == "metrics":
@@ -549,7 +537,8 @@ class MetricsLog:
         self.check()
         for name, cols in (("metrics", self.columns), ("timing", self.timing)):
             with open(self.dir / f"{name}.partial.csv", "a", newline="") as fh:
-                csv.writer(fh).writerow([_fmt(row.get(c, float("nan"))) for c in cols])
+                values = [row.get(c, float("nan")) for c in cols]
+                csv.writer(fh).writerow([f"{v:.6g}" if isinstance(v, float) else v for v in values])
         self.rows += 1
         self.last_step = float(row["step"])
         for name, value in row.items():  # NaN (a column the row does not have) is left out
@@ -570,7 +559,7 @@ class MetricsLog:
             raise OSError(f"{self.dir}: its folder or metrics.partial.csv was removed while the run went; it "
                           "stopped (the same command starts it again)")
         header, *rows = _metrics_rows(self.dir) or [[]]
-        if header != self.columns or len(rows) != self.rows or not all(_number_row(r, header) for r in rows):
+        if header != self.columns or len(rows) != self.rows or not all(plots.whole_row(r, header) for r in rows):
             raise OSError(f"{self.dir}: its metrics.partial.csv lost rows or was changed while the run went "
                           f"({len(rows)} of {self.rows} rows are there); it stopped (the same command starts "
                           "it again)")
@@ -682,7 +671,7 @@ def load_checkpoint(out, modules, rngs, replay=None, columns=None):
     rows = rows[:state.get("rows", 0)]
     if columns is not None and header != list(columns):
         return _starts_anew(out, "its metrics.partial.csv has another header than the run writes")
-    if len(rows) < state.get("rows", 0) or not all(_number_row(r, header) for r in rows):
+    if len(rows) < state.get("rows", 0) or not all(plots.whole_row(r, header) for r in rows):
         return _starts_anew(out, "its metrics.partial.csv lost rows of its checkpoint or holds a damaged one")
     if replay is not None:
         writes = state["replay"]["writes"]
