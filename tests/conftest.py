@@ -75,18 +75,18 @@ def repo_root():
 
 @pytest.fixture
 def smoke_run(repo_root, tmp_path):
-    """smoke_run(module, rewards=None): `python <script>.py --preset smoke` in a subprocess, one worker, every
-    curve or those `rewards`; it must end with exit 0. Returns the experiment folder and each curve's metrics
-    (seed 1), for the test's own checks."""
+    """smoke_run(module, rewards=None, workers=1, gif=False): `python <script>.py --preset smoke` in a
+    subprocess, every curve or those `rewards`; it must end with exit 0. Returns the experiment folder and each
+    curve's metrics (seed 1), for the test's own checks."""
     import subprocess
 
     import plots
 
-    def run(module, rewards=None):
+    def run(module, rewards=None, workers=1, gif=False):
         script = Path(module.__file__).name
-        argv = [sys.executable, script, "--preset", "smoke", "--workers", "1", "--run-dir", str(tmp_path)]
-        out = subprocess.run(argv + (["--rewards", *rewards] if rewards else []), cwd=repo_root,
-                             capture_output=True, text=True, timeout=600)
+        argv = [sys.executable, script, "--preset", "smoke", "--workers", str(workers), "--run-dir", str(tmp_path)]
+        argv += (["--rewards", *rewards] if rewards else []) + (["--gif"] if gif else [])
+        out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
         exp = tmp_path / f"{Path(script).stem}_smoke"
         curves = {name: plots.read_metrics(exp / name / "seed1" / "metrics.csv") for name in rewards or module.CURVES}

@@ -10,7 +10,6 @@ from gymnasium.utils.env_checker import check_env
 
 import common
 import torch
-import plots
 import runs
 from conftest import gif_frames
 import flappy
@@ -299,25 +298,6 @@ def test_cli_rejects_bad_values(repo_root, tmp_path):
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
 
 
-@pytest.mark.slow
-def test_end_to_end_tiny_run(repo_root, tmp_path):
-    """Two curves, two workers and GIFs (every curve: the smoke test; a finished run reused: Reacher's)."""
-    curves = ["game", "proposed"]
-    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
-            "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "150", "--n-demos", "2",
-            "--model-epochs", "1", "--workers", "2", "--batch-size", "8"]
-    out = run_cli(*argv, "--rewards", *curves, "--gif", cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "flappy"
-    for name in curves:
-        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert len(metrics["step"]) == 2 and (metrics["score"] >= 1).all()
-        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # every other frame of one episode,
-        assert 1 <= frames <= 76 and size == (flappy.WIDTH // 2, flappy.HEIGHT // 2)  # half size
-    assert (exp / "figure.png").stat().st_size > 10_000
-    assert "proposed, next bird position (13)" in (exp / "summary.md").read_text()
-
-
 def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):
     from PIL import Image  # pillow comes with matplotlib
 
@@ -396,9 +376,14 @@ def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smok
 
 @pytest.mark.slow
 def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
-    exp, curves = smoke_run(flappy)
+    """Every curve, two workers and GIFs."""
+    exp, curves = smoke_run(flappy, workers=2, gif=True)
     for name, metrics in curves.items():
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and (metrics["score"] >= 1).all()
+    for name in ("game", "proposed"):
+        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # every other frame of one episode,
+        assert 1 <= frames <= 41 and size == (flappy.WIDTH // 2, flappy.HEIGHT // 2)  # half size
+    assert "proposed, next bird position (13)" in (exp / "summary.md").read_text()
     assert "| proposed (13)" in (exp / "reward_analysis.md").read_text()
     assert "| game reward (12) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
 

@@ -184,32 +184,6 @@ def test_the_recorder_without_a_window_says_so_in_one_line_and_writes_nothing(re
 
 
 @pytest.mark.slow
-def test_end_to_end_tiny_run(repo_root, tmp_path):
-    """Three curves, two workers and GIFs (every curve: the smoke test)."""
-    curves = ["dense", "proposed_pos", "bco"]
-    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
-            "--eval-every", "300", "--eval-episodes", "2", "--n-demos", "20", "--model-epochs", "1",
-            "--workers", "2", "--episode-len", "200"]
-    out = subprocess.run([sys.executable, "mover.py", *argv, "--rewards", *curves, "--gif"], cwd=repo_root,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "mover"
-    for name in curves:
-        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert (
-            metrics["step"].tolist() == [300, 600]
-            and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
-        )
-        if name != "bco":  # BCO clones, it has no critic and no reward
-            assert np.isfinite(metrics["critic_loss"]).all() and np.isfinite(metrics["reward_mean"]).all()
-        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # 3 episodes: a frame a step, and
-        assert 3 <= frames <= 3 * 201 and size == (200, 200)  # each one's start
-    assert (exp / "figure.png").stat().st_size > 10_000 and "next position" in (
-        exp / "summary.md"
-    ).read_text()
-
-
-@pytest.mark.slow
 def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little(tmp_path):
     """theta (demonstrator) against theta_0 (random commands), the default input: fresh demonstrator
     transitions rank above random ones, and doing nothing earns little of what the expert earns."""
@@ -249,9 +223,16 @@ def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smok
 
 @pytest.mark.slow
 def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
-    exp, curves = smoke_run(mover)
-    for metrics in curves.values():
+    """Every curve, two workers and GIFs."""
+    exp, curves = smoke_run(mover, workers=2, gif=True)
+    for name, metrics in curves.items():
         assert len(metrics["step"]) == 2 and ((metrics["score"] >= 0) & (metrics["score"] <= 1)).all()
+        if name != "bco":  # BCO clones, it has no critic and no reward; DDPG learns from the smoke's step 150
+            learnt = metrics["step"] > mover.PRESETS["smoke"]["learning_starts"]
+            assert np.isfinite(metrics["critic_loss"][learnt]).all() and np.isfinite(metrics["reward_mean"]).all()
+        frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # 3 episodes: a frame a step, and
+        assert 3 <= frames <= 3 * 101 and size == (200, 200)  # each one's start
+    assert "next position" in (exp / "summary.md").read_text()
     assert "| proposed, next state (10)" in (exp / "reward_analysis.md").read_text()
     assert "| dense (9) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
 

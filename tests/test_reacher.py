@@ -13,6 +13,7 @@ import torch
 import plots
 import runs
 import reacher
+from conftest import gif_frames
 
 
 def test_forward_kinematics_matches_link_lengths():
@@ -253,12 +254,19 @@ def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smok
 
 
 @pytest.mark.slow
-def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
-    exp, curves = smoke_run(reacher)
+def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run, repo_root):
+    """Every curve, two workers, GIFs, and a finished run reused."""
+    exp, curves = smoke_run(reacher, workers=2, gif=True)
     for name, metrics in curves.items():
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert "| proposed (8), as trained" in (exp / "reward_analysis.md").read_text()
     assert "| proposed (8) | " in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+    frames, size = gif_frames(exp / "proposed" / "seed1" / "policy.gif")  # every other step of 60 (pillow
+    assert 2 <= frames <= 30 and size == (200, 200)  # merges a frame equal to the one before it)
+    header = (exp / "proposed" / "seed1" / "metrics.csv").read_text().splitlines()[0]
+    assert header.split(",")[4:8] == ["reward_mean", "critic_loss", "actor_loss", "q_mean"]
+    again = run_cli("--preset", "smoke", "--rewards", "dense", "--run-dir", str(exp.parent), cwd=repo_root)
+    assert again.returncode == 0 and "reused" in again.stdout  # finished runs are reused, not retrained
 
 
 def transitions(states):

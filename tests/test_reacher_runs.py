@@ -15,11 +15,9 @@ import numpy as np
 import pytest
 
 import common
-import plots
 import runs
-from conftest import gif_frames, stop_at_first_checkpoint
+from conftest import stop_at_first_checkpoint
 import reacher
-from test_reacher import run_cli
 
 
 @pytest.mark.slow
@@ -162,29 +160,6 @@ def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(whole_and_
     reacher.train_run(DAMAGE_ARGS, stopped)
     assert message in capsys.readouterr().out
     assert (Path(stopped.out) / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
-
-
-@pytest.mark.slow
-def test_end_to_end_tiny_run(repo_root, tmp_path):
-    """Three curves, two workers, GIFs, and a finished run reused (every curve: the smoke test)."""
-    curves = ["dense", "proposed", "gaifo"]
-    argv = ["--run-dir", str(tmp_path), "--total-timesteps", "600", "--learning-starts", "200",
-            "--eval-every", "300", "--eval-episodes", "2", "--episode-len", "100", "--n-demos", "20",
-            "--model-epochs", "1", "--workers", "2"]
-    out = run_cli(*argv, "--rewards", *curves, "--gif", cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
-    exp = tmp_path / "reacher"
-    for name in curves:
-        metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert len(metrics["step"]) == 2 and np.isfinite(metrics["score"]).all()
-    assert (exp / "figure.png").stat().st_size > 10_000
-    frames, size = gif_frames(exp / "proposed" / "seed1" / "policy.gif")  # every other step of 100 (pillow
-    assert 2 <= frames <= 50 and size == (200, 200)  # merges a frame equal to the one before it)
-    assert "proposed (8)" in (exp / "summary.md").read_text()
-    header = (exp / "proposed" / "seed1" / "metrics.csv").read_text().splitlines()[0]
-    assert header.split(",")[4:8] == ["reward_mean", "critic_loss", "actor_loss", "q_mean"]
-    again = run_cli(*argv, "--rewards", "dense", cwd=repo_root)  # finished runs are reused, not retrained
-    assert again.returncode == 0 and "reused" in again.stdout
 
 
 def session_alive(sid):
