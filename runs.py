@@ -202,7 +202,8 @@ class RunOptions:
     run_dir: str = "runs"
     """folder for runs, cached demos and models"""
     workers: int = dataclasses.field(default_factory=cpus)
-    """processes at once: runs in parallel, one core each (mario.py: the A3C workers of each run)"""
+    """processes at once: runs in parallel, one core each; 1: one after another in this process (mario.py:
+    the A3C workers of each run)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run (auto: cuda where there is one)"""
     fast: bool = False
@@ -390,7 +391,9 @@ def experiment_dir(args, script):
     return exp_dir
 
 
-_locks = {}  # run folder -> its lock, held by the process that planned it until that ends (or lets go)
+# run folder -> its lock, held by the process that planned it until that ends (or lets go): a FileLock
+# object that nothing refers to lets go of its lock
+_locks = {}
 
 
 def lock(out):
@@ -803,7 +806,9 @@ class RunLog:
 # ---------------------------------------------------------------------------
 # Launchers: the planned runs in processes here, one core each, or as one SLURM job array
 # ---------------------------------------------------------------------------
-_progress = None  # where report_progress counts: the progress bar, or in a worker the queue to the parent's
+# where report_progress counts: the progress bar, or in a worker process the queue to the parent's (set
+# once per process, so that a script's loop calls report_progress(steps) without a bar handed down to it)
+_progress = None
 
 
 def report_progress(steps):
