@@ -534,7 +534,7 @@ def train_models(args, cache, demos, demo_key, needed):
     if {"proposed", "contrast"} & needed:
         key = runs.config_hash("internal_model", demo_key, args.model_epochs)
         theta = runs.cached(cache / f"internal_model_{key}.pt",
-                              lambda: train_theta(args, demos["frames"][train], demos["heights"][train]))
+                            lambda: train_theta(args, demos["frames"][train], demos["heights"][train]))
         e = bird_errors(load_model(theta), demos["frames"][test], demos["heights"][test])
         print(f"internal model: held-out error median {np.median(e) * HEIGHT:.2f} px, 90 % "
               f"{np.quantile(e, 0.9) * HEIGHT:.2f} px (sigma = {args.sigma * HEIGHT:.1f} px)")
@@ -745,8 +745,8 @@ def train_run(args, run, learnt_reward=None):
     rb = FrameReplay(min(args.buffer_size, args.total_timesteps + 1))
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
     log = runs.RunLog(run.out, METRICS, ["td_loss", "q_mean"], env, rb,
-                        q_network=q_network, target_network=target_network, optimizer=optimizer, rng=rng,
-                        **(learnt.modules() if learnt else {}))
+                      q_network=q_network, target_network=target_network, optimizer=optimizer, rng=rng,
+                      **(learnt.modules() if learnt else {}))
 
     obs, _ = env.reset(seed=run.seed)
     rb.start(obs)
@@ -978,7 +978,7 @@ def train_reference(args, cache, demos, theta_path):
     n_transitions = sum(len(f) - 1 for f in demos["frames"][:-1])
     key = runs.config_hash("contrast_theta0", args.model_epochs, n_transitions, args.episode_len)
     path = runs.cached(cache / f"contrast_theta0_{key}.pt",
-                         lambda: train_theta0(args, cache, n_transitions, theta))
+                       lambda: train_theta0(args, cache, n_transitions, theta))
     sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
     print(
         f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "

@@ -360,7 +360,7 @@ def expert_data(args, cache):
 def videos_key(args):
     """The generated videos' cache key: what they are made with."""
     return runs.config_hash("videos", args.n_videos, args.search_budget, args.action_repeat,
-                              args.episode_len, "with report")
+                            args.episode_len, "with report")
 
 
 def expert_videos(args):
@@ -419,10 +419,10 @@ def train_theta(args, episodes, name):
 def train_internal_model(args, cache, demos, demo_key):
     """theta' (or loaded from the cache), on every video but the last, which measures its error."""
     key = runs.config_hash("internal_model", demo_key, args.demo_skip, args.model_filters,
-                             args.model_epochs)
+                           args.model_epochs)
     train = demos[:-1] if len(demos) > 1 else demos
     return runs.cached(cache / f"internal_model_{key}.pt",
-                         lambda: train_theta(args, train, "internal model"))
+                       lambda: train_theta(args, train, "internal model"))
 
 def load_model(path):
     """theta' (or theta_0) from its file (common.model_file); one line if it does not read."""
@@ -886,14 +886,14 @@ def train_reference(args, cache, demos):
     on random play from the start, as many transitions as theta had."""
     n_transitions = sum(len(d) - 1 for d in (demos[:-1] if len(demos) > 1 else demos))
     key = runs.config_hash("contrast_theta0", args.model_filters, args.model_epochs, n_transitions,
-                             args.action_repeat, args.episode_len, args.demo_skip)
+                           args.action_repeat, args.episode_len, args.demo_skip)
     return runs.cached(cache / f"contrast_theta0_{key}.pt",
-                         lambda: train_theta0(args, cache, n_transitions))
+                       lambda: train_theta0(args, cache, n_transitions))
 
 def train_theta0(args, cache, n_transitions):
     """theta_0 on frames of random play (random_play, cached like the videos)."""
     key = runs.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
-                             args.demo_skip)
+                           args.demo_skip)
     path = runs.cached(cache / f"random_frames_{key}.npz", lambda: random_play(args, n_transitions))
     frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
     episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]

@@ -706,9 +706,9 @@ def train_run(args, run, learnt_reward=None):
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
     log = runs.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
-                        actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
-                        actor_target=actor_target, critic_target=critic_target, rng=rng,
-                        **(learnt.modules() if learnt else {}))
+                      actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
+                      actor_target=actor_target, critic_target=critic_target, rng=rng,
+                      **(learnt.modules() if learnt else {}))
 
     obs, _ = env.reset(seed=run.seed)
     obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint
@@ -850,10 +850,10 @@ def train_reference(args, cache, theta_path, train, test):
     episodes (common.contrast_sigma2)."""
     n_transitions = sum(len(e) - 1 for e in train)
     key = runs.config_hash("contrast_theta0", n_transitions, args.episode_len, args.model_epochs,
-                             args.model_input, args.model_window)
+                           args.model_input, args.model_window)
     theta = load_model(theta_path)
     path = runs.cached(cache / f"contrast_theta0_{key}.pt",
-                         lambda: train_theta0(args, cache, n_transitions, theta))
+                       lambda: train_theta0(args, cache, n_transitions, theta))
     x, y = model_windows(args, test)
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
     print(
@@ -868,7 +868,7 @@ def train_theta0(args, cache, n_transitions, theta):
     random position commands, as many transitions as theta had (cached like the demos)."""
     random_key = runs.config_hash("random", n_transitions, args.episode_len)
     path = runs.cached(cache / f"random_states_{random_key}.npz",
-                         lambda: random_play_file(args, n_transitions))
+                       lambda: random_play_file(args, n_transitions))
     episodes = common.load_demos(path, "states", dim=12)
     common.seed_everything(0)
     x, y = model_windows(args, episodes)

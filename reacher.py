@@ -375,7 +375,7 @@ def train_models(args, cache, needed):
     inputs = {}
     if "proposed" in needed:
         theta = runs.cached(path("proposed", args.model_input, args.model_window),
-                              lambda: train_theta(args, states, mean, std))
+                            lambda: train_theta(args, states, mean, std))
         inputs["proposed"] = dict(model_file=theta)
     if "pm" in needed:
         pm = runs.cached(path("pm", args.model_window), lambda: train_pm(args, states, actions, mean, std))
@@ -658,9 +658,9 @@ def train_run(args, run, learnt_reward=None):
     noise = OUNoise(act_dim, args.ou_theta, args.ou_sigma, rng)
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
     log = runs.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
-                        actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
-                        actor_target=actor_target, critic_target=critic_target, rng=rng,
-                        **(learnt.modules() if learnt else {}))
+                      actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
+                      actor_target=actor_target, critic_target=critic_target, rng=rng,
+                      **(learnt.modules() if learnt else {}))
 
     obs, _ = env.reset(seed=run.seed)
     obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint
@@ -803,12 +803,12 @@ def train_reference(args, cache, states, demo_key, mean, std):
     test = states[-held_out:]
     random_key = runs.config_hash("random", len(train), args.episode_len)
     random_path = runs.cached(cache / f"random_states_{random_key}.npz",
-                                lambda: dict(states=random_play(args, len(train), seed=54321)))
+                              lambda: dict(states=random_play(args, len(train), seed=54321)))
     random_episodes = common.load_demos(random_path, "states", dim=7)
     files = []
     for name, episodes, data_key in (("theta", train, demo_key), ("theta0", random_episodes, random_key)):
         key = runs.config_hash(f"contrast_{name}", data_key, args.model_input, args.model_window,
-                                 args.model_epochs)
+                               args.model_epochs)
         file = cache / f"contrast_{name}_{key}.pt"
         files.append(runs.cached(file, lambda: train_theta(args, episodes, mean, std, f"contrast {name}")))
     x, y = model_windows(args, test)
