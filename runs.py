@@ -11,6 +11,7 @@ import contextlib
 import csv
 import ctypes
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -245,6 +246,14 @@ def config_hash(*parts):
 
 
 def file_hash(path):
+    """A file's content hash, read once while the file stays as it is (plan_runs asks it for each run that
+    reads the demos, and the demos were hashed before)."""
+    stat = os.stat(path)
+    return _content_hash(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=32)
+def _content_hash(path, size, mtime_ns):
     with open(path, "rb") as fh:  # streamed: Mario's videos are gigabytes
         return hashlib.file_digest(fh, "sha256").hexdigest()[:12]
 
