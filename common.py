@@ -1,17 +1,21 @@
 """What two or more of reacher.py, mover.py, flappy.py and mario.py share of the method itself.
 
 In the order a reader of a script meets them: seeding; the reward r_t = -psi(||s_{t+1} - theta(s_t)||)
-of the paper and ours, the contrast; demonstration files (npz, no pickle, validated) and atomic writes;
+of the paper and ours, the contrast; demonstration files (npz, no pickle, validated), atomic writes and
+the one reader of each kind of file read back (a damaged file: one DamagedFile line);
 the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms, the ranking
 table and reward maps); the loss of GAIfO's discriminator, the state-only peer. How the runs of a figure
 are planned, run and resumed is runs.py's; their figure and summary, plots.py's.
 """
 
+import csv
 import functools
+import json
 import os
 import random
 import tempfile
 import time
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -113,10 +117,6 @@ def save_torch(path, obj):
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
-def load_torch(path):
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
 def model_file(model, **init):
     """What a model's file holds: the keyword arguments that build it again (numbers and lists, its data's
     statistics among them) and its weights."""
@@ -127,7 +127,7 @@ def model_file(model, **init):
 def load_model(path, cls):
     """The model that a model_file at path holds: cls(**its init arguments), its weights, in eval mode. A
     file of another version of the class (other arguments, other weights) is named, with what to do."""
-    saved = load_torch(path)
+    saved = read_pt(path)
     try:
         model = cls(**saved["init"])
         model.load_state_dict(saved["state"])
@@ -146,7 +146,7 @@ def load_demos(path, key="states", dim=None):
     Raises DemoError with a one-line reason for anything else.
     """
     path = Path(path)
-    arr, lengths = read_npz(path, key)
+    arr, lengths = _demo_arrays(path, key)
     if arr.dtype.kind not in "fiu":
         raise DemoError(f"{path}: '{key}' has dtype {arr.dtype}, expected a numeric array")
     if arr.ndim == 2:
@@ -169,29 +169,15 @@ def _require_file(path):
         raise DemoError(f"{path}: {'a folder, not a file' if path.is_dir() else 'no such file'}")
 
 
-def read_npz(path, key):
-    """The array `key` and the optional `lengths` of an npz file (no pickle), or a DemoError."""
+def _demo_arrays(path, key):
+    """The array `key` of a demonstration file and its optional `lengths` (read_npz), or a DemoError."""
     _require_file(path)
     if not zipfile.is_zipfile(path):
         raise DemoError(f"{path}: not an .npz file (a zip of .npy arrays, as numpy.savez writes)")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if key not in data.files:
-                raise DemoError(f"{path}: no array named '{key}' (found: {', '.join(data.files) or 'none'})")
-            arr = data[key]
-            lengths = data["lengths"] if "lengths" in data.files else None
-            if not all(isinstance(a, np.ndarray) for a in (arr, lengths) if a is not None):
-                raise DemoError(f"{path}: '{key}' or 'lengths' is not a .npy array (as numpy.savez writes)")
-    except DemoError:
-        raise
-    except ValueError as err:
-        if "pickle" in str(err):  # an object array: never unpickled
-            message = f"'{key}' or 'lengths' holds Python objects; save numeric arrays"
-            raise DemoError(f"{path}: {message}") from None
-        raise DemoError(f"{path}: not a readable .npz file ({err})") from None
-    except Exception as err:  # zip or header errors
-        raise DemoError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
-    return arr, lengths
+    arrays = read_npz(path, (key, "lengths"))
+    if key not in arrays:
+        raise DemoError(f"{path}: no array named '{key}' (found: {', '.join(npz_names(path)) or 'none'})")
+    return arrays[key], arrays.get("lengths")
 
 
 def load_videos(path):
@@ -217,7 +203,7 @@ def load_videos(path):
         except Exception as err:
             raise DemoError(f"{path}: not a readable video ({type(err).__name__}: {err})") from None
     else:
-        frames, lengths = read_npz(path, "frames")
+        frames, lengths = _demo_arrays(path, "frames")
     if frames.dtype != np.uint8:
         raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
     rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
@@ -243,6 +229,91 @@ def load_videos(path):
             f"{path}: frames of {frames.shape[2]}x{frames.shape[3]} pixels are too small to be a video"
         )
     return split_episodes(path, frames, lengths, "video")
+
+
+# ---------------------------------------------------------------------------
+# Reading files back: one reader per kind (text, csv, json, pt, npz). Whatever a damaged file raises (unicode,
+# csv, json, zipfile, zlib, numpy, torch) becomes one DamagedFile that names it in a line; the caller
+# recovers (a cache file is made again, a run starts anew or runs again) or, for a user's file, the command
+# stops in that line. A missing file raises FileNotFoundError, as open() does.
+# ---------------------------------------------------------------------------
+class DamagedFile(DemoError):
+    """A file that is there and does not read as its kind: cut, bytes changed, another format."""
+
+
+def _reader(kind):
+    def wrap(read):
+        @functools.wraps(read)
+        def reader(path, *args):
+            try:
+                return read(Path(path), *args)
+            except (FileNotFoundError, IsADirectoryError, DamagedFile):
+                raise
+            except Exception as err:
+                why = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
+                if "allow_pickle" in why:
+                    why = "it holds Python objects (an object array is a pickle: never read); save numeric arrays"
+                raise DamagedFile(f"{path}: damaged, it does not read as {kind} ({type(err).__name__}: "
+                                  f"{why})") from None
+        return reader
+    return wrap
+
+
+@_reader("UTF-8 text")
+def read_text(path):
+    return path.read_bytes().decode()
+
+
+@_reader("csv")
+def read_csv(path):
+    """Its rows, each a list of strings."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        return list(csv.reader(fh))
+
+
+@_reader("json")
+def read_json(path):
+    return json.loads(path.read_bytes().decode())
+
+
+@_reader("a torch file")
+def read_pt(path):
+    """torch.load with weights only (no pickle of objects), once every member's checksum holds: torch reads
+    a weight whose bytes changed as it is."""
+    with zipfile.ZipFile(path) as archive:
+        bad = archive.testzip()
+    if bad is not None:
+        raise ValueError(f"{bad} fails its checksum")
+    with warnings.catch_warnings():  # garbage read as a pickle makes torch warn about its protocol
+        warnings.simplefilter("ignore")
+        return torch.load(path, map_location="cpu", weights_only=True)
+
+
+@_reader("npz")
+def read_npz(path, names=None):
+    """{name: array} of an .npz: all its arrays, or those of `names` that it holds (each decompressed once),
+    numbers only."""
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files if names is None or k in names}
+    for name, array in arrays.items():
+        if not isinstance(array, np.ndarray):  # numpy gives a member that is not .npy as its bytes
+            raise ValueError(f"'{name}' is not a .npy array (as numpy.savez writes)")
+    return arrays
+
+
+def read_if_whole(read, path, default=None):
+    """read(path) (one of the readers above), or `default` where the file is missing or damaged: for a file
+    that its caller makes again."""
+    try:
+        return read(path)
+    except (FileNotFoundError, DamagedFile):
+        return default
+
+
+@_reader("npz")
+def npz_names(path):
+    with zipfile.ZipFile(path) as archive:
+        return [n.removesuffix(".npy") for n in archive.namelist()]
 
 
 def save_gif(path, frames, fps):

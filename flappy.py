@@ -403,6 +403,12 @@ def process_videos(episodes, actions=None, source="demos"):
                 f"and it jumps by up to {jump.max() * HEIGHT:.0f} px between frames (the game moves it at "
                 f"most {max(MAX_FALL, -FLAP_SPEED)} px a frame; over {2 * max(MAX_FALL, -FLAP_SPEED)} is "
                 "refused): is it a Flappy Bird video?")
+        speed = pipe_speed(video)
+        if speed is not None and not 0.6 <= speed / PIPE_SPEED <= 1.5:
+            raise common.DemoError(
+                f"{source}: video {k}: its pipes move {speed:.0f} px a frame, the game's {PIPE_SPEED}: a video "
+                "of another frame rate (every other frame kept?) would teach theta' other speeds; give one "
+                "frame a game step")
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         moving = (np.diff(y) != 0).mean()  # a bird in flight moves in nearly every frame (95 % here)
@@ -439,11 +445,8 @@ def expert_videos(args, cache, key):
     """A --demos file's videos, or the expert's (saved as a user's videos would be), as a cache file."""
     if args.demos:
         videos = common.load_videos(args.demos)
-        actions = None
-        if Path(args.demos).suffix == ".npz":
-            with np.load(args.demos, allow_pickle=False) as data:
-                has_actions = "actions" in data.files
-            actions = common.read_npz(Path(args.demos), "actions")[0] if has_actions else None
+        npz = Path(args.demos).suffix == ".npz"
+        actions = common.read_npz(args.demos, ("actions",)).get("actions") if npz else None
         return video_file(*process_videos([redraw(v, args.demos) for v in videos], actions, args.demos))
     frames, lengths, actions, steps = generate_demos(args)
     videos_path = cache / f"expert_videos_{key}.npz"  # the videos, as a user's would be
@@ -467,8 +470,7 @@ def video_file(frames, heights, actions=None):
 def read_cached_videos(path):
     """A cache file of padded videos (expert_data's, train_reference's random flapping) -> {"frames",
     "heights" and, if known, "actions": a list of arrays, one a video}."""
-    with np.load(path, allow_pickle=False) as data:  # data[name] decompresses the whole array: read each once
-        padded = {name: data[name] for name in data.files}
+    padded = common.read_npz(path)  # each array decompressed once
     n = padded["lengths"]
     out = {"frames": [padded["frames"][k, :m].copy() for k, m in enumerate(n)],
            "heights": [padded["heights"][k, :m].copy() for k, m in enumerate(n)]}
@@ -901,6 +903,20 @@ def main(args):
 # theta_0 (ours), the reward analysis and series, the state-only peers GAIfO and BCO (Torabi, Warnell,
 # Stone 2018), the policy's GIF
 # ---------------------------------------------------------------------------
+def pipe_speed(video):
+    """How far the pipes move to the left between frames, in the game's pixels (its screen's width), from the
+    columns that an upper pipe's green covers in the top eighth (above every gap); None where none is seen,
+    or in a video of under 60 frames (too few for redraw() to tell the pipes from their background)."""
+    top = video[:, :len(video[0]) // 8].astype(np.int16)
+    cols = (np.abs(top - PIPE_RGB).sum(-1) < 60).any(1)  # (T, width): the columns a pipe covers
+    w = cols.shape[1]
+    if len(video) < 60 or not cols[:-1].any():
+        return None
+    scale = WIDTH / w
+    mismatch = [(cols[1:, :w - s] ^ cols[:-1, s:]).sum() for s in range(int(4 * PIPE_SPEED / scale) + 1)]
+    return int(np.argmin(mismatch)) * scale
+
+
 def redraw(video, source="demos"):
     """A video drawn elsewhere -> as this game draws its videos (256 x 144, black sky): the play area (the
     frame's top to its ground line) scaled to this game's; the background (each pixel's median over the
@@ -919,12 +935,10 @@ def redraw(video, source="demos"):
     masks = [_moving_and_yellow(video[k:k + 100], background) for k in range(0, T, 100)]
     pipes = np.concatenate([m[0] for m in masks])
     yellow = np.concatenate([m[1] for m in masks])
-    share = pipes.mean((0, 2))  # per row: how much of the width moves
-    pipe_rows = np.flatnonzero((share > 0.02) & (share < 0.6))
-    if len(pipe_rows) == 0:
+    ground = ground_row(pipes)
+    if ground is None:
         raise common.DemoError(
             f"{source}: no pipes found moving across the frames: is it a Flappy Bird video?")
-    ground = pipe_rows.max() + 1
     play = int(GROUND_Y) // VIDEO_SCALE  # this game's ground line, in its videos' rows
     src_rows = ((np.arange(play) + 0.5) * ground / play).astype(int)
     src_cols = ((np.arange(WIDTH // VIDEO_SCALE) + 0.5) * w / (WIDTH // VIDEO_SCALE)).astype(int)
@@ -944,6 +958,20 @@ def redraw(video, source="demos"):
             box = np.outer(row_cover[keep], col_cover)[..., None] * np.array(BIRD_RGB)
             out[t, rows[keep, None], bird_cols[None]] = box.round().astype(np.uint8)
     return out
+
+
+def ground_row(pipes):
+    """The row below the lowest one that pipes cross (None where none do), from what moves (T, h, w): a row
+    where something moves in part of the width; of those, where some move in runs of about a pipe's width,
+    the lowest of these. A scrolling ground moves across the whole width, or (a real renderer's grass
+    stripes) in half of it, in short runs; a short video's pipes, in the background's median, only at
+    their edges."""
+    share = pipes.mean((0, 2))  # per row: how much of the width moves
+    rows = np.flatnonzero((share > 0.02) & (share < 0.6))
+    starts = (pipes[:, :, 1:] & ~pipes[:, :, :-1]).sum((0, 2)) + pipes[:, :, 0].sum(0)
+    run = pipes.sum((0, 2)) / np.maximum(starts, 1)  # per row: the mean length of a moving run, px
+    wide = rows[run[rows] > 0.5 * PIPE_W * pipes.shape[2] / WIDTH]
+    return (wide if len(wide) else rows).max() + 1 if len(rows) else None
 
 
 def _cover(start, length):

@@ -347,8 +347,7 @@ def expert_data(args, cache):
         key = videos_key(args)
         path = runs.cached(cache / f"expert_videos_{key}.npz", lambda: expert_videos(args))
         videos = common.load_videos(path)
-        with np.load(path, allow_pickle=False) as data:
-            report = json.loads(str(data["report"]))
+        report = json.loads(str(common.read_npz(path, ("report",))["report"]))
     demos = [np.stack([common.gray_resize(f, OBS_SIZE) for f in v[::args.demo_skip]]) for v in videos]
     if sum(max(len(d) - 1, 0) for d in demos) < 1:
         raise common.DemoError(
@@ -814,7 +813,7 @@ def prepare_reward(args, cache, exp_dir):
     reference = train_reference(args, cache, demos) if "contrast" in args.rewards else None  # ours
     names = [path.name, reference.name if reference else ""]
     analysis = exp_dir / "reward_analysis.json"
-    results = json.loads(analysis.read_text()) if analysis.exists() else {}
+    results = common.read_if_whole(common.read_json, analysis, {})
     if results.get("models") != names or args.job.plot_reward:
         device = runs.pick_device(args.job.device)
         model = load_model(path).to(device)
@@ -857,7 +856,7 @@ def main(args):
     finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
-    videos = json.loads((exp_dir / "videos.json").read_text()) if (exp_dir / "videos.json").exists() else []
+    videos = common.read_if_whole(common.read_json, exp_dir / "videos.json", [])
     levels = {"expert videos (mean x)": float(np.mean([v["x"] for v in videos]))} if videos else {}
     text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, levels, "x position reached",
@@ -895,7 +894,8 @@ def train_theta0(args, cache, n_transitions):
     key = runs.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
                            args.demo_skip)
     path = runs.cached(cache / f"random_frames_{key}.npz", lambda: random_play(args, n_transitions))
-    frames, lengths = common.read_npz(path, "frames")  # each array decompressed once
+    saved = common.read_npz(path, ("frames", "lengths"))  # each array decompressed once
+    frames, lengths = saved["frames"], saved["lengths"]
     episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
     return train_theta(args, episodes, "contrast theta_0")
 

@@ -7,7 +7,6 @@ folder's figure from its metrics.csv files:
 """
 
 import argparse
-import csv
 import json
 import math
 from collections import Counter
@@ -19,10 +18,9 @@ import common
 
 
 def read_metrics(path):
-    """{column: values} of a metrics.csv."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+    """{column: values} of a metrics.csv (common.read_csv; metrics_problem says whether it can be used)."""
+    header, *rows = common.read_csv(path) or [[]]
+    return {k: np.array([float(r[i]) for r in rows]) for i, k in enumerate(header)} if rows else {}
 
 
 def whole_row(row, header):
@@ -38,10 +36,9 @@ def metrics_problem(path, config):
     numbers under one header, has no row, or does not end at the run's last evaluation, step
     total_timesteps of its config (behaviour cloning's one row: step 0)."""
     try:
-        with open(path, newline="") as fh:
-            header, *rows = list(csv.reader(fh)) or [[]]
-    except (OSError, UnicodeDecodeError, csv.Error) as err:
-        return f"cannot be read ({type(err).__name__})"
+        header, *rows = common.read_csv(path) or [[]]
+    except (OSError, common.DamagedFile) as err:
+        return f"cannot be read ({err})"
     if header[:2] != ["step", "score"]:
         return "has no header of step and score"
     if not rows:
@@ -72,13 +69,12 @@ def gather_runs(exp_dir, names, wanted=None, column="score"):
         curves = []
         for path in sorted(Path(exp_dir, name).glob("seed*/metrics.csv")):
             try:
-                config = json.loads(path.with_name("config.json").read_text())
-            except (OSError, ValueError) as err:  # UnicodeDecodeError is a ValueError
+                config = common.read_json(path.with_name("config.json"))
+            except (OSError, common.DamagedFile) as err:
                 if wanted is None and not path.with_name("config.json").exists():
                     config = {}
                 else:
-                    print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out (the "
-                          "same command without --plot-only runs it again)")
+                    print(f"{err}: left out (the same command without --plot-only runs it again)")
                     continue
             differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
             problem = metrics_problem(path, config)

@@ -284,8 +284,7 @@ def expert_data(args, cache):
     """Generated (or --demos) expert states, the actions where there are any, the data's key and its file."""
     if args.demos:
         states = common.load_demos(args.demos, "states", dim=7)  # raises first on a file it cannot read
-        with np.load(args.demos, allow_pickle=False) as data:
-            has_actions = "actions" in data.files
+        has_actions = "actions" in common.npz_names(args.demos)
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
         return states, actions, "file-" + runs.file_hash(args.demos), args.demos
     key = runs.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)

@@ -24,7 +24,6 @@ import shutil
 import signal
 import sys
 import time
-import warnings
 import zipfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -258,15 +257,6 @@ def _content_hash(path, size, mtime_ns):
         return hashlib.file_digest(fh, "sha256").hexdigest()[:12]
 
 
-def _check_zip(path):
-    """Raise ValueError unless every member of a zip archive (torch's .pt files are) reads with its checksum:
-    torch.load reads a weight whose bytes changed as it is."""
-    with zipfile.ZipFile(path) as archive:
-        bad = archive.testzip()
-    if bad is not None:
-        raise ValueError(f"{Path(path).name}: {bad} fails its checksum")
-
-
 def _numeric_npy(archive, name):
     """Whether a zip member is a .npy array of numbers, from its header (an object array is a pickle)."""
     npy = np.lib.format
@@ -284,10 +274,7 @@ def _readable(path):
         if path.suffix == ".npz":
             with zipfile.ZipFile(path) as archive:
                 return archive.testzip() is None and all(_numeric_npy(archive, n) for n in archive.namelist())
-        _check_zip(path)
-        with warnings.catch_warnings():  # garbage read as a pickle makes torch warn about its protocol
-            warnings.simplefilter("ignore")
-            saved = common.load_torch(path)
+        saved = common.read_pt(path)
         return isinstance(saved, dict) and {"init", "state"} <= saved.keys()
     except Exception:  # cut short, garbage, another format: torch and numpy raise many kinds
         return False
@@ -388,9 +375,9 @@ def experiment_dir(args, script):
     the same name with the other's settings and overwritten its reward analysis: one line, exit 1."""
     exp_dir = Path(args.job.run_dir) / args.exp_name
     owner = exp_dir / "script.txt"
-    there = owner.read_bytes().decode(errors="replace") if owner.is_file() else None
-    if there is not None and not (there.endswith(".py") and there.isprintable() and len(there) < 100):
-        print(f"{owner}: damaged (it names no script), written anew for {script}")
+    there = common.read_if_whole(common.read_text, owner, "") if owner.is_file() else None
+    if there is not None and there not in [p.name for p in Path(__file__).parent.glob("*.py")]:
+        print(f"{owner}: damaged (it names no script of this folder), written anew for {script}")
         there = None
     if there is not None and there != script:
         raise SystemExit(f"error: {exp_dir} holds the runs of {there}: give {script} another "
@@ -445,7 +432,8 @@ def plan_runs(exp_dir, args, run_inputs):
             config = dict(settings(args), reward=name, seed=seed, model=run.inputs(),
                           calibration=run.constants())
             cfg = json.dumps(config, indent=1)
-            finished = (out / "metrics.csv").exists() and _read_json(out / "config.json") == json.loads(cfg)
+            done = common.read_if_whole(common.read_json, out / "config.json")
+            finished = (out / "metrics.csv").exists() and done == json.loads(cfg)
             problem = plots.metrics_problem(out / "metrics.csv", config) if finished else None
             if problem:
                 print(f"{name} seed {seed}: its metrics.csv {problem}: run again")
@@ -472,28 +460,14 @@ def _write_rows(path, rows):
         csv.writer(fh).writerows(rows)
 
 
-def _read_json(path):
-    """What a json file holds, or None where there is none or it does not read (damaged)."""
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _config_text(out):
-    path = Path(out) / "config.partial.json"
-    return path.read_text() if path.exists() else ""
+    """The run's config.partial.json, as plan_runs wrote it ("" where it is missing or damaged)."""
+    return common.read_if_whole(common.read_text, Path(out) / "config.partial.json", "")
 
 
 def _csv_rows(path):
-    """The rows of a csv file: [] where there is none, [["damaged"]] where it does not read as text."""
-    try:
-        with open(path, newline="") as fh:
-            return list(csv.reader(fh))
-    except FileNotFoundError:
-        return []
-    except (UnicodeDecodeError, csv.Error):
-        return [["damaged"]]
+    """The rows of a csv file: [] where there is none, [["damaged"]] where it does not read."""
+    return common.read_if_whole(common.read_csv, path, [["damaged"]]) if Path(path).exists() else []
 
 
 def _metrics_rows(out):
@@ -540,7 +514,7 @@ class MetricsLog:
         purge = None if resume_step is None else int(resume_step) + 1
         self.board = SummaryWriter(str(events), flush_secs=10, purge_step=purge)
         if resume_step is None:
-            config = json.loads(_config_text(run_dir) or "{}")
+            config = common.read_if_whole(common.read_json, self.dir / "config.partial.json", {})
             table = "\n".join(f"|{k}|{v}|" for k, v in config.items())
             self.board.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
 
@@ -611,8 +585,9 @@ def save_checkpoint(out, step, modules, rngs, replay=None, **values):
     torch's RNG, the new slots of `replay` (a buffer whose numpy arrays have one row per slot and
     that counts its slot writes in `writes`), and `values` (numbers, tensors, dicts of them)."""
     out = Path(out)
-    state = {"config": _config_text(out), "step": step, "rows": len(_metrics_rows(out)[1:]), "values": values,
-             "torch_rng": torch.get_rng_state(),
+    rows = _metrics_rows(out)
+    state = {"config": _config_text(out), "step": step, "rows": len(rows[1:]), "rows_hash": config_hash(rows),
+             "values": values, "torch_rng": torch.get_rng_state(),
              "modules": {k: m.state_dict() for k, m in modules.items()},
              "rngs": {k: rng_state(g) for k, g in rngs.items()}}
     if replay is not None:
@@ -644,10 +619,8 @@ def _run_id(out):
 
 def _read_replay(path, replay):
     """(slots, {array name: rows}) of one replay file, checked against the run and the memory it goes into."""
-    with np.load(path, allow_pickle=False) as data:
-        slots = data["slots"]
-        run_id = data["run_id"] if "run_id" in data.files else None
-        arrays = {k: data[k] for k in data.files if k not in ("slots", "run_id")}
+    arrays = common.read_npz(path)
+    slots, run_id = arrays.pop("slots"), arrays.pop("run_id", None)
     if run_id is None or not np.array_equal(run_id, _run_id(path.parent.parent)):
         raise ValueError(f"{path.name}: written by another run (other settings, seed or inputs)")
     if slots.ndim != 1 or len(slots) and not 0 <= slots.min() <= slots.max() < replay.size:
@@ -670,20 +643,21 @@ def load_checkpoint(out, modules, rngs, replay=None, columns=None):
     (step, values), or None (no usable checkpoint: its files are removed, the run starts anew, in a line)."""
     out = Path(out)
     try:
-        _check_zip(out / "checkpoint.pt")
-        state = common.load_torch(out / "checkpoint.pt")
+        state = common.read_pt(out / "checkpoint.pt")
     except FileNotFoundError:
         state = None
-    except Exception as err:  # written atomically, so only a foreign or damaged file gets here
-        print(f"{out}: checkpoint.pt cannot be read ({type(err).__name__}), the run starts anew")
+    except common.DamagedFile as err:  # written atomically, so only a foreign or damaged file gets here
+        print(f"{err}: the run starts anew")
         state = None
-    if state is None or state["config"] != _config_text(out):
+    if state is None:
         return remove_checkpoint(out)
+    if not isinstance(state, dict) or state.get("config") != _config_text(out):
+        return _starts_anew(out, "its checkpoint.pt is of other settings (or of another run)")
     header, *rows = _metrics_rows(out) or [[]]
     rows = rows[:state.get("rows", 0)]
     if columns is not None and header != list(columns):
         return _starts_anew(out, "its metrics.partial.csv has another header than the run writes")
-    if len(rows) < state.get("rows", 0) or not all(plots.whole_row(r, header) for r in rows):
+    if config_hash([header, *rows]) != state.get("rows_hash"):  # a row lost, cut or changed since
         return _starts_anew(out, "its metrics.partial.csv lost rows of its checkpoint or holds a damaged one")
     if replay is not None:
         writes = state["replay"]["writes"]
@@ -698,8 +672,8 @@ def load_checkpoint(out, modules, rngs, replay=None, columns=None):
                     np.array_equal(slots, want) for (slots, _), want in zip(saved, chain)):
                 raise ValueError(f"replay/ holds {len(files)} files, not the slots of {writes} writes: "
                                  "one is missing")
-        except Exception as err:  # a damaged file raises many kinds (zipfile, zlib, numpy): never a traceback
-            return _starts_anew(out, f"its replay memory cannot be read ({type(err).__name__}: {err})")
+        except (ValueError, KeyError) as err:  # common.DamagedFile, or a file that does not fit the run
+            return _starts_anew(out, f"its replay memory cannot be read ({err})")
     for k, m in modules.items():
         m.load_state_dict(state["modules"][k])
     for k, g in rngs.items():

@@ -12,7 +12,6 @@ same runs give the same bytes.
 """
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
@@ -47,8 +46,8 @@ def levels(summary, expert):
     """(doing nothing, the expert's level) from a figure's summary.md: its state-only table's "from doing
     nothing (x)" and its reference levels; one line (exit 1) where the file does not hold them."""
     try:
-        text = summary.read_text()
-    except (OSError, ValueError) as err:  # missing, a folder, or bytes that are not text
+        text = common.read_text(summary)
+    except (OSError, common.DamagedFile) as err:  # missing, a folder, or bytes that are not text
         raise SystemExit(f"error: {summary} does not read ({type(err).__name__}): the script's command "
                          "without --plot-only writes it again") from None
     nothing = re.search(r"from doing nothing \((-?[\d.]+)\)", text)
@@ -69,9 +68,10 @@ def final_scores(exp_dir, curve, seeds):
         path = Path(exp_dir) / curve / f"seed{seed}" / "metrics.csv"
         if not path.exists():
             continue
+        config_file = path.with_name("config.json")
         try:  # without one (a made-up run), its steps are not checked
-            config = json.loads(path.with_name("config.json").read_text()) if path.with_name("config.json").exists() else {}
-        except (OSError, ValueError) as err:
+            config = common.read_json(config_file) if config_file.exists() else {}
+        except (OSError, common.DamagedFile) as err:
             print(f"{path.parent}: its config.json does not read ({type(err).__name__}), left out")
             continue
         problem = plots.metrics_problem(path, config)

@@ -60,20 +60,27 @@ def redraw_command(name):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", FIGURES)
-def test_a_docs_figure_is_redrawn_from_its_runs_without_training(tmp_path, name):
+def test_a_docs_figure_is_redrawn_from_its_runs_without_training(tmp_path, capsys, name):
     """docs/runs/<experiment>/ holds each run's metrics.csv and config.json: --plot-only gives the summary
-    the docs show, to the byte, and trains nothing."""
+    the docs show, to the byte, and trains nothing (the script's main, in this process: no interpreter to
+    start and import torch again)."""
+    import importlib
     import shutil
-    import subprocess
-    import sys
 
+    from conftest import HAVE_GAME
+
+    script, *argv = redraw_command(name)
+    if script == "mario.py" and not HAVE_GAME:
+        pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
+    import runs
+
+    module = importlib.import_module(script.removesuffix(".py"))
     shutil.copytree(ROOT / "docs" / "runs" / name, tmp_path / name)
-    out = subprocess.run([sys.executable, *redraw_command(name), "--plot-only", "--run-dir", str(tmp_path)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
+    module.main(runs.cli(module.Args, module.PRESETS, module.__doc__,
+                         argv=[*argv, "--plot-only", "--run-dir", str(tmp_path)]))
     made = (tmp_path / name / "summary.md").read_text()
     assert made == (ROOT / "docs" / "runs" / name / "summary.md").read_text()
-    assert "trained on" not in out.stdout and not (tmp_path / "cache").exists()
+    assert "trained on" not in capsys.readouterr().out and not (tmp_path / "cache").exists()
 
 
 SUMMARIES = sorted((ROOT / "docs").glob("runs/*/summary.md")) + sorted((ROOT / "docs").glob("*summary*.md"))

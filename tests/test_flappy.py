@@ -283,6 +283,32 @@ def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_p
         flappy.expert_data(args, tmp_path)
 
 
+def test_videos_at_another_frame_rate_are_refused_by_their_pipes_speed():
+    """Round four: the game's own videos with every other frame kept pass the bird's checks (it moves at most
+    twice as far a frame), but their pipes move 8 px a frame where the game moves them 4: one line."""
+    frames, lengths, _, _ = flappy.generate_demos(replace(flappy.Args(), episode_len=120, n_demos=1))
+    video = frames[0, :lengths[0]]
+    assert flappy.pipe_speed(video) == flappy.PIPE_SPEED
+    flappy.process_videos([video])
+    with pytest.raises(common.DemoError, match="video 0: its pipes move 8 px a frame, the game's 4"):
+        flappy.process_videos([video[::2]])
+
+
+def test_the_ground_line_of_a_renderer_with_scrolling_grass_stripes_is_where_the_pipes_end():
+    """Round four: a real renderer's ground (flappy-bird-gymnasium's) has grass stripes that move in half
+    the width, in short runs: they are not taken for pipes, and the ground line is where the pipes end."""
+    T, h, w = 40, 128, 144
+    pipe_w = flappy.PIPE_W * w // flappy.WIDTH
+    moving = np.zeros((T, h, w), bool)
+    for t in range(T):
+        x = (100 - 2 * t) % w  # a pipe pair moving left, its gap at rows 40-70
+        moving[t, :40, x:x + pipe_w] = moving[t, 70:100, x:x + pipe_w] = True
+        stripes = (np.arange(w) + 2 * t) % 12 < 6  # the grass: 6 px of every 12, scrolling with the pipes
+        moving[t, 100:110, stripes] = True
+    assert flappy.ground_row(moving) == 100
+    assert flappy.ground_row(np.zeros_like(moving)) is None
+
+
 def run_cli(*argv, cwd):
     return subprocess.run(
         [sys.executable, "flappy.py", *argv], cwd=cwd, capture_output=True, text=True, timeout=600

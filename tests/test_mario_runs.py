@@ -130,7 +130,7 @@ def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_e
     interrupt_after_rows(argv, repo_root, partial, 3)
     assert not (partial.parent / "metrics.csv").exists()
     first = partial.read_text().splitlines()
-    checkpoint = common.load_torch(partial.parent / "checkpoint.pt")
+    checkpoint = common.read_pt(partial.parent / "checkpoint.pt")
     assert checkpoint["step"] >= 40 and checkpoint["values"]["counter"] >= checkpoint["step"]
     assert set(checkpoint["modules"]) == {"model", "d"} and float(checkpoint["values"]["adam"]["d"][0]["step"]) > 0
     out = interrupt_after_rows(argv, repo_root, partial, len(first))

@@ -62,7 +62,9 @@ def test_a_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_p
     env = {**__import__("os").environ, **as_on_windows(tmp_path)}
     argv = [sys.executable, f"{script}.py", "--preset", "smoke", "--workers", "2", "--run-dir", str(tmp_path)]
     # a pool of runs, or A3C's processes, spawned; the internal model
-    argv += ["--rewards", "position", "proposed"] if script == "mario" else ["--rewards", "dense", "proposed"]
+    argv += ["--rewards", "dense", "proposed"] if script == "reacher" else [
+        "--rewards", "position", "proposed", "--n-videos", "2", "--search-budget", "100", "--model-filters", "4",
+        "--model-epochs", "1", "--episode-len", "60", "--rollout-len", "10"]  # Mario's smoke, smaller
     out = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     exp = tmp_path / f"{script}_smoke"

@@ -3,6 +3,7 @@ workers, interrupted (a file of its own so that pytest-xdist can give these slow
 to different cores)."""
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -118,7 +119,7 @@ def test_a_replay_file_changed_at_any_byte_is_read_whole_or_refused_in_one_line(
         said = capsys.readouterr().out
         assert (resumed is None and "its replay memory cannot be read" in said) or "resumed from step" in said
         if resumed is None:
-            kinds.add(said.split("(")[1].split(":")[0])
+            kinds.add(re.search(r"as npz \((\w+)", said).group(1))
         shutil.rmtree(copy)
     assert {"BadZipFile", "error"} <= kinds, kinds  # zipfile's and zlib's
     stopped = runs.Run("dense", 3, str(tmp_path / "stopped"))

@@ -128,7 +128,8 @@ def test_plot_only_names_a_broken_config_json_and_leaves_the_run_out(tmp_path, c
     finished_run(tmp_path / "dense" / "seed1", [300], [0.5])
     (tmp_path / "dense" / "seed1" / "config.json").write_text("{broken")
     assert plots.gather_runs(tmp_path, ["dense"], {"total_timesteps": 300}) == {}
-    assert "its config.json does not read (JSONDecodeError), left out" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "config.json: damaged, it does not read as json (JSONDecodeError" in said and "left out" in said
 
 
 @pytest.mark.slow
@@ -164,7 +165,8 @@ def test_a_checkpoint_with_one_changed_byte_is_named_and_the_run_starts_anew(tmp
     runs.save_checkpoint(tmp_path, 100, {"net": net}, {})
     change_a_weight_byte(tmp_path / "checkpoint.pt")
     assert runs.load_checkpoint(tmp_path, {"net": net}, {}) is None
-    assert "checkpoint.pt cannot be read (ValueError), the run starts anew" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "checkpoint.pt: damaged, it does not read as a torch file" in said and "the run starts anew" in said
 
 
 def test_a_model_file_of_another_version_is_named_with_what_to_do(tmp_path):
