@@ -5,7 +5,6 @@ metrics.csv of a run never stopped, or the file is written anew."""
 
 import shutil
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 

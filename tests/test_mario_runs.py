@@ -105,25 +105,10 @@ def interrupt_after_rows(argv, cwd, partial, rows):
 
 
 @needs_game
-def test_a_stopped_run_whose_metrics_header_was_changed_starts_anew_in_one_line(repo_root, tiny_dir):
-    """Round four: Mario's resume checks the header of its metrics.partial.csv, as the other scripts' do (it
-    resumed from the checkpoint, and its metrics.csv would have held the later rows only)."""
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "header", "--rewards",
-            "position", "--total-timesteps", "1000000", "--eval-every", "20"]
-    partial = tiny_dir / "header" / "position" / "seed1" / "metrics.partial.csv"
-    interrupt_after_rows(argv, repo_root, partial, 2)
-    assert (partial.parent / "checkpoint.pt").exists()
-    lines = partial.read_text().splitlines()
-    partial.write_text(partial.read_text().replace("score", "SCORE", 1))
-    out = interrupt_after_rows(argv, repo_root, partial, len(lines))
-    assert "has another header than the run writes, the run starts anew" in out and "resumed from" not in out
-    assert partial.read_text().splitlines()[0] == lines[0] and partial.read_text().splitlines()[1].startswith("0,")
-
-
-@needs_game
 def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_evaluation(repo_root,
                                                                                         tiny_dir):
-    """A GAIfO run: its checkpoint holds GAIfO's shared D and D's Adam beside the policy's."""
+    """A GAIfO run: its checkpoint holds GAIfO's shared D and D's Adam beside the policy's. Stopped again,
+    its metrics.partial.csv's header changed: the next command starts it anew, in one line."""
     argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
             "--rewards", "gaifo", "--total-timesteps", "1000000", "--eval-every", "20"]
     partial = tiny_dir / "stopped" / "gaifo" / "seed1" / "metrics.partial.csv"
@@ -140,6 +125,14 @@ def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_e
     kept = [r for r in first if r[0].isdigit() and int(r.split(",")[0]) <= checkpoint["step"]]
     assert partial.read_text().splitlines()[1:len(kept) + 1] == kept  # the rows up to the checkpoint stay
     assert rows["snapshot_step"][len(kept)] >= checkpoint["values"]["counter"]  # the shared model went on
+    # round four: Mario's resume checks the header of its metrics.partial.csv, as the other scripts' do (it
+    # resumed from the checkpoint, and its metrics.csv would have held the later rows only)
+    assert (partial.parent / "checkpoint.pt").exists()
+    lines = partial.read_text().splitlines()
+    partial.write_text(partial.read_text().replace("score", "SCORE", 1))
+    out = interrupt_after_rows(argv, repo_root, partial, len(lines))
+    assert "has another header than the run writes, the run starts anew" in out and "resumed from" not in out
+    assert partial.read_text().splitlines()[0] == lines[0] and partial.read_text().splitlines()[1].startswith("0,")
 
 
 @needs_game
