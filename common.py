@@ -251,8 +251,8 @@ def _reader(kind):
                 raise
             except Exception as err:
                 why = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
-                if "allow_pickle" in why:
-                    why = "it holds Python objects (an object array is a pickle: never read); save numeric arrays"
+                if "Object arrays" in why:  # an object array is a pickle: never read
+                    raise DamagedFile(f"{path}: holds Python objects; save numeric arrays") from None
                 raise DamagedFile(f"{path}: damaged, it does not read as {kind} ({type(err).__name__}: "
                                   f"{why})") from None
         return reader

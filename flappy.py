@@ -406,9 +406,9 @@ def process_videos(episodes, actions=None, source="demos"):
         speed = pipe_speed(video)
         if speed is not None and not 0.6 <= speed / PIPE_SPEED <= 1.5:
             raise common.DemoError(
-                f"{source}: video {k}: its pipes move {speed:.0f} px a frame, the game's {PIPE_SPEED}: a video "
-                "of another frame rate (every other frame kept?) would teach theta' other speeds; give one "
-                "frame a game step")
+                f"{source}: video {k}: its pipes move {speed:.0f} px a frame, the game's {PIPE_SPEED}: a "
+                "video of another frame rate (every other frame kept?) would teach theta' other speeds; "
+                "give one frame a game step")
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         moving = (np.diff(y) != 0).mean()  # a bird in flight moves in nearly every frame (95 % here)
