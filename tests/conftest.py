@@ -100,6 +100,34 @@ def smoke_run(repo_root, tmp_path):
 
 
 @pytest.fixture
+def command(capsys):
+    """command(module, *argv): `python <script>.py argv` run in this process, by the two lines of the
+    script's entry point: (its exit status, what it wrote to stderr). No interpreter to start and import
+    torch again (the quick smoke tests run each script's own entry point)."""
+    import signal
+
+    import runs
+
+    def run(module, *argv):
+        handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        code = 0
+        try:
+            args = runs.cli(module.Args, module.PRESETS, module.__doc__, argv=[str(a) for a in argv])
+            with runs.one_line_errors(args):
+                module.main(args)
+        except SystemExit as exit_:  # SystemExit("error: ..."): Python prints it and exits with 1
+            code = exit_.code if isinstance(exit_.code, int) or exit_.code is None else 1
+            if not isinstance(exit_.code, int) and exit_.code is not None:
+                print(exit_.code, file=sys.stderr)
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+        return code or 0, capsys.readouterr().err
+
+    return run
+
+
+@pytest.fixture
 def assert_resumes_identically(monkeypatch, capsys):
     """check(train_run, args, reward, tmp_path): a run stopped as a kill would at the worst moment (its
     second checkpoint's replay file written, not yet the checkpoint), given again, resumes from its first

@@ -295,23 +295,22 @@ def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_an_episode_of_one_step_is_refused_before_any_work(script, repo_root, tmp_path):
+def test_an_episode_of_one_step_is_refused_before_any_work(script, command, tmp_path):
     """Round four: refused at parse time in every script, not after demos of one step were made and cached."""
     module = __import__(script)
     with pytest.raises(ValueError, match="--episode-len must be at least 2"):
         module.Args(episode_len=1)
-    if script == "reacher":  # the one line of the command line, and nothing made
-        out = subprocess.run([sys.executable, "reacher.py", "--preset", "smoke", "--episode-len", "1", "--run-dir",
-                              str(tmp_path)], cwd=repo_root, capture_output=True, text=True, timeout=120)
-        assert out.returncode == 2 and "--episode-len must be at least 2" in out.stderr
-        assert list(tmp_path.iterdir()) == []
+    code, err = command(module, "--preset", "smoke", "--episode-len", "1", "--run-dir", tmp_path)
+    assert code == 2 and "--episode-len must be at least 2" in err  # the one line of the command line
+    assert list(tmp_path.iterdir()) == []  # and nothing made
 
 
-def test_an_unknown_preset_is_refused_in_one_line(repo_root, tmp_path):
-    out = subprocess.run([sys.executable, "reacher.py", "--preset", "huge", "--run-dir", str(tmp_path)],
-                         cwd=repo_root, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2 and "Traceback" not in out.stderr
-    assert out.stderr.strip() == "error: --preset huge: choose one of smoke, lab, default, paper"
+def test_an_unknown_preset_is_refused_in_one_line(command, tmp_path):
+    import reacher
+
+    code, err = command(reacher, "--preset", "huge", "--run-dir", tmp_path)
+    assert code == 2 and "Traceback" not in err
+    assert err.strip() == "error: --preset huge: choose one of smoke, lab, default, paper"
     assert not any(tmp_path.iterdir())
 
 

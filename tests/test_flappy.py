@@ -315,13 +315,12 @@ def run_cli(*argv, cwd):
     )
 
 
-@pytest.mark.slow
-def test_cli_rejects_bad_values(repo_root, tmp_path):
+def test_cli_rejects_bad_values(command, tmp_path):
     for argv, message in ((["--rewards", "game", "nope"], "'nope'"), (["--sigma", "0"], "--sigma"),
                           (["--train-frequency", "0"], "at least 1"),
                           (["--demos", "missing.npz"], "no such file")):
-        out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
-        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+        code, err = command(flappy, *argv, "--run-dir", tmp_path)
+        assert code == 2 and message in err and "Traceback" not in err
 
 
 def test_a_gif_video_is_read_or_refused_with_what_it_needs(tmp_path):

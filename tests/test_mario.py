@@ -113,12 +113,10 @@ def test_curves_that_read_no_internal_model_train_none_and_analyse_nothing(tmp_p
         mario.prepare_reward(replace(args, rewards=("position", "proposed")), tmp_path / "cache", tmp_path)
 
 
-@pytest.mark.slow
-def test_cli_rejects_bad_values(repo_root, tmp_path):
+def test_cli_rejects_bad_values(command, tmp_path):
     for argv, message in ((["--rewards", "nope"], "'nope'"), (["--demo-skip", "0"], "at least 1")):
-        out = subprocess.run([sys.executable, "mario.py", *argv, "--run-dir", str(tmp_path)], cwd=repo_root,
-                             capture_output=True, text=True, timeout=120)
-        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+        code, err = command(mario, *argv, "--run-dir", tmp_path)
+        assert code == 2 and message in err and "Traceback" not in err
 
 
 def test_the_3d_cnn_predicts_a_frame_and_the_rewards_follow_the_paper():

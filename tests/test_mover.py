@@ -150,26 +150,13 @@ def test_position_model_reward_ranks_expert_above_random(tmp_path):
     assert (r_expert[:, None] > r_random[None, :]).mean() > 0.75
 
 
-@pytest.mark.slow
-def test_cli_bad_values_and_demo_file(repo_root, tmp_path):
-    out = subprocess.run(
-        [sys.executable, "mover.py", "--rewards", "sparse"],
-        cwd=repo_root,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 2 and "'sparse'" in out.stderr
+def test_cli_bad_values_and_demo_file(command, tmp_path):
+    code, err = command(mover, "--rewards", "sparse")
+    assert code == 2 and "'sparse'" in err
     bad = tmp_path / "bad.npz"
     np.savez(bad, states=np.zeros((2, 5, 7)))
-    out = subprocess.run(
-        [sys.executable, "mover.py", "--demos", str(bad), "--run-dir", str(tmp_path)],
-        cwd=repo_root,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 1 and "needs 12" in out.stderr and "Traceback" not in out.stderr
+    code, err = command(mover, "--demos", bad, "--run-dir", tmp_path)
+    assert code == 1 and "needs 12" in err and "Traceback" not in err
 
 
 @pytest.mark.slow

@@ -141,12 +141,11 @@ def run_cli(*argv, cwd):
                           timeout=600)
 
 
-@pytest.mark.slow
-def test_cli_rejects_bad_values(repo_root, tmp_path):
+def test_cli_rejects_bad_values(command, tmp_path):
     for argv, message in ((["--rewards", "dense", "nope"], "'nope'"), (["--seeds", "x"], "--seeds"),
                           (["--total-timesteps", "0"], "at least 1"), (["--device", "tpu"], "--device")):
-        out = run_cli(*argv, "--run-dir", str(tmp_path), cwd=repo_root)
-        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+        code, err = command(reacher, *argv, "--run-dir", tmp_path)
+        assert code == 2 and message in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -198,12 +197,12 @@ def test_a_replay_memory_larger_than_memory_gives_one_line(repo_root, tmp_path):
     assert out.stderr.strip().splitlines()[-1].startswith("error: out of memory")
 
 
-def test_cli_bad_demo_file_gives_one_line(repo_root, tmp_path):
+def test_cli_bad_demo_file_gives_one_line(command, tmp_path):
     bad = tmp_path / "bad.npz"
     np.savez(bad, states=np.zeros((2, 5, 3)))
-    out = run_cli("--demos", str(bad), "--rewards", "proposed", "--run-dir", str(tmp_path), cwd=repo_root)
-    assert out.returncode == 1 and "Traceback" not in out.stderr
-    assert out.stderr.strip().splitlines()[-1].startswith("error:") and "needs 7" in out.stderr
+    code, err = command(reacher, "--demos", bad, "--rewards", "proposed", "--run-dir", tmp_path)
+    assert code == 1 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("error:") and "needs 7" in err
 
 
 def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_path):

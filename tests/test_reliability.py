@@ -2,6 +2,7 @@
 test did what its name says fails before the fix (a row gone, a traceback, a file used as it was)."""
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -45,17 +46,27 @@ def test_metrics_partial_deleted_mid_run_stops_the_run_and_the_next_one_loses_no
     assert (Path(run.out) / "metrics.csv").read_bytes() == (Path(whole.out) / "metrics.csv").read_bytes()
 
 
+@pytest.fixture(scope="module")
+def whole_and_stopped(tmp_path_factory):
+    """A run never stopped, and the same run stopped as a kill would, right after its first checkpoint."""
+    tmp = tmp_path_factory.mktemp("stopped")
+    whole = runs.Run("dense", 3, str(tmp / "whole"))
+    reacher.train_run(ARGS, whole)
+    stopped = runs.Run("dense", 3, str(tmp / "stopped"))
+    with pytest.MonkeyPatch.context() as patch:
+        stop_at_first_checkpoint(patch)
+        with pytest.raises(KeyboardInterrupt):
+            reacher.train_run(ARGS, stopped)
+    return whole, stopped
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("damage", ["header changed", "emptied", "random bytes", "timing: random bytes"])
 def test_a_changed_or_emptied_metrics_partial_makes_the_resumed_run_start_anew_in_one_line(
-        tmp_path, monkeypatch, capsys, damage):
-    whole = runs.Run("dense", 3, str(tmp_path / "whole"))
-    reacher.train_run(ARGS, whole)
+        whole_and_stopped, tmp_path, capsys, damage):
+    whole, stopped = whole_and_stopped
+    shutil.copytree(stopped.out, tmp_path / "stopped")  # each damage to a copy of the one stopped run
     run = runs.Run("dense", 3, str(tmp_path / "stopped"))
-    saved = stop_at_first_checkpoint(monkeypatch)
-    with pytest.raises(KeyboardInterrupt):
-        reacher.train_run(ARGS, run)
-    monkeypatch.setattr(common, "save_torch", saved)
     rows = Path(run.out) / ("timing.partial.csv" if damage.startswith("timing") else "metrics.partial.csv")
     if damage.endswith("random bytes"):  # round four: a UnicodeDecodeError on every rerun before
         rows.write_bytes(bytes(range(128, 256)) * 8)
