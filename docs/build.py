@@ -1,0 +1,160 @@
+"""The docs build: each page a student reads is made from its source in docs/source/, with every measured
+number filled in from the run files (docs/runs/, docs/overview.md, the summaries and reward analyses), so
+that no number is typed by hand and none can drift from its files.
+
+    python docs/build.py            # writes the pages
+    python docs/build.py --check    # exit 1 (and the pages' names) where a page is not what the build makes
+
+A source is Markdown with placeholders, `{{ score("reacher", "proposed", 3) }}`: a Python expression over
+the functions below, which read the run files. tests/test_docs_build.py rebuilds every page and fails on any
+difference, and fails on a measured number typed into a source's sentences (typed_numbers).
+"""
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import plots  # noqa: E402
+
+SOURCES = ROOT / "docs" / "source"
+PAGES = {"README.md": ROOT / "README.md"}  # source name -> the page it makes
+PLACEHOLDER = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
+
+
+class Data:
+    """The run files a page's numbers come from: docs/runs/ and the other files under docs/ (another
+    folder in tests: a changed run file must change the page)."""
+
+    def __init__(self, docs=ROOT / "docs", benchmarks=ROOT / "benchmarks"):
+        self.docs = Path(docs)
+        self.benchmarks = Path(benchmarks)
+
+    def suite(self, name):
+        """A test suite's wall time as benchmarks/time_suites.py measured it: '51 s', '12 min 44 s'."""
+        seconds = round(json.loads((self.benchmarks / "suites.json").read_text())[name]["seconds"])
+        return f"{seconds} s" if seconds < 60 else f"{seconds // 60} min {seconds % 60} s"
+
+    def iqm(self, method):
+        """A method's across-task IQM, from docs/overview.md (docs/overview.py writes it)."""
+        return self.cell("overview.md", method, "IQM", 3)
+
+    def poi(self, method):
+        """The probability that a run of the method beats one of the paper's reward (docs/overview.md)."""
+        return self.cell("overview.md", method, "P(method", 2)
+
+    def finals(self, exp, curve):
+        """The final score of each seed of a curve, from its metrics.csv files (as the figure reads them)."""
+        finished = plots.gather_runs(self.docs / "runs" / exp, [curve])
+        if curve not in finished:
+            raise ValueError(f"docs/runs/{exp}/{curve}: no finished run")
+        return finished[curve][1][:, -1]
+
+    def score(self, exp, curve, digits):
+        """'mean ± 95 % interval' of a curve's final scores across seeds, at `digits` decimals."""
+        mean, ci = plots.mean_ci(self.finals(exp, curve))
+        return f"{mean:.{digits}f} ± {ci:.{digits}f}"
+
+    def final(self, exp, curve, digits, seed=None):
+        """A curve's mean final score across seeds, or one seed's."""
+        value = self.finals(exp, curve).mean() if seed is None else self.at_step(exp, curve, None, seed)
+        return f"{value:.{digits}f}"
+
+    def at_step(self, exp, curve, step, seed=1):
+        """A seed's score at an evaluation step (None: its last)."""
+        metrics = plots.read_metrics(self.docs / "runs" / exp / curve / f"seed{seed}" / "metrics.csv")
+        return float(metrics["score"][-1 if step is None else list(metrics["step"]).index(step)])
+
+    def level(self, exp, name, digits):
+        """A reference level of a figure's summary.md ('- expert: 0.0000')."""
+        text = (self.docs / "runs" / exp / "summary.md").read_text()
+        return number(re.search(rf"^- {re.escape(name)}: (\S+)$", text, flags=re.M).group(1), digits)
+
+    def cell(self, path, row, column, digits=None, k=0):
+        """The cell of a Markdown table in docs/<path>: the row whose first cell starts with `row`, the
+        column whose header starts with `column`; with `digits`, its k-th number at that many decimals."""
+        lines = (self.docs / path).read_text().splitlines()
+        for i, line in enumerate(lines):
+            if not line.startswith("|") or i + 1 >= len(lines) or not lines[i + 1].startswith("|-"):
+                continue
+            header = cells(line)
+            columns = [j for j, name in enumerate(header) if name.startswith(column)]
+            for body in lines[i + 2:]:
+                if not body.startswith("|"):
+                    break
+                if columns and cells(body)[0].startswith(row):
+                    text = cells(body)[columns[0]]
+                    return text if digits is None else number(text, digits, k)
+        raise ValueError(f"docs/{path}: no table cell in row '{row}', column '{column}'")
+
+
+def cells(line):
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def number(text, digits, k=0):
+    """The k-th number of a text at `digits` decimals (a minus sign as the page prints it)."""
+    value = float(re.findall(r"[−-]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", text)[k].replace("−", "-"))
+    return f"{value:.{digits}f}".replace("-", "−") if value < 0 else f"{value:.{digits}f}"
+
+
+def build(source, data=None):
+    """The page a source makes: each placeholder replaced by its expression's value over `data`."""
+    data = data or Data()
+    names = {name: getattr(data, name) for name in ("score", "final", "at_step", "level", "cell", "suite", "iqm",
+                                                    "poi")}
+    names.update(number=number, np=np)
+
+    def fill(match):
+        return str(eval(match.group(1), {"__builtins__": {}}, names))  # our own sources, no user input
+
+    return PLACEHOLDER.sub(fill, source)
+
+
+# a number a sentence may hold as text: the paper's constants and the project's settings, not measurements
+CONSTANTS = {
+    "1806.01267": "the paper's arXiv number",
+    "3.11": "a Python version", "3.13": "a Python version", "2.13.0": "torch's version",
+    "0.1": "the Reacher's first link (the paper)", "0.11": "its second link",
+    "90 minutes": "the lab handout's length: its plan, not a measurement",
+}
+MEASURED = re.compile(r"(?<![\w.])(?:\d+\.\d+|\d+(?:\.\d+)? ?(?:%|min\b|minutes\b|s\b|h\b|hours\b))")
+
+
+def typed_numbers(source):
+    """The measured-looking numbers (decimals, percentages, times, intervals) typed into a source's
+    sentences: outside placeholders, code, links' targets and CONSTANTS. A test requires none."""
+    text = PLACEHOLDER.sub(" ", source)
+    text = re.sub(r"```.*?```", " ", text, flags=re.S)
+    text = re.sub(r"`[^`]*`", " ", text)
+    text = re.sub(r"\]\([^)]*\)", "]", text)
+    allowed = {"95 %", "90 %"}  # the intervals' and the goal's levels, constants of the analysis
+    return [m.group(0) for m in MEASURED.finditer(text)
+            if m.group(0) not in CONSTANTS and m.group(0) not in allowed]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="Make the student pages from docs/source/ and the run files.")
+    parser.add_argument("--check", action="store_true", help="write nothing; exit 1 where a page differs")
+    options = parser.parse_args(argv)
+    stale = []
+    for name, page in PAGES.items():
+        made = build((SOURCES / name).read_text())
+        if options.check:
+            if not page.exists() or page.read_text() != made:
+                stale.append(str(page.relative_to(ROOT)))
+        elif not page.exists() or page.read_text() != made:
+            page.write_text(made)
+            print(f"wrote {page.relative_to(ROOT)}")
+    if stale:
+        raise SystemExit(f"not what the docs build makes: {', '.join(stale)} (python docs/build.py writes them)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+"""The docs build (docs/build.py): each page made from its source in docs/source/ and the run files is the page
+committed, a changed run file changes the page, and a measured number typed by hand into a source is red."""
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+spec = importlib.util.spec_from_file_location("build", ROOT / "docs" / "build.py")
+build = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(build)
+
+
+@pytest.mark.parametrize("name", sorted(build.PAGES))
+def test_every_page_is_what_the_docs_build_makes_of_the_run_files(name):
+    made = build.build((build.SOURCES / name).read_text())
+    assert made == build.PAGES[name].read_text(), f"{name}: run `python docs/build.py`, then commit the page"
+
+
+@pytest.mark.parametrize("name", sorted(build.PAGES))
+def test_no_measured_number_is_typed_by_hand_into_a_source(name):
+    assert build.typed_numbers((build.SOURCES / name).read_text()) == []
+
+
+def test_a_number_typed_into_a_sentence_or_a_placeholder_written_out_is_red():
+    source = (build.SOURCES / "README.md").read_text()
+    assert build.typed_numbers(source + "\nThe proposed reward reached 0.123 in seed 2, in 3 min.\n") == [
+        "0.123", "3 min"]
+    placeholder = '{{ score("reacher", "gaifo", 3) }}'
+    assert placeholder in source
+    written_out = source.replace(placeholder, build.build(placeholder))  # "0.168 ± 0.111", typed
+    assert len(build.typed_numbers(written_out)) == 2
+
+
+def test_a_changed_run_file_changes_the_built_page(tmp_path):
+    """The README's Reacher row reads the runs' metrics.csv: seed 1's final distance of `proposed` changed
+    there, the built page quotes the new mean and interval, and differs from the committed one."""
+    docs = tmp_path / "docs"
+    shutil.copytree(ROOT / "docs", docs, ignore=shutil.ignore_patterns("*.png", "*.gif", "tensorboard"))
+    metrics = docs / "runs" / "reacher" / "proposed" / "seed1" / "metrics.csv"
+    *rows, last = metrics.read_text().splitlines()
+    step, score, *rest = last.split(",")
+    metrics.write_text("\n".join([*rows, ",".join([step, "0.5", *rest])]) + "\n")
+    data = build.Data(docs)
+    page = build.build((build.SOURCES / "README.md").read_text(), data)
+    assert f"proposed {data.score('reacher', 'proposed', 3)}, dense" in page
+    assert data.score("reacher", "proposed", 3) != build.Data().score("reacher", "proposed", 3)
+    assert page != build.PAGES["README.md"].read_text()
+
+
+def test_a_missing_value_stops_the_build_with_its_file():
+    with pytest.raises(ValueError, match="docs/runs/reacher/nothing: no finished run"):
+        build.build('{{ score("reacher", "nothing", 3) }}')
+    with pytest.raises(ValueError, match="docs/overview.md: no table cell in row 'nobody'"):
+        build.build('{{ iqm("nobody") }}')
