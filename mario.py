@@ -746,7 +746,7 @@ def train_run(args, run):
         nets["d"] = (d, shared_adam_state(d))
         expert = expert_transitions(args).share_memory_()
     counter = ctx.Value("l", 0)
-    # a stopped run resumes from the shared nets and Adams of its last evaluation (docs/engineering.md,
+    # a stopped run resumes from the shared nets and Adams of its last evaluation (benchmarks/README.md,
     # "Resume"); the workers' emulators start the level again
     written = [c for c in EVALUATIONS if c not in ("seconds", "sps")]  # metrics.csv's header, checked
     modules = {name: net for name, (net, _) in nets.items()}

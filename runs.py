@@ -207,7 +207,7 @@ class RunOptions:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where the networks run (auto: cuda where there is one)"""
     fast: bool = False
-    """faster arithmetic, with other rounding than the figures' runs (docs/engineering.md says which)"""
+    """faster arithmetic, with other rounding than the figures' runs (benchmarks/README.md says which)"""
     plot_only: bool = False
     """only gather finished runs into figure.png and summary.md"""
     force: bool = False
@@ -707,7 +707,7 @@ class RunLog:
     a second. A checkpoint (save_checkpoint) is written at the first episode start after a row: the
     `named` networks, optimizers and numpy Generators, the env's action-space RNG and its RNG before that
     reset, the replay memory's new slots and these sums; the same command resumes from there, with the
-    metrics.csv of a run that was never stopped (docs/engineering.md, "Resume")."""
+    metrics.csv of a run that was never stopped (benchmarks/README.md, "Resume")."""
 
     def __init__(self, out, columns, losses, env, replay, **named):
         self.out = out

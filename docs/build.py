@@ -45,6 +45,11 @@ class Data:
         """A method's across-task IQM, from docs/overview.md (docs/overview.py writes it)."""
         return self.cell("overview.md", method, "IQM", 3)
 
+    def verdict(self):
+        """The across-task verdict in words, as docs/overview.py writes it in docs/overview.md."""
+        return next(line for line in (self.docs / "overview.md").read_text().splitlines()
+                    if line.startswith("**The verdict.**"))
+
     def poi(self, method):
         """The probability that a run of the method beats one of the paper's reward (docs/overview.md)."""
         return self.cell("overview.md", method, "P(method", 2)
@@ -108,7 +113,7 @@ def build(source, data=None):
     """The page a source makes: each placeholder replaced by its expression's value over `data`."""
     data = data or Data()
     names = {name: getattr(data, name) for name in ("score", "final", "at_step", "level", "cell", "suite", "iqm",
-                                                    "poi")}
+                                                    "poi", "verdict")}
     names.update(number=number, np=np)
 
     def fill(match):

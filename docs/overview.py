@@ -37,6 +37,8 @@ METHODS = {"hand-crafted": "the task's hand-crafted reward (dense, dense, game, 
            "gaifo": "GAIfO", "bco": "BCO"}
 SHORT = {"hand-crafted": "hand-crafted", "proposed": "proposed (paper)", "contrast": "contrast (ours)",
          "gaifo": "GAIfO", "bco": "BCO"}  # the figure's labels
+WORDS = {"hand-crafted": "the hand-crafted rewards", "proposed": "the paper's reward",
+         "contrast": "the contrast (ours)", "gaifo": "GAIfO", "bco": "BCO"}  # in a sentence
 BASELINE = "proposed"  # the probability of improvement is of each method over this one
 SEEDS = (1, 2)  # the seeds every task has (Mario was run with two): the aggregate's runs
 REPS = 2000  # bootstrap replications of the IQM; of the probability of improvement and the profile, a fifth
@@ -177,6 +179,42 @@ def plot(path, result, methods=METHODS, baseline=BASELINE):
     plt.close(fig)
 
 
+def in_words(result, names=WORDS, baseline=BASELINE):
+    """The verdict of the three panels in one paragraph, with its uncertainty: the two methods of the highest
+    IQM, whether their intervals overlap, how often the leader's runs beat the baseline's, whether their
+    profiles cross; the last method, and on which panels it is last; and a method whose probability of
+    improvement and IQM disagree, with why they can."""
+    iqm, ci, poi, poi_ci, profiles = (result[k] for k in ("iqm", "iqm_ci", "poi", "poi_ci", "profiles"))
+    order = sorted(iqm, key=iqm.get, reverse=True)
+    first, second, last = order[0], order[1], order[-1]
+    overlap = ci[first][0] <= ci[second][1]
+    text = (f"**The verdict.** {names[first][0].upper() + names[first][1:]} and {names[second]} lead, with IQMs of {iqm[first]:.3f} and "
+            f"{iqm[second]:.3f} whose intervals {'overlap' if overlap else 'do not overlap'}")
+    leader = first if first != baseline else second
+    low, high = poi_ci[leader]
+    text += (f"; a run of {names[leader]} beats a run of {names[baseline]} on the same task with probability "
+             f"{poi[leader]:.2f} ({low:.2f} to {high:.2f}"
+             f"{', an interval that holds 0.5' if low <= 0.5 <= high else ''})")
+    gap = profiles[first] - profiles[second]
+    crossing = (gap > 1e-9).any() and (gap < -1e-9).any()
+    text += f", and their performance profiles {'cross' if crossing else 'do not cross'}: "
+    text += "neither is clearly the better. " if overlap or crossing or low <= 0.5 <= high else \
+        f"{names[first]} is the better. "
+    panels = ["IQM"]
+    if last in poi and all(poi[last] <= poi[m] for m in poi):
+        panels.append("probability of improvement")
+    if all((profiles[last] <= profiles[m] + 1e-9).all() for m in profiles):
+        panels.append("profile")
+    text += (f"{names[last][0].upper() + names[last][1:]} is last ({iqm[last]:.3f}) on " +
+             ("every panel" if len(panels) == 3 else "the " + " and the ".join(panels)) + ".")
+    for m in order:
+        if m in poi and poi[m] > 0.5 and iqm[m] < iqm[baseline]:
+            text += (f" The probability of improvement counts how often a run beats the other, not by how much: "
+                     f"{names[m]} beats {names[baseline]} more often than not ({poi[m]:.2f}) yet has the lower "
+                     f"IQM ({iqm[m]:.3f} against {iqm[baseline]:.3f}), winning by little and losing by much.")
+    return text
+
+
 def report(result, per_task, methods=METHODS, tasks=TASKS):
     lines = [
         "# Across the four tasks: which state-only method is best?",
@@ -197,6 +235,8 @@ def report(result, per_task, methods=METHODS, tasks=TASKS):
         "hundredths is no finding.",
         "",
         "![IQM, probability of improvement and performance profile](overview.png)",
+        "",
+        in_words(result),
         "",
         "| method | IQM of the normalised final score (95 % interval) | P(method > proposed) (95 % "
         "interval) |",

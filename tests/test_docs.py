@@ -113,11 +113,14 @@ def test_every_result_a_page_quotes_is_a_row_of_a_committed_summary():
 
 
 def test_the_readmes_across_task_numbers_are_those_of_docs_overview():
-    """The README's paragraph on the across-task verdict quotes docs/overview.md (docs/overview.py's)."""
+    """The README's across-task verdict is docs/overview.md's (docs/overview.py writes it from the runs), and
+    its numbers are those of the overview's table."""
     readme = (ROOT / "README.md").read_text()
-    paragraph = readme.split("**Across the four tasks**")[1].split("\n\n")[0]
-    quoted = re.findall(r"\b\d\.\d{2,3}\b", paragraph)
     overview = (ROOT / "docs" / "overview.md").read_text()
-    table = re.findall(r"^\| (.+?) \| (\d\.\d{3}) \(.*?\) \| (\d\.\d{2}|—)", overview, flags=re.M)
-    values = {v for _, iqm, poi in table for v in (iqm, poi)}
+    (verdict,) = [line for line in overview.splitlines() if line.startswith("**The verdict.**")]
+    assert verdict in readme.split("**Across the four tasks**")[1]
+    quoted = re.findall(r"\b\d\.\d{2,3}\b", verdict)
+    table = re.findall(r"^\| (.+?) \| (\d\.\d{3}) \((\d\.\d{3}) to (\d\.\d{3})\) \| (\d\.\d{2}|—)(?: \((\d\.\d{2}) to "
+                       r"(\d\.\d{2})\))?", overview, flags=re.M)
+    values = {v for row in table for v in row[1:] if v}
     assert len(quoted) >= 5 and set(quoted) <= values, (quoted, values)
