@@ -1151,7 +1151,7 @@ def reward_series(args, run_inputs, exp_dir, seed=50_000, steps=300):
             break
     actions = actions[:steps]
     series = {label: rewards[:, :steps] for label, rewards in series.items()}
-    fig, axes = plt.subplots(len(curves), 1, figsize=(10, 2.4 * len(curves)), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(len(curves), 1, figsize=(11.5, 2.4 * len(curves)), squeeze=False, sharex=True)
     for ax, (label, (no_flap, flap)) in zip(axes[:, 0], series.items()):
         ax.plot(flap, color="tab:orange", lw=1, label="flap")
         ax.plot(no_flap, color="tab:blue", lw=1, label="no flap")
@@ -1160,7 +1160,8 @@ def reward_series(args, run_inputs, exp_dir, seed=50_000, steps=300):
         ax.plot(np.arange(steps), chosen, "k.", ms=2, label="the expert's choice")
         ax.set_title(f"{label}: the expert's choice earns at least the other's in {better:.0%} of the steps",
                      fontsize=9)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.set_ylabel("reward a step", fontsize=8)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1), frameon=False)  # off the data
     axes[-1, 0].set_xlabel(f"step of a fresh expert episode (seed {seed})")
     fig.tight_layout()
     path = Path(exp_dir) / "reward_series.png"

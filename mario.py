@@ -861,7 +861,7 @@ def main(args):
     text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, levels, "x position reached",
         "Super Mario Bros. 1-1: performance of A3C with each reward", lower_is_better=False,
-        bounds=(0.0, np.inf), compare=("position", STATE_ONLY, START_X),
+        bounds=(0.0, np.inf), compare=("position", STATE_ONLY, START_X), xlabel="agent steps",
         note=f"Score: the furthest x of one greedy episode (deterministic), after {args.total_timesteps} "
              f"agent steps of A3C with {args.job.workers} workers. reward_analysis.md: the internal model's "
              "reward on expert and random play.")
@@ -1007,7 +1007,7 @@ def plot_reward_series(path, per_step):
     longer of the other two; its mean over all of them)."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(per_step), 1, figsize=(10, 2.3 * len(per_step)), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(len(per_step), 1, figsize=(12, 2.3 * len(per_step)), squeeze=False, sharex=True)
     for ax, (label, (expert, random_steps, still)) in zip(axes[:, 0], per_step.items()):
         steps = max(len(expert), len(still))
         for rewards, name, color in ((expert, "held-out expert video", "tab:green"),
@@ -1015,7 +1015,8 @@ def plot_reward_series(path, per_step):
                                      (still, "standing still", "tab:red")):
             ax.plot(rewards[:steps], color=color, lw=0.8, label=f"{name} (mean {np.mean(rewards):.3f})")
         ax.set_title(label, fontsize=9)
-        ax.legend(fontsize=7, loc="upper right")
+        ax.set_ylabel("reward a step", fontsize=8)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1), frameon=False)  # off the data
     axes[-1, 0].set_xlabel("agent step (6 game frames)")
     fig.tight_layout()
     common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))

@@ -1,7 +1,7 @@
-"""The figure and summary of a run folder: each curve's finished runs read back, their mean and 95 % t-interval
-across seeds, figure.png and summary.md, and the table of the state-only methods against the hand-crafted
-reward. The scripts call it at their end; docs/overview.py reads runs through it; on its own it redraws a
-folder's figure from its metrics.csv files:
+"""The figure and summary of a run folder: each curve's finished runs read back, their mean and 95 %
+t-interval across seeds, figure.png and summary.md, and the table of the state-only methods against the
+hand-crafted reward. The scripts call it at their end; docs/overview.py reads runs through it; on its own it
+redraws a folder's figure from its metrics.csv files:
 
     python plots.py runs/reacher_smoke --lower-is-better
 """
@@ -51,7 +51,7 @@ def metrics_problem(path, config):
     if want is not None and steps[-1] != want:
         return f"ends at step {steps[-1]:g}, not at the last evaluation ({want})"
     every = config.get("eval_every")
-    if every and total and config.get("reward") != "bc":  # every eval_every steps and the last: from 0 (A3C) or not
+    if every and total and config.get("reward") != "bc":  # every eval_every steps and the last, from 0 or not
         grid = sorted(set(range(every, total, every)) | {total})
         if steps not in (grid, [0, *grid]):
             return "does not hold each evaluation step once (a row missing or repeated)"
@@ -90,7 +90,8 @@ def gather_runs(exp_dir, names, wanted=None, column="score"):
             steps = max(counts, key=lambda k: (counts[k], len(k)))
             for folder, c in curves:
                 if tuple(c["step"]) != steps:
-                    print(f"{folder}: its evaluation steps are not those of the curve's other seeds, left out")
+                    print(f"{folder}: its evaluation steps are not those of the curve's other seeds, left "
+                          "out")
             kept = [c[column] for _, c in curves if tuple(c["step"]) == steps]
             out[name] = (np.array(steps), np.stack(kept))
     return out
@@ -136,31 +137,31 @@ def state_only_table(runs, labels, reference, methods, start, lower_is_better, f
     return "\n".join(rows)
 
 
-def _draw_levels(ax, levels, shown):
-    """Dotted levels near the curves, to scale; one far outside them named at the edge it lies beyond."""
+def readable(value):
+    """A level as a reader reads it: 4 significant digits, and 0 for what only rounding keeps from 0."""
+    return "0" if abs(value) < 1e-9 else f"{value:.4g}"
+
+
+def levels_near(levels, shown):
+    """The levels near the curves (drawn to scale), and the notes of those far outside them (named in the
+    legend, off the data: 'expert: 1000, above the axes')."""
     low, high = min(shown), max(shown)
     span = max(high - low, 1e-9)
-    for label, value in levels.items():
-        if low - 0.5 * span <= value <= high + 0.5 * span:
-            ax.axhline(value, color="gray", ls=":", lw=1)
-            ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
-                        ha="left", va="bottom")
-            shown.append(value)
-        else:
-            above = value > high
-            ax.annotate(f"{label}: {value:.4g} ({'above' if above else 'below'} this axis)",
-                        (0.01, 0.98 if above else 0.02), xycoords="axes fraction", fontsize=8, color="gray",
-                        ha="left", va="top" if above else "bottom")
+    near = {k: v for k, v in levels.items() if low - 0.5 * span <= v <= high + 0.5 * span}
+    far = [f"{k}: {readable(v)}, {'above' if v > high else 'below'} the axes" for k, v in levels.items()
+           if k not in near]
+    return near, far
 
 
 def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_better, note="",
-                       bounds=(-np.inf, np.inf), compare=None):
-    """figure.png: mean learning curve and 95 % band per reward (with fewer than 3 seeds, where a
-    t-interval means nothing, each seed's curve thinly instead), dotted levels; summary.md: final
+                       bounds=(-np.inf, np.inf), compare=None, xlabel="environment steps"):
+    """figure.png: mean learning curve per reward with, from 4 seeds, its 95 % band (with 2 or 3, each
+    seed's curve thinly instead: their bands would hide each other), dotted levels; summary.md: final
     score per curve, mean +- CI and each seed's. The bands are clipped to the score's `bounds`.
     compare: (reference curve, state-only curves, doing nothing's score) for summary.md's
-    state_only_table, where the reference curve was run; the figure then has two panels, the paper's
-    curves and the state-only methods beside the reference curve. The legend sits below the panels."""
+    state_only_table, where the reference curve was run; the figure then has two panels on one scale, the
+    paper's curves and the state-only methods beside the reference curve. The legend sits below the
+    panels, with the levels too far from the curves to draw to scale."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -173,17 +174,21 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
         reference, methods = compare[0], [m for m in compare[1] if m in runs]
         paper = [name for name in runs if name not in methods or name.startswith("proposed")]
         peers = [reference, *[m for m in methods if m != reference]]
-        panels = [("the paper's curves", paper), ("state-only methods, " + labels.get(reference, reference), peers)]
+        peers_title = "state-only methods, " + labels.get(reference, reference)
+        panels = [("the paper's curves", paper), (peers_title, peers)]
     fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.6), squeeze=False)
     rows = ["| curve | final score (mean ± 95 % CI) | seeds | per seed |", "|---|---|---|---|"]
     for name, (steps, scores) in runs.items():
         mean, ci = mean_ci(scores)
         per_seed = ", ".join(f"{s:.4g}" for s in scores[:, -1])
         interval = f"{ci[-1]:.4f}" if len(scores) > 1 else "—"  # one seed has no interval
-        rows.append(f"| {labels.get(name, name)} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
+        label = labels.get(name, name)
+        rows.append(f"| {label} | {mean[-1]:.4f} ± {interval} | {scores.shape[0]} | {per_seed} |")
     handles = {}
+    shown = [v for _, scores in runs.values() for v in (scores.min(), scores.max())]
+    near, far = levels_near(levels, shown)  # one scale for every panel
+    low, high = min(shown + list(near.values())), max(shown + list(near.values()))
     for ax, (panel_title, names) in zip(axes[0], panels):
-        shown = []
         for name in names:
             steps, scores = runs[name]
             mean, ci = mean_ci(scores)
@@ -194,30 +199,34 @@ def plot_and_summarise(exp_dir, runs, labels, levels, ylabel, title, lower_is_be
                     ax.axhspan(mean[0] - ci[0], mean[0] + ci[0], color=color, alpha=0.08)
             else:
                 (handles[name],) = ax.plot(steps, mean, lw=1.8, color=color)
-                if len(scores) >= 3:
+                if len(scores) >= 4:
                     ax.fill_between(steps, np.maximum(mean - ci, bounds[0]), np.minimum(mean + ci, bounds[1]),
                                     color=color, alpha=0.15 if len(names) <= 4 else 0.07, lw=0)
-                elif len(scores) == 2:
+                elif len(scores) > 1:  # 2 or 3 seeds: each one's curve, thinly (bands would hide each other)
                     for seed_scores in scores:
                         ax.plot(steps, seed_scores, lw=0.7, alpha=0.5, color=color)
-            shown += [scores.min(), scores.max()]
-        _draw_levels(ax, levels, shown)
-        low, high = min(shown), max(shown)
+        for label, value in near.items():
+            ax.axhline(value, color="gray", ls=":", lw=1)
+            ax.annotate(label, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="gray",
+                        ha="left", va="bottom")
         pad = 0.06 * max(high - low, 1e-9)
         ax.set_ylim(low - pad, high + pad)
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel + (" (lower is better)" if lower_is_better else " (higher is better)"))
         ax.set_title(panel_title if len(panels) > 1 else title, fontsize=10)
         ax.grid(alpha=0.3)
     if len(panels) > 1:
         fig.suptitle(title)
-    fig.legend([handles[name] for name in runs], [labels.get(name, name) for name in runs], fontsize=8,
-               loc="lower center", ncol=min(len(runs), 3), frameon=False)
-    fig.tight_layout(rect=(0, 0.045 * ((len(runs) + 2) // 3), 1, 1))
+    notes = [plt.Line2D([], [], ls="none") for _ in far]  # the far levels: text in the legend
+    entries = len(runs) + len(far)
+    fig.legend([handles[name] for name in runs] + notes, [labels.get(name, name) for name in runs] + far,
+               fontsize=8, loc="lower center", ncol=min(entries, 3), frameon=False)
+    fig.tight_layout(rect=(0, 0.045 * ((entries + 2) // 3), 1, 1))
     common.atomic_write(exp_dir / "figure.png", lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
     levels_md = "".join(f"\n- {k}: {v:.4f}" for k, v in levels.items())
-    text = f"# {title}\n\n{note}\n\n" + "\n".join(rows) + ("\n\nReference levels:" + levels_md if levels else "") + "\n"
+    text = f"# {title}\n\n{note}\n\n" + "\n".join(rows)
+    text += ("\n\nReference levels:" + levels_md if levels else "") + "\n"
     if compare and compare[0] in runs:
         reference, methods, start = compare
         text += ("\n## The state-only methods against the hand-crafted reward\n\n"
