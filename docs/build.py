@@ -16,15 +16,13 @@ import re
 import sys
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import plots  # noqa: E402
 
 SOURCES = ROOT / "docs" / "source"
-PAGES = {"README.md": ROOT / "README.md"}  # source name -> the page it makes
+PAGES = {"README.md": ROOT / "README.md", **{name: ROOT / "docs" / name for name in ("lab.md", "lab_answers.md")}}
 PLACEHOLDER = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
 
 
@@ -99,6 +97,19 @@ class Data:
         raise ValueError(f"docs/{path}: no table cell in row '{row}', column '{column}'")
 
 
+    def analysis(self, exp, row, column, digits=None, k=0):
+        """A cell of an experiment's reward_analysis.md (cell)."""
+        return self.cell(f"runs/{exp}/reward_analysis.md", row, column, digits, k)
+
+    def after(self, path, line, label):
+        """The number printed after `label` on the line of docs/<path> that starts with `line`."""
+        text = next(t for t in (self.docs / path).read_text().splitlines() if t.startswith(line))
+        found = re.search(re.escape(label) + r"[^\d−-]*([−-]?\d+(?:\.\d+)?(?:e[-+]?\d+)?)", text)
+        if found is None:
+            raise ValueError(f"docs/{path}: no number after '{label}' on its line '{line}...'")
+        return found.group(1)
+
+
 def cells(line):
     return [c.strip() for c in line.strip().strip("|").split("|")]
 
@@ -113,11 +124,12 @@ def build(source, data=None):
     """The page a source makes: each placeholder replaced by its expression's value over `data`."""
     data = data or Data()
     names = {name: getattr(data, name) for name in ("score", "final", "at_step", "level", "cell", "suite", "iqm",
-                                                    "poi", "verdict")}
-    names.update(number=number, np=np)
+                                                    "poi", "verdict", "analysis", "after")}
+    names.update(number=number, g=lambda value: f"{value:g}")
 
     def fill(match):
-        return str(eval(match.group(1), {"__builtins__": {}}, names))  # our own sources, no user input
+        value = str(eval(match.group(1), {"__builtins__": {}, **names}))  # our own sources, no user input
+        return re.sub(r"^-(?=\d)", "−", value)  # a negative number, with the pages' minus sign
 
     return PLACEHOLDER.sub(fill, source)
 
@@ -128,6 +140,7 @@ CONSTANTS = {
     "3.11": "a Python version", "3.13": "a Python version", "2.13.0": "torch's version",
     "0.1": "the Reacher's first link (the paper)", "0.11": "its second link",
     "90 minutes": "the lab handout's length: its plan, not a measurement",
+    "7.6": "10 tanh(1), arithmetic", "0.02": "Flappy Bird's sigma, a setting (--sigma)",
 }
 MEASURED = re.compile(r"(?<![\w.])(?:\d+\.\d+|\d+(?:\.\d+)? ?(?:%|min\b|minutes\b|s\b|h\b|hours\b))")
 

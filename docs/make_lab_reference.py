@@ -63,8 +63,15 @@ def scratch_tree(folder, edit):
         (folder / script).write_text(text.replace(old, new))
 
 
-def keep(run_dir, name, commands):
-    """Copy an experiment's reference files into docs/runs/<name>/ (anew)."""
+def edit_note(edit):
+    """edit.txt of an exercise's reference outputs: the edit of the script that made them."""
+    script, old, new = edit
+    return f"These outputs were made with one line of {script} replaced:\n\n{old}\n\nby\n\n{new}\n"
+
+
+def keep(run_dir, name, commands, edit=None):
+    """Copy an experiment's reference files into docs/runs/<name>/ (anew), with its edit.txt where the
+    exercise edits a script."""
     source = run_dir / name
     dest = ROOT / "docs" / "runs" / name
     if dest.exists():
@@ -79,6 +86,8 @@ def keep(run_dir, name, commands):
                 (dest / path.relative_to(source)).mkdir(parents=True, exist_ok=True)
                 shutil.copy(path / kept, dest / path.relative_to(source) / kept)
     (dest / "command.txt").write_text("".join(f"python {c}\n" for c in commands))
+    if edit:
+        (dest / "edit.txt").write_text(edit_note(edit))
     print(f"wrote {dest.relative_to(ROOT)}")
 
 
@@ -104,9 +113,9 @@ def main():
                 argv = command.split("#")[0].split()
                 print(f"python {command}", flush=True)
                 subprocess.run([python, *argv, "--run-dir", str(run_dir)], cwd=tree, check=True)
-                written.setdefault(experiment(command), []).append(command)
-        for name, commands in written.items():
-            keep(run_dir, name, commands)
+                written.setdefault(experiment(command), ([], edit))[0].append(command)
+        for name, (commands, edit) in written.items():
+            keep(run_dir, name, commands, edit)
 
 if __name__ == "__main__":
     main()
