@@ -11,6 +11,7 @@ difference, and fails on a measured number typed into a source's sentences (type
 """
 
 import argparse
+import importlib
 import json
 import re
 import sys
@@ -22,7 +23,9 @@ sys.path.insert(0, str(ROOT))
 import plots  # noqa: E402
 
 SOURCES = ROOT / "docs" / "source"
-PAGES = {"README.md": ROOT / "README.md", **{name: ROOT / "docs" / name for name in ("lab.md", "lab_answers.md")}}
+# source name -> the page it makes: README.md at the top, the others in docs/
+PAGES = {p.name: ROOT / p.name if p.name == "README.md" else ROOT / "docs" / p.name
+         for p in sorted(SOURCES.glob("*.md"))}
 PLACEHOLDER = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
 
 
@@ -74,6 +77,16 @@ class Data:
         metrics = plots.read_metrics(self.docs / "runs" / exp / curve / f"seed{seed}" / "metrics.csv")
         return float(metrics["score"][-1 if step is None else list(metrics["step"]).index(step)])
 
+    def last(self, exp, curve, column, digits):
+        """The mean across seeds of a metrics.csv column at the last evaluation (steps used, collisions)."""
+        values = [plots.read_metrics(path)[column][-1]
+                  for path in sorted((self.docs / "runs" / exp / curve).glob("seed*/metrics.csv"))]
+        return f"{sum(values) / len(values):.{digits}f}"
+
+    def videos(self, exp):
+        """The expert videos' report of a Mario figure (videos.json): player, x reached, flag, frames."""
+        return json.loads((self.docs / "runs" / exp / "videos.json").read_text())
+
     def level(self, exp, name, digits):
         """A reference level of a figure's summary.md ('- expert: 0.0000')."""
         text = (self.docs / "runs" / exp / "summary.md").read_text()
@@ -96,6 +109,29 @@ class Data:
                     return text if digits is None else number(text, digits, k)
         raise ValueError(f"docs/{path}: no table cell in row '{row}', column '{column}'")
 
+
+    def results(self, exp, digits, path=None):
+        """A figure's results as a page's table: each curve of its summary.md, its final score, mean ± 95 %
+        interval at `digits` decimals from the runs' metrics.csv (the script's LABELS name the curves), and
+        each seed's as the summary prints it. With `path`, a summary without runs (docs/<path>): its
+        printed numbers."""
+        lines = (self.docs / (path or f"runs/{exp}/summary.md")).read_text().splitlines()
+        start = next(i for i, line in enumerate(lines) if line.startswith("| curve |"))
+        if path is None:
+            script = (self.docs / "runs" / exp / "script.txt").read_text().removesuffix(".py")
+            curves = {label: curve for curve, label in importlib.import_module(script).LABELS.items()}
+        rows = ["| curve | final score (mean ± 95 % interval) | per seed |", "|---|---|---|"]
+        for line in lines[start + 2:]:
+            if not line.startswith("|"):
+                break
+            label, final, _, *per_seed = cells(line)
+            if path is None:
+                final = self.score(exp, curves[label], digits)
+            else:
+                mean, _, ci = final.partition(" ± ")
+                final = f"{number(mean, digits)} ± {number(ci, digits) if ci not in ('', '—') else '—'}"
+            rows.append(f"| {label} | {final} | {(per_seed or [''])[0]} |")
+        return "\n".join(rows)
 
     def analysis(self, exp, row, column, digits=None, k=0):
         """A cell of an experiment's reward_analysis.md (cell)."""
@@ -124,8 +160,9 @@ def build(source, data=None):
     """The page a source makes: each placeholder replaced by its expression's value over `data`."""
     data = data or Data()
     names = {name: getattr(data, name) for name in ("score", "final", "at_step", "level", "cell", "suite", "iqm",
-                                                    "poi", "verdict", "analysis", "after")}
-    names.update(number=number, g=lambda value: f"{value:g}")
+                                                    "poi", "verdict", "analysis", "after", "results",
+                                                    "last", "videos")}
+    names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max)
 
     def fill(match):
         value = str(eval(match.group(1), {"__builtins__": {}, **names}))  # our own sources, no user input
@@ -141,6 +178,10 @@ CONSTANTS = {
     "0.1": "the Reacher's first link (the paper)", "0.11": "its second link",
     "90 minutes": "the lab handout's length: its plan, not a measurement",
     "7.6": "10 tanh(1), arithmetic", "0.02": "Flappy Bird's sigma, a setting (--sigma)",
+    "0.05": "the Reacher's control law, theta-dot = 0.05 a (the paper)", "0.5": "a setting (gamma) or one half",
+    "0.99": "DDPG's gamma, the paper's", "0.01": "the Reacher's action cost w, a setting",
+    "0.005": "the Mover's sigma_1 in the paper", "0.002": "its sigma_2", "0.9": "a setting (gamma, a quantile)",
+    "0.0001": "Flappy Bird's last epsilon (Keras-FlappyBird's)",
 }
 MEASURED = re.compile(r"(?<![\w.])(?:\d+\.\d+|\d+(?:\.\d+)? ?(?:%|min\b|minutes\b|s\b|h\b|hours\b))")
 

@@ -89,10 +89,16 @@ QUOTED = re.compile(r"(?<![\d.])(-?\d+(?:\.\d+)?) ± (\d+(?:\.\d+)?)(?![\d.])")
 
 
 def at_precision(printed, like):
-    """A summary's printed number rounded (half to even) to the decimals of a page's quote of it."""
+    """A summary's printed number as a page may quote it at fewer decimals: `like` when the two agree to
+    within half a unit of the quote's last digit and half of the summary's (the docs build rounds the
+    unrounded mean, so 0.1495 of a summary may be quoted 0.149 or 0.150), else the number rounded."""
     from decimal import ROUND_HALF_EVEN, Decimal
 
     decimals = len(like.partition(".")[2])
+    printed_decimals = len(printed.partition(".")[2])
+    tolerance = Decimal(5).scaleb(-decimals - 1) + Decimal(5).scaleb(-printed_decimals - 1)
+    if abs(Decimal(printed) - Decimal(like)) <= tolerance:
+        return like
     return str(Decimal(printed).quantize(Decimal(1).scaleb(-decimals), rounding=ROUND_HALF_EVEN))
 
 
