@@ -72,10 +72,10 @@ class Data:
         value = self.finals(exp, curve).mean() if seed is None else self.at_step(exp, curve, None, seed)
         return f"{value:.{digits}f}"
 
-    def at_step(self, exp, curve, step, seed=1):
-        """A seed's score at an evaluation step (None: its last)."""
+    def at_step(self, exp, curve, step, seed=1, column="score"):
+        """A seed's score (or another column of its metrics.csv) at an evaluation step (None: its last)."""
         metrics = plots.read_metrics(self.docs / "runs" / exp / curve / f"seed{seed}" / "metrics.csv")
-        return float(metrics["score"][-1 if step is None else list(metrics["step"]).index(step)])
+        return float(metrics[column][-1 if step is None else list(metrics["step"]).index(step)])
 
     def last(self, exp, curve, column, digits):
         """The mean across seeds of a metrics.csv column at the last evaluation (steps used, collisions)."""
@@ -133,6 +133,26 @@ class Data:
             rows.append(f"| {label} | {final} | {(per_seed or [''])[0]} |")
         return "\n".join(rows)
 
+    def state_only(self, exp, digits):
+        """A figure's table of the state-only methods against its hand-crafted reward (summary.md's second
+        table): each method's final score from its runs, and the first evaluation step at the goal, per
+        seed, as the summary prints it; with the goal's line before it."""
+        text = (self.docs / "runs" / exp / "summary.md").read_text()
+        part = text.split("## The state-only methods against the hand-crafted reward")[1]
+        script = (self.docs / "runs" / exp / "script.txt").read_text().removesuffix(".py")
+        curves = {label: curve for curve, label in importlib.import_module(script).LABELS.items()}
+        goal = next(line for line in part.splitlines() if line.startswith("Goal:"))
+        rows = [goal, "", "| state-only method | final score (mean ± 95 % interval) | first step at the goal, per seed |",
+                "|---|---|---|"]
+        lines = part.splitlines()
+        start = next(i for i, line in enumerate(lines) if line.startswith("| state-only method |"))
+        for line in lines[start + 2:]:
+            if not line.startswith("|"):
+                break
+            label, _, first, _ = cells(line)
+            rows.append(f"| {label} | {self.score(exp, curves[label], digits)} | {first} |")
+        return "\n".join(rows)
+
     def analysis(self, exp, row, column, digits=None, k=0):
         """A cell of an experiment's reward_analysis.md (cell)."""
         return self.cell(f"runs/{exp}/reward_analysis.md", row, column, digits, k)
@@ -161,7 +181,7 @@ def build(source, data=None):
     data = data or Data()
     names = {name: getattr(data, name) for name in ("score", "final", "at_step", "level", "cell", "suite", "iqm",
                                                     "poi", "verdict", "analysis", "after", "results",
-                                                    "last", "videos")}
+                                                    "last", "videos", "state_only")}
     names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max)
 
     def fill(match):
