@@ -142,8 +142,9 @@ class Data:
         script = (self.docs / "runs" / exp / "script.txt").read_text().removesuffix(".py")
         curves = {label: curve for curve, label in importlib.import_module(script).LABELS.items()}
         goal = next(line for line in part.splitlines() if line.startswith("Goal:"))
-        rows = [goal, "", "| state-only method | final score (mean ± 95 % interval) | first step at the goal, per seed |",
-                "|---|---|---|"]
+        header = ("| state-only method | final score (mean ± 95 % interval) | first step at the goal, per "
+                  "seed |")
+        rows = [goal, "", header, "|---|---|---|"]
         lines = part.splitlines()
         start = next(i for i, line in enumerate(lines) if line.startswith("| state-only method |"))
         for line in lines[start + 2:]:
@@ -179,9 +180,9 @@ def number(text, digits, k=0):
 def build(source, data=None):
     """The page a source makes: each placeholder replaced by its expression's value over `data`."""
     data = data or Data()
-    names = {name: getattr(data, name) for name in ("score", "final", "at_step", "level", "cell", "suite", "iqm",
-                                                    "poi", "verdict", "analysis", "after", "results",
-                                                    "last", "videos", "state_only")}
+    readers = ("score", "final", "at_step", "level", "cell", "suite", "iqm", "poi", "verdict", "analysis",
+               "after", "results", "last", "videos", "state_only")
+    names = {name: getattr(data, name) for name in readers}
     names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max)
 
     def fill(match):
@@ -198,9 +199,11 @@ CONSTANTS = {
     "0.1": "the Reacher's first link (the paper)", "0.11": "its second link",
     "90 minutes": "the lab handout's length: its plan, not a measurement",
     "7.6": "10 tanh(1), arithmetic", "0.02": "Flappy Bird's sigma, a setting (--sigma)",
-    "0.05": "the Reacher's control law, theta-dot = 0.05 a (the paper)", "0.5": "a setting (gamma) or one half",
+    "0.05": "the Reacher's control law, theta-dot = 0.05 a (the paper)",
+    "0.5": "a setting (gamma) or one half",
     "0.99": "DDPG's gamma, the paper's", "0.01": "the Reacher's action cost w, a setting",
-    "0.005": "the Mover's sigma_1 in the paper", "0.002": "its sigma_2", "0.9": "a setting (gamma, a quantile)",
+    "0.005": "the Mover's sigma_1 in the paper", "0.002": "its sigma_2",
+    "0.9": "a setting (gamma, a quantile)",
     "0.0001": "Flappy Bird's last epsilon (Keras-FlappyBird's)",
 }
 MEASURED = re.compile(r"(?<![\w.])(?:\d+\.\d+|\d+(?:\.\d+)? ?(?:%|min\b|minutes\b|s\b|h\b|hours\b))")
@@ -219,7 +222,7 @@ def typed_numbers(source):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Make the student pages from docs/source/ and the run files.")
+    parser = argparse.ArgumentParser(description="Make the student pages from docs/source/ and the run files")
     parser.add_argument("--check", action="store_true", help="write nothing; exit 1 where a page differs")
     options = parser.parse_args(argv)
     stale = []
@@ -232,7 +235,8 @@ def main(argv=None):
             page.write_text(made)
             print(f"wrote {page.relative_to(ROOT)}")
     if stale:
-        raise SystemExit(f"not what the docs build makes: {', '.join(stale)} (python docs/build.py writes them)")
+        raise SystemExit(f"not what the docs build makes: {', '.join(stale)} (python docs/build.py writes "
+                         "them)")
 
 
 if __name__ == "__main__":
