@@ -5,7 +5,7 @@ that no number is typed by hand and none can drift from its files.
     python docs/build.py            # writes the pages
     python docs/build.py --check    # exit 1 (and the pages' names) where a page is not what the build makes
 
-A source is Markdown with placeholders, `{{ score("reacher", "proposed", 3) }}`: a Python expression over
+A source is Markdown with fields, `{{ score("reacher", "proposed", 3) }}`: a Python expression over
 the functions below, which read the run files. tests/test_docs_build.py rebuilds every page and fails on any
 difference, and fails on a measured number typed into a source's sentences (typed_numbers).
 """
@@ -26,7 +26,7 @@ SOURCES = ROOT / "docs" / "source"
 # source name -> the page it makes: README.md at the top, the others in docs/
 PAGES = {p.name: ROOT / p.name if p.name == "README.md" else ROOT / "docs" / p.name
          for p in sorted(SOURCES.glob("*.md"))}
-PLACEHOLDER = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
+FIELD = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
 
 
 class Data:
@@ -178,7 +178,7 @@ def number(text, digits, k=0):
 
 
 def build(source, data=None):
-    """The page a source makes: each placeholder replaced by its expression's value over `data`."""
+    """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
     readers = ("score", "final", "at_step", "level", "cell", "suite", "iqm", "poi", "verdict", "analysis",
                "after", "results", "last", "videos", "state_only")
@@ -189,7 +189,7 @@ def build(source, data=None):
         value = str(eval(match.group(1), {"__builtins__": {}, **names}))  # our own sources, no user input
         return re.sub(r"^-(?=\d)", "−", value)  # a negative number, with the pages' minus sign
 
-    return PLACEHOLDER.sub(fill, source)
+    return FIELD.sub(fill, source)
 
 
 # a number a sentence may hold as text: the paper's constants and the project's settings, not measurements
@@ -211,8 +211,8 @@ MEASURED = re.compile(r"(?<![\w.])(?:\d+\.\d+|\d+(?:\.\d+)? ?(?:%|min\b|minutes\
 
 def typed_numbers(source):
     """The measured-looking numbers (decimals, percentages, times, intervals) typed into a source's
-    sentences: outside placeholders, code, links' targets and CONSTANTS. A test requires none."""
-    text = PLACEHOLDER.sub(" ", source)
+    sentences: outside fields, code, links' targets and CONSTANTS. A test requires none."""
+    text = FIELD.sub(" ", source)
     text = re.sub(r"```.*?```", " ", text, flags=re.S)
     text = re.sub(r"`[^`]*`", " ", text)
     text = re.sub(r"\]\([^)]*\)", "]", text)

@@ -24,13 +24,13 @@ def test_no_measured_number_is_typed_by_hand_into_a_source(name):
     assert build.typed_numbers((build.SOURCES / name).read_text()) == []
 
 
-def test_a_number_typed_into_a_sentence_or_a_placeholder_written_out_is_red():
+def test_a_number_typed_into_a_sentence_or_a_field_written_out_is_red():
     source = (build.SOURCES / "README.md").read_text()
     assert build.typed_numbers(source + "\nThe proposed reward reached 0.123 in seed 2, in 3 min.\n") == [
         "0.123", "3 min"]
-    placeholder = '{{ score("reacher", "gaifo", 3) }}'
-    assert placeholder in source
-    written_out = source.replace(placeholder, build.build(placeholder))  # "0.168 ± 0.111", typed
+    field = '{{ score("reacher", "gaifo", 3) }}'
+    assert field in source
+    written_out = source.replace(field, build.build(field))  # "0.168 ± 0.111", typed
     assert len(build.typed_numbers(written_out)) == 2
 
 
