@@ -102,8 +102,8 @@ def smoke_run(repo_root, tmp_path):
 @pytest.fixture
 def command(capsys):
     """command(module, *argv): `python <script>.py argv` run in this process, by the two lines of the
-    script's entry point: (its exit status, what it wrote to stderr). No interpreter to start and import
-    torch again (the quick smoke tests run each script's own entry point)."""
+    script's entry point: (its exit status, what it wrote to stderr), and its stdout as command.out. No
+    interpreter to start and import torch again (the quick smoke tests run each script's own entry point)."""
     import signal
 
     import runs
@@ -122,7 +122,9 @@ def command(capsys):
         finally:
             for sig, handler in handlers.items():
                 signal.signal(sig, handler)
-        return code or 0, capsys.readouterr().err
+        captured = capsys.readouterr()
+        run.out = captured.out  # what it printed, for the tests that read it
+        return code or 0, captured.err
 
     return run
 

@@ -9,8 +9,8 @@ import time
 import pytest
 
 import plots
+import reacher
 
-pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
 from test_reacher import run_cli
 from test_reacher_runs import session_alive
 
@@ -21,17 +21,22 @@ CLUSTER = ["--rewards", "dense", "--seeds", "1", "2", "--n-demos", "5", "--eval-
 
 
 @pytest.fixture(scope="module")
-def local_runs(repo_root, tmp_path_factory):
-    """The runs of CLUSTER made by --launcher local: what the cluster's must equal."""
+def local_runs(tmp_path_factory):
+    """The runs of CLUSTER made by --launcher local, one after another in this process (--workers 1 gives
+    the bytes of --workers 2): what the cluster's must equal."""
+    import reacher
+    import runs
+
     run_dir = tmp_path_factory.mktemp("local")
-    out = run_cli(*CLUSTER, "--run-dir", str(run_dir), cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
+    reacher.main(runs.cli(reacher.Args, reacher.PRESETS, reacher.__doc__,
+                          argv=[*CLUSTER, "--run-dir", str(run_dir), "--workers", "1"]))
     return run_dir / "reacher" / "dense"
 
 
+@pytest.mark.slow  # `python -m pytest -m slow`
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 def test_jobs_through_submitit_killed_mid_run_and_resubmitted_end_as_local_runs_and_plot_only_gathers_them(
-        repo_root, tmp_path, local_runs):
+        repo_root, tmp_path, local_runs, command):
     """submitit's local executor runs the code path of --launcher slurm. Its jobs, killed mid-run as SLURM
     preemption does (SIGTERM, which submitit lets pass, then SIGKILL), then resubmitted by the same
     command, resume and write the files, and the metrics.csv, of runs never stopped."""
@@ -63,16 +68,18 @@ def test_jobs_through_submitit_killed_mid_run_and_resubmitted_end_as_local_runs_
         assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
         assert list(plots.read_metrics(run / "metrics.csv")["step"]) == list(range(300, 901, 300))
         assert (run / "metrics.csv").read_bytes() == (local / "metrics.csv").read_bytes()
-    gathered = run_cli(*CLUSTER, "--run-dir", str(tmp_path), "--plot-only", cwd=repo_root)
-    assert gathered.returncode == 0 and "| dense (4) |" in gathered.stdout and "| 2 |" in gathered.stdout
+    code, _ = command(reacher, *CLUSTER, "--run-dir", tmp_path, "--plot-only")
+    gathered = command.out
+    assert code == 0 and "| dense (4) |" in gathered and "| 2 |" in gathered
 
 
-def test_the_sbatch_script_asks_for_the_cpus_time_and_array_of_the_command(repo_root, tmp_path):
-    out = run_cli("--rewards", "dense", "sparse", "--seeds", "1", "2", "--n-demos", "5", "--run-dir",
-                  str(tmp_path), "--launcher", "slurm", "--slurm.sbatch-only", "--slurm.cpus", "3",
-                  "--slurm.time", "90", "--slurm.partition", "long", "--slurm.mem-gb", "6", cwd=repo_root)
-    assert out.returncode == 0, out.stderr[-2000:]
+def test_the_sbatch_script_asks_for_the_cpus_time_and_array_of_the_command(tmp_path, command):
+    code, err = command(reacher, "--rewards", "dense", "sparse", "--seeds", "1", "2", "--n-demos", "5",
+                        "--run-dir", tmp_path, "--launcher", "slurm", "--slurm.sbatch-only", "--slurm.cpus", "3",
+                        "--slurm.time", "90", "--slurm.partition", "long", "--slurm.mem-gb", "6")
+    out = command.out
+    assert code == 0, err[-2000:]
     for line in ("#SBATCH --array=0-3%4", "#SBATCH --cpus-per-task=3", "#SBATCH --time=90",
                  "#SBATCH --partition=long", "#SBATCH --mem=6GB", "#SBATCH --signal=USR2@120"):
-        assert line in out.stdout.splitlines()
-    assert "submitted" not in out.stdout and not list(tmp_path.glob("reacher/slurm/*.pkl"))  # none submitted
+        assert line in out.splitlines()
+    assert "submitted" not in out and not list(tmp_path.glob("reacher/slurm/*.pkl"))  # none submitted
