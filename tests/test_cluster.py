@@ -7,6 +7,7 @@ import sys
 import time
 
 import pytest
+import submitit  # noqa: F401  (imported here, not under a test's captured output: its logger keeps the stream)
 
 import plots
 import reacher
