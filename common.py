@@ -301,6 +301,12 @@ def read_npz(path, names=None):
     return arrays
 
 
+@_reader("npz")
+def npz_names(path):
+    with zipfile.ZipFile(path) as archive:
+        return [n.removesuffix(".npy") for n in archive.namelist()]
+
+
 def read_if_whole(read, path, default=None):
     """read(path) (one of the readers above), or `default` where the file is missing or damaged: for a file
     that its caller makes again."""
@@ -308,12 +314,6 @@ def read_if_whole(read, path, default=None):
         return read(path)
     except (FileNotFoundError, DamagedFile):
         return default
-
-
-@_reader("npz")
-def npz_names(path):
-    with zipfile.ZipFile(path) as archive:
-        return [n.removesuffix(".npy") for n in archive.namelist()]
 
 
 def save_gif(path, frames, fps):

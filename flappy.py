@@ -907,10 +907,12 @@ def pipe_speed(video):
     """How far the pipes move to the left between frames, in the game's pixels (its screen's width), from the
     columns that an upper pipe's green covers in the top eighth (above every gap); None where none is seen,
     or in a video of under 60 frames (too few for redraw() to tell the pipes from their background)."""
+    if len(video) < 60:
+        return None
     top = video[:, :len(video[0]) // 8].astype(np.int16)
     cols = (np.abs(top - PIPE_RGB).sum(-1) < 60).any(1)  # (T, width): the columns a pipe covers
     w = cols.shape[1]
-    if len(video) < 60 or not cols[:-1].any():
+    if not cols[:-1].any():
         return None
     scale = WIDTH / w
     mismatch = [(cols[1:, :w - s] ^ cols[:-1, s:]).sum() for s in range(int(4 * PIPE_SPEED / scale) + 1)]
@@ -923,8 +925,7 @@ def redraw(video, source="demos"):
     video) removed; what moves in the play area drawn as this game's pipes, and the bird (the yellow in its
     column band) as this game's 34 x 24 box around its centre. theta' then learns, and its reward compares,
     heights in this game's units whatever the renderer's sprite, anchor, sky or frame size (docs/flappy.md,
-    "Your own videos"). The ground line: the lowest row in which something moves in some frames, but not
-    across the whole width (a scrolling ground does) -- the lower pipes reach it."""
+    "Your own videos"). The ground line is where the lowest pipes end (ground_row)."""
     T, _, w, _ = video.shape
     sample = video[::max(1, T // 60)].astype(np.float32)
     sample[_yellow(sample)] = np.nan  # the bird: where it stays for a while, still not the background

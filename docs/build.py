@@ -110,6 +110,11 @@ class Data:
         raise ValueError(f"docs/{path}: no table cell in row '{row}', column '{column}'")
 
 
+    def curves(self, exp):
+        """{label: curve} of an experiment's script (its LABELS, as its summary.md names the curves)."""
+        script = (self.docs / "runs" / exp / "script.txt").read_text().removesuffix(".py")
+        return {label: curve for curve, label in importlib.import_module(script).LABELS.items()}
+
     def results(self, exp, digits, path=None):
         """A figure's results as a page's table: each curve of its summary.md, its final score, mean ± 95 %
         interval at `digits` decimals from the runs' metrics.csv (the script's LABELS name the curves), and
@@ -117,9 +122,7 @@ class Data:
         printed numbers."""
         lines = (self.docs / (path or f"runs/{exp}/summary.md")).read_text().splitlines()
         start = next(i for i, line in enumerate(lines) if line.startswith("| curve |"))
-        if path is None:
-            script = (self.docs / "runs" / exp / "script.txt").read_text().removesuffix(".py")
-            curves = {label: curve for curve, label in importlib.import_module(script).LABELS.items()}
+        curves = self.curves(exp) if path is None else {}
         rows = ["| curve | final score (mean ± 95 % interval) | per seed |", "|---|---|---|"]
         for line in lines[start + 2:]:
             if not line.startswith("|"):
@@ -139,8 +142,7 @@ class Data:
         seed, as the summary prints it; with the goal's line before it."""
         text = (self.docs / "runs" / exp / "summary.md").read_text()
         part = text.split("## The state-only methods against the hand-crafted reward")[1]
-        script = (self.docs / "runs" / exp / "script.txt").read_text().removesuffix(".py")
-        curves = {label: curve for curve, label in importlib.import_module(script).LABELS.items()}
+        curves = self.curves(exp)
         goal = next(line for line in part.splitlines() if line.startswith("Goal:"))
         header = ("| state-only method | final score (mean ± 95 % interval) | first step at the goal, per "
                   "seed |")
