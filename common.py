@@ -4,7 +4,7 @@ In the order a reader of a script meets them: seeding; the reward r_t = -psi(||s
 of the paper and ours, the contrast; demonstration files (npz, no pickle, validated), atomic writes and
 the one reader of each kind of file read back (a damaged file: one DamagedFile line);
 the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms, the ranking
-table and reward maps); the loss of GAIfO's discriminator, the state-only peer. How the runs of a figure
+table and reward maps); GAIfO's discriminator, the state-only peer, and DAC's absorbing state. How the runs of a figure
 are planned, run and resumed is runs.py's; their figure and summary, plots.py's.
 """
 
@@ -19,6 +19,7 @@ import warnings
 import zipfile
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -514,20 +515,25 @@ def plot_reward_maps(path, maps, grid, states, xlabel, ylabel, title):
 # ---------------------------------------------------------------------------
 def discriminator_loss(d, expert, agent, mix, gp_weight=10.0):
     """GAIfO's loss of D, whose output is the logit of "an expert transition": the cross-entropy of expert
-    transitions (label 1) and the agent's own (label 0), plus the gradient penalty of WGAN-GP, weight 10
-    (DAC: Kostrikov et al. 2019), at the points mix * expert + (1 - mix) * agent. expert, agent: tuples of
-    the tensors D reads, one row per transition; mix: (rows,) numbers in [0, 1] from the run's RNG."""
+    transitions (label 1) and the agent's own (label 0), plus the gradient penalty of WGAN-GP, weight
+    gp_weight (DAC's: 10, Kostrikov et al. 2019), at the points mix * expert + (1 - mix) * agent. expert,
+    agent: tuples of the tensors D reads, one row per transition; mix: (rows,) numbers in [0, 1] from the
+    run's RNG. Returns the loss and D's accuracy on the batch: the share of expert transitions it calls
+    expert (logit > 0), and of the agent's it calls the agent's."""
     expert_logit = d(*expert)
     agent_logit = d(*agent)
     loss = (F.binary_cross_entropy_with_logits(expert_logit, torch.ones_like(expert_logit))
             + F.binary_cross_entropy_with_logits(agent_logit, torch.zeros_like(agent_logit)))
+    accuracy = torch.stack([(expert_logit > 0).float().mean(), (agent_logit < 0).float().mean()]).detach()
+    if gp_weight == 0:  # no penalty: none of its second-order gradients
+        return loss, accuracy
     mixed = []
     for e, a in zip(expert, agent):
         w = torch.as_tensor(mix, dtype=torch.float32, device=e.device).view(-1, *[1] * (e.dim() - 1))
         mixed.append((w * e.float() + (1 - w) * a.float()).requires_grad_(True))
     grads = torch.autograd.grad(d(*mixed).sum(), mixed, create_graph=True)
     norm = torch.cat([g.flatten(1) for g in grads], 1).norm(dim=1)
-    return loss + gp_weight * ((norm - 1) ** 2).mean()
+    return loss + gp_weight * ((norm - 1) ** 2).mean(), accuracy
 
 
 GAIFO_LR = 1e-3  # the learning rate of D's Adam (DAC; docs/state_only.md)
@@ -539,7 +545,10 @@ class GAIfO:
     one row each, on D's device). reward(): the current D's log D - log(1 - D), i.e. its logit; update():
     one step of D on a batch of the agent's own transitions against as many expert ones. An off-policy
     learner asks the reward of each replayed batch (Discriminator-Actor-Critic), an on-policy one that of
-    each rollout."""
+    each rollout. `accuracy`: D's on the batch of its last step (expert, agent), the `columns` of metrics.csv
+    that a GAIfO run adds (runs.RunLog)."""
+
+    columns = ("d_expert_acc", "d_agent_acc")
 
     def __init__(self, d, expert, gp_weight=10.0, opt=None):
         self.d = d
@@ -547,6 +556,7 @@ class GAIfO:
         self.gp_weight = gp_weight
         self.opt = opt or torch.optim.Adam(d.parameters(), lr=GAIFO_LR)
         self.device = expert[0].device
+        self.accuracy = torch.full((2,), float("nan"))
 
     def reward(self, *transition):
         """D's logit of each transition (numpy arrays or tensors), without gradient."""
@@ -558,7 +568,8 @@ class GAIfO:
         (which expert transitions, where the penalty's points lie)."""
         idx = torch.as_tensor(rng.integers(0, len(self.expert[0]), len(agent[0])), device=self.device)
         expert = tuple(v[idx] for v in self.expert)
-        loss = discriminator_loss(self.d, expert, agent, rng.random(len(agent[0])), self.gp_weight)
+        loss, self.accuracy = discriminator_loss(self.d, expert, agent, rng.random(len(agent[0])),
+                                                 self.gp_weight)
         self.opt.zero_grad()
         loss.backward()
         self.opt.step()
@@ -574,3 +585,41 @@ class GAIfO:
     def modules(self):
         """What a run's checkpoint saves of it: D and its Adam."""
         return dict(d=self.d, d_opt=self.opt)
+
+
+def with_absorbing(expert, ends, pair):
+    """The expert's transitions with DAC's two absorbing ones after each episode that ended before its time
+    limit: pair(s_T, s_a) and pair(s_a, s_a), s_a the all-zero state (AbsorbingState). expert: the tuple of
+    tensors D reads, a row per transition; ends: a tensor of those episodes' last states s_T, a row each;
+    pair(s, s_next): the script's transitions as D reads them, a tuple like expert."""
+    if len(ends) == 0:
+        return expert
+    zero = torch.zeros_like(ends)
+    return tuple(torch.cat(rows) for rows in zip(expert, pair(ends, zero), pair(zero, zero)))
+
+
+class AbsorbingState(gym.Wrapper):
+    """DAC's absorbing state (Kostrikov et al. 2019) for a reward learnt from the expert's transitions. An
+    episode that ends before its time limit (a crash, a collision, a lost life) does not end there: its last
+    step leads to the absorbing state s_a, the all-zero observation, and one more step, whatever the action,
+    leads from s_a to s_a; then the episode is cut (truncated). The learner stores both transitions as
+    ones it bootstraps through (not "done"), so that the value of an end is what D pays at s_a for ever
+    after, r(s_a, s_a) / (1 - gamma): an end that the expert never reaches is then a loss, not the end of
+    the losses. D scores the transitions into s_a like any other (the expert's own ends: with_absorbing).
+    No real observation of these tasks is all zeros (the Mover's holds its obstacle's place, in 0.3-0.7 of
+    the arena; a frame holds the ground or the sky: tests), so s_a needs no indicator of its own, as DAC's
+    does in MuJoCo. An episode cut at its time limit is cut as before."""
+
+    def reset(self, **kwargs):
+        self.absorbed = False
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        zero = np.zeros(self.observation_space.shape, self.observation_space.dtype)
+        if self.absorbed:  # (s_a, s_a), then the cut
+            return zero, 0.0, False, True, {}
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated:  # (s_T-1, s_a): the episode goes on, to the self-loop
+            self.absorbed = True
+            return zero, reward, False, False, info
+        return obs, reward, terminated, truncated, info

@@ -22,7 +22,7 @@ import warnings
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
@@ -83,7 +83,9 @@ class Args:
     """training epochs of behaviour cloning"""
     # state-only peers
     gaifo_gp: float = 10.0
-    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10; also the largest that leaves D
+    separating here, benchmarks/gaifo_penalty.py)"""
+    curve_options: ClassVar = {"gaifo": ("gaifo_gp",)}  # in GAIfO's config.json alone (runs.settings)
     # DQN
     gamma: float = 0.99
     """discount factor (Keras-FlappyBird: 0.99)"""
@@ -635,6 +637,8 @@ def make_env(args, run=None, learnt=None):
     if model is None and run.model_file:
         model = load_model(run.model_file)
     reference = load_model(run.reference_file) if run.reference_file else None
+    if learnt:  # DAC: a crash leads to the absorbing state, which D scores (Beyond the paper)
+        env = common.AbsorbingState(env)
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)
 
@@ -696,7 +700,9 @@ class FrameReplay:
 
     def _stack(self, idx):
         back = np.minimum(np.arange(STACK - 1, -1, -1)[None], self.t[idx][:, None])
-        return self.frames[(idx[:, None] - back) % self.size]
+        stacks = self.frames[(idx[:, None] - back) % self.size]
+        stacks[~stacks[:, -1].any((1, 2))] = 0  # DAC's absorbing state (a GAIfO run's): all four frames zero
+        return stacks
 
     def sample(self, n, rng, device):
         oldest = (self.pos - self.count) % self.size  # its predecessors are gone: skip the first STACK slots
@@ -748,7 +754,7 @@ def train_run(args, run, learnt_reward=None):
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
     log = runs.RunLog(run.out, METRICS, ["td_loss", "q_mean"], env, rb,
                       q_network=q_network, target_network=target_network, optimizer=optimizer, rng=rng,
-                      **(learnt.modules() if learnt else {}))
+                      learnt=learnt)
 
     obs, _ = env.reset(seed=run.seed)
     rb.start(obs)
@@ -869,7 +875,7 @@ def main(args):
     planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
     if not runs.launch(args, planned, train_curve, args.exp_name):
         return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
-    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    finished = plots.gather_runs(exp_dir, args.rewards, lambda curve: runs.settings(args, curve))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     levels = reference_levels(args)
@@ -1208,9 +1214,13 @@ def expert_transitions(demos):
 
 
 def gaifo_for(args, run, device):
-    """GAIfO's reward for train_run (common.GAIfO): this D and the transitions of the run's demo videos."""
-    expert = expert_transitions(read_cached_videos(run.demo_file)).to(device)
-    return common.GAIfO(Discriminator().to(device), (expert,), args.gaifo_gp)
+    """GAIfO's reward for train_run (common.GAIfO): this D and the transitions of the run's demo videos, those
+    into the absorbing state (common.with_absorbing) after each video that ends in a crash."""
+    videos = read_cached_videos(run.demo_file)
+    ends = [stack(f)[-1] for f in videos["frames"] if len(f) - 1 < args.episode_len]
+    expert = common.with_absorbing((expert_transitions(videos),), torch.as_tensor(np.array(ends)).view(
+        -1, STACK, OBS_SIZE, OBS_SIZE), lambda s, s_next: (transition(s, s_next),))
+    return common.GAIfO(Discriminator().to(device), tuple(v.to(device) for v in expert), args.gaifo_gp)
 
 
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 32 kB each) for M

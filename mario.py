@@ -102,8 +102,10 @@ class Args:
     """forward-loss weight against the inverse loss (Pathak et al.: 0.2)"""
     icm_loss_scale: float = 10.0
     """ICM loss weight against the policy loss (noreward-rl PREDICTION_LR_SCALE: 10)"""
-    gaifo_gp: float = 10.0
-    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
+    gaifo_gp: float = 1.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10; here the largest that leaves D
+    separating, benchmarks/gaifo_penalty.py)"""
+    curve_options: ClassVar = {"gaifo": ("gaifo_gp",)}  # in GAIfO's config.json alone (runs.settings)
     # evaluation
     eval_every: int = 4_000
     """agent steps between greedy evaluations of the shared model (a separate process)"""
@@ -494,7 +496,7 @@ def rollout_reward_model(args, run, nets, expert, device):
         model = load_model(run.model_file).to(device)
         reference = load_model(run.reference_file).to(device) if run.reference_file else None
         return VideoReward(run.reward, model, reference, **run.constants(), bfloat16=args.job.fast)
-    if run.reward == "gaifo":
+    if "d" in nets:  # GAIfO's
         d, d_state = nets["d"]
         return common.GAIfO(d, (expert,), args.gaifo_gp, opt=shared_adam(d, d_state, common.GAIFO_LR))
     return None
@@ -588,6 +590,8 @@ def a3c_worker(rank, args, run, nets, expert, counter, stats, stop):
     shared, adam_state = nets["model"]
     optimizer = shared_adam(shared, adam_state, args.learning_rate)
     reward_model = rollout_reward_model(args, run, nets, expert, runs.pick_device(args.job.device))
+    if "d" in nets:  # DAC: a lost life leads to the absorbing state, which D scores (GAIfO)
+        env = common.AbsorbingState(env)
     rng = np.random.default_rng(run.seed * 1000 + rank)  # the expert transitions D is shown
     obs, info = env.reset()
     hc = None
@@ -618,10 +622,12 @@ def a3c_worker(rank, args, run, nets, expert, counter, stats, stop):
         for lp, sp in zip(local.parameters(), shared.parameters()):
             sp.grad = lp.grad
         optimizer.step()
+        n = len(rollout["actions"])
         with counter.get_lock():
-            counter.value += len(rollout["actions"])
+            counter.value += n
+        accuracy = (reward_model.accuracy * n).tolist() if "d" in nets else []  # D's, a step: GAIfO's
         with stats.get_lock():  # run plumbing: the interval's sums, for the evaluator's metrics.csv
-            for i, v in enumerate((len(rollout["actions"]), float(np.sum(rewards)), *terms)):
+            for i, v in enumerate((n, float(np.sum(rewards)), *terms, *accuracy)):
                 stats[i] += v
         if done:
             obs, info = env.reset()
@@ -634,6 +640,16 @@ def a3c_worker(rank, args, run, nets, expert, counter, stats, stop):
 STATS = ["steps", "reward", "policy_loss", "value_loss", "entropy"]
 EVALUATIONS = ["step", "score", "flag", "snapshot_step", "reward_mean", "policy_loss", "value_loss",
                "entropy", "seconds", "sps"]  # metrics.csv's columns (seconds, sps: in timing.csv)
+
+
+def worker_stats(nets):
+    """STATS, and a GAIfO run's D accuracy (common.GAIfO.columns), summed a step."""
+    return STATS + list(common.GAIfO.columns) * ("d" in nets)
+
+
+def evaluations(nets):
+    """EVALUATIONS, and a GAIfO run's D accuracy (the mean over the interval's steps)."""
+    return EVALUATIONS + list(common.GAIfO.columns) * ("d" in nets)
 
 
 def greedy_episode(env, ac, stuck_limit=200, frames=None):
@@ -666,7 +682,7 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
     if "d" in nets:
         local["d"] = Discriminator()
     first_step, saved = resumed or (-1, {"seconds": 0.0})
-    log = runs.MetricsLog(run.out, EVALUATIONS, timing=("seconds", "sps"),
+    log = runs.MetricsLog(run.out, evaluations(nets), timing=("seconds", "sps"),
                           resume_step=first_step if resumed else None)
     start = time.time() - saved["seconds"]
     last_step = counter.value
@@ -684,8 +700,8 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
             local[name].load_state_dict(net.state_dict())
             adam[name] = [{k: v.clone() for k, v in s.items()} for s in state]
         with stats.get_lock():
-            sums = dict(zip(STATS, stats[:]))
-            stats[:] = [0.0] * len(STATS)
+            sums = dict(zip(worker_stats(nets), stats[:]))
+            stats[:] = [0.0] * len(sums)
         steps = sums.pop("steps") or float("nan")
         means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
         x, flag = greedy_episode(env, local["model"], args.eval_patience)
@@ -731,24 +747,24 @@ def in_child(name, errors, stop, fn, *args):
         stop.set()
 
 
-def train_run(args, run):
+def train_run(args, run, learnt_reward=None):
     """Step 2 of Algorithm 1 for one (reward, seed) run: Hogwild A3C, `workers` processes (a3c_worker) that
     share one actor-critic and its Adam, and the evaluator (a3c_evaluator), started and joined as
     minimalRL's are. An error in any of them, one killed, or Ctrl-C stops them all, in one line; the
-    evaluated rows stay on disk."""
+    evaluated rows stay on disk. learnt_reward(args, run): for a reward learnt during the run (gaifo_for,
+    Beyond the paper), its shared nets ({name: (net, Adam state)}) and the expert transitions it reads."""
     ctx = a3c_context()
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()
     nets = {"model": (shared, shared_adam_state(shared))}  # name -> (net, its Adam's state), all shared
     expert = None
-    if run.reward == "gaifo":  # GAIfO's D (Beyond the paper) is shared as the model is, and what it reads
-        d = Discriminator().share_memory()
-        nets["d"] = (d, shared_adam_state(d))
-        expert = expert_transitions(args).share_memory_()
+    if learnt_reward:  # GAIfO's D (Beyond the paper), shared as the model is, and what it reads
+        learnt, expert = learnt_reward(args, run)
+        nets.update(learnt)
     counter = ctx.Value("l", 0)
     # a stopped run resumes from the shared nets and Adams of its last evaluation (benchmarks/README.md,
     # "Resume"); the workers' emulators start the level again
-    written = [c for c in EVALUATIONS if c not in ("seconds", "sps")]  # metrics.csv's header, checked
+    written = [c for c in evaluations(nets) if c not in ("seconds", "sps")]  # metrics.csv's header, checked
     modules = {name: net for name, (net, _) in nets.items()}
     resumed = runs.load_checkpoint(run.out, modules, {}, columns=written)
     if resumed:
@@ -757,7 +773,7 @@ def train_run(args, run):
                 for k, v in saved.items():
                     s[k].copy_(v)
         counter.value = resumed[1]["counter"]
-    stats = ctx.Array("d", len(STATS))
+    stats = ctx.Array("d", len(worker_stats(nets)))
     stop = ctx.Event()
     errors = ctx.Queue()
     jobs = {f"worker {rank}": (a3c_worker, rank, args, run, nets, expert, counter, stats, stop)
@@ -832,10 +848,10 @@ def prepare_reward(args, cache, exp_dir):
 
 def train_curve(args, run):
     """One (reward, seed) run of the figure: BCO learns by cloning (Beyond the paper); every other curve
-    by train_run's A3C."""
+    by train_run's A3C, GAIfO's with its discriminator learnt alongside."""
     if run.reward == "bco":
         return train_bco(args, run)
-    return train_run(args, run)
+    return train_run(args, run, gaifo_for if run.reward == "gaifo" else None)
 
 
 def main(args):
@@ -853,7 +869,7 @@ def main(args):
     planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
     if not runs.launch(args, planned, train_curve, args.exp_name, one_at_a_time=True):
         return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
-    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    finished = plots.gather_runs(exp_dir, args.rewards, lambda curve: runs.settings(args, curve))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     videos = common.read_if_whole(common.read_json, exp_dir / "videos.json", [])
@@ -1151,6 +1167,19 @@ def expert_transitions(args):
     """Every transition of the expert videos (expert_data, from the cache), as D and M read them."""
     demos = expert_data(args, Path(args.job.run_dir) / "cache" / "mario")[0]
     return torch.cat([transition(stack(d)) for d in demos])
+
+
+def gaifo_for(args, run):
+    """GAIfO's reward for train_run: its D, shared by the A3C workers as the model is, with its Adam's
+    state ({"d": (D, state)}), and the expert transitions D is shown, those into the absorbing state
+    (common.with_absorbing) after each video whose player reached the flag (the level's end)."""
+    demos, _, report, _ = expert_data(args, Path(args.job.run_dir) / "cache" / "mario")
+    ends = [stack(d)[-1] for d, video in zip(demos, report) if video.get("flag")]
+    expert = common.with_absorbing((torch.cat([transition(stack(d)) for d in demos]),),
+                                   torch.as_tensor(np.array(ends)).view(-1, STACK, OBS_SIZE, OBS_SIZE),
+                                   lambda s, s_next: (torch.cat([s, s_next[:, -1:]], 1),))
+    d = Discriminator().share_memory()
+    return {"d": (d, shared_adam_state(d))}, expert[0].share_memory_()
 
 class TransitionNet(nn.Module):
     """The conv head over a transition's 5 frames as channels (or a state's 4), 256 ReLU units: GAIfO's D

@@ -87,8 +87,10 @@ class Args:
     sigma_quantile: float = 0.5
     """sigma of the Gaussian reward: the held-out expert error at this quantile is paid 0.5 (paper: fixed)"""
     # state-only peers
-    gaifo_gp: float = 10.0
-    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
+    gaifo_gp: float = 0.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10; here the largest that leaves D
+    separating, benchmarks/gaifo_penalty.py)"""
+    curve_options: ClassVar = {"gaifo": ("gaifo_gp",)}  # in GAIfO's config.json alone (runs.settings)
     # DDPG
     gamma: float = 0.9
     """discount factor (not stated in the paper)"""
@@ -605,6 +607,8 @@ def make_env(args, run=None, learnt=None):
     if model is None and run.model_file:
         model = load_model(run.model_file, args.job.fast)
     reference = load_model(run.reference_file, args.job.fast) if run.reference_file else None
+    if learnt:  # DAC: a collision leads to the absorbing state, which D scores (Beyond the paper)
+        env = common.AbsorbingState(env)
     env = ShapedReward(env, run.reward, args, model, reference, **run.constants())
     return gym.wrappers.RecordEpisodeStatistics(env)
 
@@ -707,8 +711,7 @@ def train_run(args, run, learnt_reward=None):
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
     log = runs.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
                       actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
-                      actor_target=actor_target, critic_target=critic_target, rng=rng,
-                      **(learnt.modules() if learnt else {}))
+                      actor_target=actor_target, critic_target=critic_target, rng=rng, learnt=learnt)
 
     obs, _ = env.reset(seed=run.seed)
     obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint
@@ -827,7 +830,7 @@ def main(args):
     planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
     if not runs.launch(args, planned, train_curve, args.exp_name):
         return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
-    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    finished = plots.gather_runs(exp_dir, args.rewards, lambda curve: runs.settings(args, curve))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     text = plots.plot_and_summarise(
@@ -984,12 +987,16 @@ class Discriminator(nn.Module):
 
 
 def gaifo_for(args, run, device):
-    """GAIfO's reward for train_run (common.GAIfO): this D and the expert's transitions (s_t, s_{t+1})."""
+    """GAIfO's reward for train_run (common.GAIfO): this D and the expert's transitions (s_t, s_{t+1}), those
+    into the absorbing state (common.with_absorbing) after each episode that ended at the target."""
     expert_states = common.load_demos(run.demo_file, "states", dim=12)
     obs = np.concatenate([s[:-1] for s in expert_states])
     next_obs = np.concatenate([s[1:] for s in expert_states])
     d = Discriminator(obs.mean(0), obs.std(0) + 1e-6).to(device)
     expert = (torch.as_tensor(obs, device=device), torch.as_tensor(next_obs, device=device))
+    ends = [s[-1] for s in expert_states if len(s) - 1 < args.episode_len]  # at the target: DAC's absorbing
+    expert = common.with_absorbing(expert, torch.as_tensor(np.array(ends), device=device).view(-1, 12),
+                                   lambda s, s_next: (s, s_next))
     return common.GAIfO(d, expert, args.gaifo_gp)
 
 

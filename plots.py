@@ -60,10 +60,11 @@ def metrics_problem(path, config):
 
 def gather_runs(exp_dir, names, wanted=None, column="score"):
     """{name: (steps, [score per seed])} for every finished run under exp_dir/<name>/seed*/; with
-    `wanted` (runs.settings()), only the runs made with those settings: the others are named and left out,
-    as is a run whose config.json or metrics.csv does not read, or does not hold each of its evaluations
-    once. A seed's score is its own row at each evaluation step: a seed whose steps are not its curve's
-    others' (the most common, then the longest) is named and left out, never cut to the others' length."""
+    `wanted` (runs.settings(), or a curve's name -> its settings), only the runs made with those settings:
+    the others are named and left out, as is a run whose config.json or metrics.csv does not read, or does
+    not hold each of its evaluations once. A seed's score is its own row at each evaluation step: a seed
+    whose steps are not its curve's others' (the most common, then the longest) is named and left out,
+    never cut to the others' length."""
     out = {}
     for name in names:
         curves = []
@@ -76,7 +77,8 @@ def gather_runs(exp_dir, names, wanted=None, column="score"):
                 else:
                     print(f"{err}: left out (the same command without --plot-only runs it again)")
                     continue
-            differ = [k for k, v in (wanted or {}).items() if json.dumps(config.get(k)) != json.dumps(v)]
+            want = wanted(name) if callable(wanted) else wanted or {}
+            differ = [k for k, v in want.items() if json.dumps(config.get(k)) != json.dumps(v)]
             problem = metrics_problem(path, config)
             if differ:
                 print(f"{path.parent}: made with other settings ({', '.join(sorted(differ))}), not plotted")

@@ -21,7 +21,7 @@ import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, get_args
+from typing import Annotated, ClassVar, Literal, get_args
 
 # torch's OpenMP threads sleep while they wait, not spin, and numpy's BLAS keeps to one thread: beside
 # other work the fits and frame resizing stay fast, and no number changes (benchmarks/README.md,
@@ -96,8 +96,10 @@ class Args:
     calibrate: bool = True
     """model-based rewards use tanh(e / c), c = median error of random actions (paper: c = 1)"""
     # state-only peers
-    gaifo_gp: float = 10.0
-    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10)"""
+    gaifo_gp: float = 0.0
+    """weight of the gradient penalty on GAIfO's discriminator (DAC: 10; here the largest that leaves D
+    separating, benchmarks/gaifo_penalty.py)"""
+    curve_options: ClassVar = {"gaifo": ("gaifo_gp",)}  # in GAIfO's config.json alone (runs.settings)
     # DDPG
     gamma: float = 0.5
     """discount factor (not stated in the paper)"""
@@ -658,8 +660,7 @@ def train_run(args, run, learnt_reward=None):
     # run plumbing: metrics.csv and the checkpoints a stopped run resumes from (a learnt reward's with them)
     log = runs.RunLog(run.out, METRICS, ["critic_loss", "actor_loss", "q_mean"], env, rb,
                       actor=actor, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
-                      actor_target=actor_target, critic_target=critic_target, rng=rng,
-                      **(learnt.modules() if learnt else {}))
+                      actor_target=actor_target, critic_target=critic_target, rng=rng, learnt=learnt)
 
     obs, _ = env.reset(seed=run.seed)
     obs, start = log.resume(obs)  # a stopped run goes on from its last checkpoint
@@ -775,7 +776,7 @@ def main(args):
     planned = [] if args.job.plot_only else runs.plan_runs(exp_dir, args, run_inputs)
     if not runs.launch(args, planned, train_curve, args.exp_name):
         return  # submitted to SLURM: --plot-only draws the figure once the jobs have finished
-    finished = plots.gather_runs(exp_dir, args.rewards, runs.settings(args))
+    finished = plots.gather_runs(exp_dir, args.rewards, lambda curve: runs.settings(args, curve))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
     levels = reference_levels(args)

@@ -226,11 +226,15 @@ class RunOptions:
 RUN_FLAGS = tyro.conf.arg(name="")  # Annotated[RunOptions, RUN_FLAGS]: --run-dir, --workers, not --job.run-dir
 
 
-def settings(args):
-    """The options that change what a run computes, its config.json: every Args field but the run options
-    (`job`, but for the fields its Args.job_in_config names), the preset (a name for some of the others'
-    values), the curves and seeds (a run is one of each), and those its Args.not_in_config names."""
-    left_out = {"job", "preset", "rewards", "seeds", *getattr(args, "not_in_config", ())}
+def settings(args, curve=None):
+    """The options that change what a run of `curve` computes, its config.json: every Args field but the
+    run options (`job`, but for the fields its Args.job_in_config names), the preset (a name for some of
+    the others' values), the curves and seeds (a run is one of each), those its Args.not_in_config names,
+    and those that only another curve reads (Args.curve_options: {curve: its own options}). Without a
+    curve: the options of every curve's config.json."""
+    own = getattr(args, "curve_options", {})
+    others = [o for name, options in own.items() if name != curve for o in options]
+    left_out = {"job", "preset", "rewards", "seeds", *getattr(args, "not_in_config", ()), *others}
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(args) if f.name not in left_out}
     values.update({name: getattr(args.job, name) for name in getattr(args, "job_in_config", ())})
     return values
@@ -429,7 +433,7 @@ def plan_runs(exp_dir, args, run_inputs):
             for stale in [*out.glob(".*.tmp"), *out.glob("replay/.*.tmp")]:  # a kill while it was written
                 stale.unlink()
             run = Run(name, seed, str(out), **run_inputs.get((name, seed), run_inputs.get(name, {})))
-            config = dict(settings(args), reward=name, seed=seed, model=run.inputs(),
+            config = dict(settings(args, name), reward=name, seed=seed, model=run.inputs(),
                           calibration=run.constants())
             cfg = json.dumps(config, indent=1)
             done = common.read_if_whole(common.read_json, out / "config.json")
@@ -478,7 +482,8 @@ def _metrics_rows(out):
 # a metrics column's TensorBoard tag, CleanRL's names where CleanRL has the column
 BOARD_TAGS = {"score": "charts/score", "train_return": "charts/episodic_return", "sps": "charts/SPS",
               "epsilon": "charts/epsilon", "reward_mean": "charts/reward_mean", "q_mean": "losses/q_values",
-              "entropy": "losses/entropy"}
+              "entropy": "losses/entropy", "d_expert_acc": "gaifo/d_expert_accuracy",
+              "d_agent_acc": "gaifo/d_agent_accuracy"}
 
 
 class MetricsLog:
@@ -707,12 +712,17 @@ class RunLog:
     a second. A checkpoint (save_checkpoint) is written at the first episode start after a row: the
     `named` networks, optimizers and numpy Generators, the env's action-space RNG and its RNG before that
     reset, the replay memory's new slots and these sums; the same command resumes from there, with the
-    metrics.csv of a run that was never stopped (benchmarks/README.md, "Resume")."""
+    metrics.csv of a run that was never stopped (benchmarks/README.md, "Resume"). `learnt`: a reward learnt
+    during the run (common.GAIfO): its modules are saved too, and its measures of each update (`accuracy`)
+    are columns of their own (`columns`), averaged as the losses are."""
 
-    def __init__(self, out, columns, losses, env, replay, **named):
+    def __init__(self, out, columns, losses, env, replay, learnt=None, **named):
         self.out = out
-        self.columns = columns
-        self.losses = list(losses)
+        extra = list(learnt.columns) if learnt else []
+        self.columns = [c for c in columns if c != "sps"] + extra + ["sps"] * ("sps" in columns)
+        self.losses = list(losses) + extra
+        self.learnt = learnt
+        named.update(learnt.modules() if learnt else {})
         self.env = env
         self.replay = replay
         self.modules = {k: v for k, v in named.items() if not isinstance(v, np.random.Generator)}
@@ -750,7 +760,8 @@ class RunLog:
             self.train_return = float(info["episode"]["r"])
 
     def update(self, *losses):
-        self.updates.append(torch.stack(losses).detach())
+        measures = self.learnt.accuracy.to(losses[0].device) if self.learnt else losses[0].new_zeros(0)
+        self.updates.append(torch.cat([torch.stack(losses).detach(), measures]))
 
     def env_reset(self, env):
         """env.reset(), its RNG state before it kept: a resume from this step's checkpoint does it again."""

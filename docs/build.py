@@ -42,6 +42,28 @@ class Data:
         seconds = round(json.loads((self.benchmarks / "suites.json").read_text())[name]["seconds"])
         return f"{seconds} s" if seconds < 60 else f"{seconds // 60} min {seconds % 60} s"
 
+    def penalty(self):
+        """GAIfO's gradient-penalty weights as benchmarks/gaifo_penalty.py measured them: a table of each task's
+        held-out AUC of D by weight, and the weight its script uses."""
+        measured = json.loads((self.benchmarks / "gaifo_penalty.json").read_text())
+        weights = sorted({w for m in measured.values() for w in m["auc"]}, key=float, reverse=True)
+        rows = ["| task | " + " | ".join(f"weight {float(w):g}" for w in weights) + " | the script's weight |",
+                "|---" * (len(weights) + 2) + "|"]
+        for task, m in measured.items():  # a weight below the first that separates is not tried: "—"
+            aucs = [f"{m['auc'][w]:.3f}" if w in m["auc"] else "—" for w in weights]
+            rows.append(f"| {task} | " + " | ".join(aucs) + f" | {m['chosen']:g} |")
+        return "\n".join(rows)
+
+    def chosen(self, task):
+        """The penalty weight benchmarks/gaifo_penalty.py chose for a task."""
+        return f"{json.loads((self.benchmarks / 'gaifo_penalty.json').read_text())[task]['chosen']:g}"
+
+    def paid(self, task, seed, what, digits=1):
+        """What a GAIfO run's D paid at its checkpoint (benchmarks/gaifo_reward.py): `what` one of its keys
+        ("expert", "random play", "s_a to s_a", "agent (reward_mean)", "step", ...), seed an int."""
+        value = json.loads((self.benchmarks / "gaifo_reward.json").read_text())[task][f"seed{seed}"][what]
+        return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
     def iqm(self, method):
         """A method's across-task IQM, from docs/overview.md (docs/overview.py writes it)."""
         return self.cell("overview.md", method, "IQM", 3)
@@ -183,7 +205,7 @@ def build(source, data=None):
     """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
     readers = ("score", "final", "at_step", "level", "cell", "suite", "iqm", "poi", "verdict", "analysis",
-               "after", "results", "last", "videos", "state_only")
+               "after", "results", "last", "videos", "state_only", "penalty", "chosen", "paid")
     names = {name: getattr(data, name) for name in readers}
     names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max)
 
@@ -206,6 +228,7 @@ CONSTANTS = {
     "0.99": "DDPG's gamma, the paper's", "0.01": "the Reacher's action cost w, a setting",
     "0.005": "the Mover's sigma_1 in the paper", "0.002": "its sigma_2",
     "0.9": "a setting (gamma, a quantile)",
+    "0.95": "the AUC a gradient-penalty weight must keep (benchmarks/gaifo_penalty.py's rule)",
     "0.0001": "Flappy Bird's last epsilon (Keras-FlappyBird's)",
 }
 MEASURED = re.compile(r"(?<![\w.])(?:\d+\.\d+|\d+(?:\.\d+)? ?(?:%|min\b|minutes\b|s\b|h\b|hours\b))")

@@ -5,6 +5,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -524,3 +525,66 @@ def test_a_runs_tensorboard_events_hold_its_rows_and_a_resume_writes_no_step_twi
     assert board["charts/score"] == [(100, pytest.approx(0.1)), (200, pytest.approx(0.2)), (300, 0.5)]
     assert [s for s, _ in board["charts/episodic_return"]] == [300]
     assert list(plots.read_metrics(tmp_path / "metrics.csv")["step"]) == [100, 200, 300]
+
+
+class _Crashes(gym.Env):
+    """A 3-number state that counts the steps; the episode ends (terminated) at step `end`."""
+
+    observation_space = gym.spaces.Box(-10, 10, (3,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self, end):
+        self.end = end
+
+    def reset(self, seed=None, options=None):
+        self.t = 0
+        return np.ones(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full(3, 1.0 + self.t, np.float32), 1.0, self.t == self.end, False, {"t": self.t}
+
+
+@pytest.mark.parametrize("end", [3, 10])
+def test_an_early_end_leads_to_the_absorbing_state_once_and_a_time_limit_cuts_as_before(end):
+    """DAC's absorbing state: the crash at step 3 leads to s_a (all zeros, not done), one more step from
+    s_a to s_a, then the cut (truncated, so bootstrapped); an episode that reaches its time limit (5
+    steps) without a crash is cut there, untouched."""
+    env = common.AbsorbingState(gym.wrappers.TimeLimit(_Crashes(end), 5))
+    steps = []
+    for _ in range(2):  # a second episode after reset goes the same way
+        env.reset()
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(0)
+            steps.append((obs.tolist(), terminated, truncated))
+            done = terminated or truncated
+    zero = [0.0] * 3
+    if end == 3:
+        episode = [([2.0] * 3, False, False), ([3.0] * 3, False, False), (zero, False, False), (zero, False, True)]
+    else:
+        episode = [([1.0 + t] * 3, False, t == 5) for t in range(1, 6)]
+    assert steps == episode * 2
+
+
+def test_the_experts_episodes_that_end_early_get_both_absorbing_transitions():
+    expert = (torch.arange(6.0).view(3, 2), torch.arange(6.0, 12.0).view(3, 2))
+    ends = torch.tensor([[5.0, 5.0]])
+    first, second = common.with_absorbing(expert, ends, lambda s, s_next: (s, s_next))
+    assert first.tolist() == [*expert[0].tolist(), [5.0, 5.0], [0.0, 0.0]]
+    assert second.tolist() == [*expert[1].tolist(), [0.0, 0.0], [0.0, 0.0]]
+    assert common.with_absorbing(expert, torch.zeros(0, 2), lambda s, s_next: (s, s_next)) is expert
+
+
+def test_a_gaifo_update_reports_the_discriminators_accuracy_on_its_batch():
+    """D's accuracy (expert called expert, agent called agent) of the batch of its last step: a D that
+    separates the two sets of points at once scores about 1 on both, a blind start about 0.5 together."""
+    common.seed_everything(0)
+    d = torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1), torch.nn.Flatten(0))
+    expert = (torch.randn(256, 2) + 3,)
+    gaifo = common.GAIfO(d, expert, gp_weight=0.0)
+    assert torch.isnan(gaifo.accuracy).all()
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        gaifo.update((torch.randn(64, 2) - 3,), rng)
+    assert gaifo.accuracy.tolist() == [1.0, 1.0] and gaifo.columns == ("d_expert_acc", "d_agent_acc")

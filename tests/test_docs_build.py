@@ -55,3 +55,14 @@ def test_a_missing_value_stops_the_build_with_its_file():
         build.build('{{ score("reacher", "nothing", 3) }}')
     with pytest.raises(ValueError, match="docs/overview.md: no table cell in row 'nobody'"):
         build.build('{{ iqm("nobody") }}')
+
+
+@pytest.mark.parametrize("script", ["reacher", "mover", "flappy", "mario"])
+def test_each_scripts_gaifo_penalty_weight_is_the_one_its_measurement_chose(script):
+    """benchmarks/gaifo_penalty.py measures D's held-out AUC by the penalty's weight and chooses one per task;
+    the script's --gaifo-gp default is that weight, and it is the largest that keeps D separating."""
+    measured = build.json.loads((ROOT / "benchmarks" / "gaifo_penalty.json").read_text())[script]
+    separating = [float(w) for w, auc in measured["auc"].items() if auc >= 0.95]
+    assert measured["chosen"] == max(separating or [float(max(measured["auc"], key=measured["auc"].get))])
+    text = (ROOT / f"{script}.py").read_text()  # mario.py imports only on Python 3.13: its source is read
+    assert f"    gaifo_gp: float = {measured['chosen']!r}\n" in text

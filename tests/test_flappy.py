@@ -124,14 +124,18 @@ def test_expert_survives_1000_steps():
         assert info["pipes_passed"] >= 25
 
 
-def test_replay_rebuilds_the_env_observations_across_episodes_and_wraparound():
+@pytest.mark.parametrize("absorbing", [False, True])
+def test_replay_rebuilds_the_env_observations_across_episodes_and_wraparound(absorbing):
+    """Every stack the replay rebuilds is the env's own observation; in a GAIfO run (DAC's absorbing
+    state) a crash leads to the all-zero stack, rebuilt as all zeros too, and no real frame is all zero."""
     env, rng = flappy.FlappyBirdEnv(), np.random.default_rng(0)
+    env = common.AbsorbingState(env) if absorbing else env
     rb, seen = flappy.FrameReplay(150), {}
     obs, _ = env.reset(seed=0)
     rb.start(obs)
     for step in range(400):
-        nxt, r, terminated, *_ = env.step(int(rng.random() < 0.1))
-        truncated = step % 90 == 89
+        nxt, r, terminated, cut, _ = env.step(int(rng.random() < 0.1))
+        truncated = step % 90 == 89 or cut
         i = (rb.pos - 1) % rb.size
         rb.add(1, r, nxt, terminated)
         seen[i] = (obs, nxt, terminated)
@@ -145,7 +149,12 @@ def test_replay_rebuilds_the_env_observations_across_episodes_and_wraparound():
     stacks = {i: (rb._stack(np.array([i]))[0], rb._stack(np.array([(i + 1) % rb.size]))[0]) for i in valid}
     for i, (o, n) in stacks.items():
         assert (o == seen[i][0]).all() and (n == seen[i][1]).all()
-    assert rb.dones[valid].sum() >= 1  # some terminations are in there
+    absorbed = [i for i in valid if not seen[i][1].any()]
+    if absorbing:  # crashes there are, and each led to s_a, bootstrapped (not done)
+        assert rb.dones[valid].sum() == 0 and len(absorbed) >= 2
+    else:
+        assert rb.dones[valid].sum() >= 1 and not absorbed  # some terminations are in there
+    assert all(seen[i][0][-1].any() for i in valid if seen[i][0].any())  # a real frame is never all zero
     sampled = {(bytes(o.numpy()), bytes(n.numpy())) for o, n in zip(b_obs, b_next)}
     assert sampled <= {(bytes(o), bytes(n)) for o, n in stacks.values()}
 

@@ -394,9 +394,11 @@ def random_play(env):
 @pytest.mark.slow
 def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(small_analysis, random_play):
     """D, trained as a GAIfO run trains it against the agent's early (random) play, pays the held-out expert
-    video's transitions more than fresh random play."""
+    video's transitions more than fresh random play. No frame of the game is all zero (GAIfO's absorbing
+    state is the all-zero one: common.AbsorbingState)."""
     demos = small_analysis["demos"]
     (agent, _), (fresh, _) = random_play
+    assert (agent.amax((2, 3)) > 0).all()  # no frame is all zero: the absorbing state is none of them
     common.seed_everything(0)
     train = mario.torch.cat([mario.transition(mario.stack(d)) for d in demos[:-1]])
     gaifo = common.GAIfO(mario.Discriminator(), (train,), mario.Args().gaifo_gp)

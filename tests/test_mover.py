@@ -193,6 +193,31 @@ def test_contrast_reward_ranks_expert_above_random_and_pays_doing_nothing_little
 
 
 @pytest.mark.slow
+def test_a_stopped_gaifo_run_resumes_to_the_same_metrics_through_its_absorbing_states(
+        tmp_path, assert_resumes_identically, monkeypatch):
+    """GAIfO's D, its Adam and the expert batches it drew come back with the rest; the run's collisions
+    led to the absorbing state (DAC), and its metrics.csv holds D's accuracy on expert and agent."""
+    args = replace(mover.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
+                   episode_len=120)
+    states, lengths = mover.pad(demonstrations(5, 1))
+    common.save_npz(tmp_path / "demos.npz", states=states, lengths=lengths)
+    absorbed = []
+    step = common.AbsorbingState.step
+
+    def counted(self, action):
+        out = step(self, action)
+        absorbed.append(not out[0].any())
+        return out
+
+    monkeypatch.setattr(common.AbsorbingState, "step", counted)
+    assert_resumes_identically(mover.train_curve, args, "gaifo", tmp_path, demos=str(tmp_path / "demos.npz"))
+    assert sum(absorbed) >= 2  # each end: (s_T-1, s_a) and (s_a, s_a)
+    metrics = plots.read_metrics(tmp_path / "whole" / "metrics.csv")
+    accuracy = np.concatenate([metrics["d_expert_acc"][1:], metrics["d_agent_acc"][1:]])
+    assert ((accuracy >= 0) & (accuracy <= 1)).all()  # the first row: before D's first step (nan)
+
+
+@pytest.mark.slow
 def test_a_stopped_run_resumes_to_the_same_metrics(tmp_path, assert_resumes_identically):
     args = replace(mover.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
                    episode_len=120)
@@ -234,11 +259,19 @@ def demonstrations(n, seed):
     return [s[:m] for s, m in zip(states, lengths)]
 
 
+def test_no_state_of_the_arena_is_all_zero_so_the_absorbing_state_is_none_of_them():
+    """GAIfO's absorbing state (common.AbsorbingState) is the all-zero state: no real one is, for the
+    obstacle's place is always in 0.3-0.7 of the arena (the demonstrator's states and random play's)."""
+    args = mover.Args()
+    states = np.concatenate([*mover.random_play(args, 20, seed=1), *demonstrations(5, 3)])
+    assert (states[:, 6:8] >= 0.3).all() and (states[:, 6:8] <= 0.7).all()
+
+
 @pytest.mark.slow
 def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(tmp_path):
     """D, trained as a GAIfO run trains it against the agent's early (random) play, pays fresh
-    demonstrator transitions more than fresh random ones: a little with the gradient penalty of the
-    runs (DAC's weight, 10), nearly always without it."""
+    demonstrator transitions more than fresh random ones: nearly always with the penalty weight of the
+    runs (benchmarks/gaifo_penalty.py chose none), barely with DAC's weight, 10."""
     args = mover.Args()
     demos = tmp_path / "demos.npz"
     states, lengths = mover.pad(demonstrations(100, 1))
@@ -247,7 +280,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
     expert = transitions(demonstrations(10, 777))
     random_play = transitions(mover.random_play(args, 10, seed=888))
     auc = {}
-    for gp_weight in (args.gaifo_gp, 0.0):
+    for gp_weight in (args.gaifo_gp, 10.0):
         common.seed_everything(0)
         run = runs.Run("gaifo", 1, str(tmp_path), demo_file=str(demos))
         gaifo = mover.gaifo_for(replace(args, gaifo_gp=gp_weight), run, "cpu")
@@ -257,7 +290,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
             gaifo.update((agent[0][idx], agent[1][idx]), rng)
         auc[gp_weight] = common.auc(*[gaifo.reward(*t).numpy() for t in (expert, random_play)])
     print(f"GAIfO: AUC expert > random, by the penalty's weight: {auc}")
-    assert auc[args.gaifo_gp] > 0.55 and auc[0.0] > 0.95  # chance: 0.5; here 0.59 and 0.998
+    assert auc[args.gaifo_gp] > 0.95 and auc[10.0] < 0.8  # chance: 0.5; here 0.998 and 0.55
 
 
 def test_bco_inverse_model_recovers_the_direction_of_fresh_random_commands():

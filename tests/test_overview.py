@@ -53,8 +53,14 @@ def test_a_task_without_one_of_the_aggregates_seeds_is_named():
 def test_the_committed_runs_normalise_as_their_summaries_say():
     matrix, per_task = overview.normalised(ROOT / "docs" / "runs")
     assert per_task["reacher"]["bco"][1] == pytest.approx((0.197 - 0.002197) / 0.197, abs=1e-3)
-    assert per_task["flappy"]["gaifo"] == {1: 0.0, 2: 0.0, 3: 0.0}  # never flapping's 19 steps
-    assert matrix["gaifo"][:, 1].tolist() == [0.0, 0.0]  # the Mover: no success
+    nothing, expert = overview.levels(ROOT / "docs" / "runs" / "flappy" / "summary.md", "expert")
+    runs = sorted((ROOT / "docs" / "runs" / "flappy" / "gaifo").glob("seed*/metrics.csv"))
+    finals = {int(p.parent.name.removeprefix("seed")): overview.plots.read_metrics(p)["score"][-1] for p in runs}
+    assert nothing < expert and len(finals) >= 2
+    want = {k: pytest.approx((v - nothing) / (expert - nothing)) for k, v in finals.items()}
+    assert per_task["flappy"]["gaifo"] == want
+    mover = list(overview.TASKS).index("mover")
+    assert matrix["gaifo"][:, mover].tolist() == [per_task["mover"]["gaifo"][k] for k in overview.SEEDS]
 
 
 @pytest.mark.slow

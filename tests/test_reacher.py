@@ -291,7 +291,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
     random_play = transitions(reacher.random_play(args, 10, seed=888))
     pays = [gaifo.reward(*t).numpy() for t in (expert, random_play)]
     print(f"GAIfO: AUC expert > random {common.auc(*pays):.3f}")
-    assert common.auc(*pays) > 0.75  # chance: 0.5; 0.86 here, and without the gradient penalty 0.998
+    assert common.auc(*pays) > 0.95  # chance: 0.5; with the runs' weight (no penalty) 0.998, with DAC's 10 0.86
     env = reacher.ShapedReward(reacher.ReacherEnv(), "gaifo", args, gaifo)
     env.reset(seed=5)
     _, reward, *_ = env.step(np.zeros(2, np.float32))  # r_env of a = 0 is 0: the reward is D's logit

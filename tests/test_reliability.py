@@ -107,7 +107,7 @@ def finished_run(out, steps, scores):
 
 def test_a_finished_run_short_of_its_last_evaluation_is_run_again_and_left_out_of_the_figure(tmp_path, capsys,
                                                                                            monkeypatch):
-    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps,
+    monkeypatch.setattr(runs, "settings", lambda args, curve=None: {"total_timesteps": args.total_timesteps,
                                                           "eval_every": args.eval_every})
     for run in runs.plan_runs(tmp_path, _Args(), {}):
         finished_run(run.out, [100, 200, 300], [0.3, 0.2, 0.1 * run.seed])
@@ -190,7 +190,7 @@ def test_a_model_file_of_another_version_is_named_with_what_to_do(tmp_path):
 # --- work thrown away, and what is said -----------------------------------------------------------------------
 
 def test_gif_on_a_finished_run_says_how_to_get_one(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    monkeypatch.setattr(runs, "settings", lambda args, curve=None: {"total_timesteps": args.total_timesteps})
     for run in runs.plan_runs(tmp_path, _Args(), {}):
         finished_run(run.out, [300], [0.1])
         runs.release_lock(run.out)

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def three_seeds(tmp_path, monkeypatch):
     """Seeds 1-3 of `dense`, finished at steps 100, 200, 300 with finals 0.1, 0.2, 0.3 (config.json says
     their total and evaluation interval)."""
-    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps,
+    monkeypatch.setattr(runs, "settings", lambda args, curve=None: {"total_timesteps": args.total_timesteps,
                                                           "eval_every": args.eval_every})
     args = _Args()
     args.seeds = (1, 2, 3)
@@ -104,7 +104,7 @@ def test_a_finished_gaifo_run_is_made_again_when_its_demo_file_is_rewritten_at_t
                                                                                             capsys):
     """Round four: GAIfO and BCO read the demonstrations during the run: their content hash is in the run's
     config.json, so new states at the same path rerun them (as they retrain proposed's theta)."""
-    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    monkeypatch.setattr(runs, "settings", lambda args, curve=None: {"total_timesteps": args.total_timesteps})
     demos = tmp_path / "d.npz"
     np.savez(demos, states=np.zeros((2, 5, 7), np.float32))
     args = _Args()
@@ -134,7 +134,7 @@ def test_what_a_kill_left_half_written_is_removed_by_the_next_command_that_write
     (out / "replay").mkdir(parents=True)
     for leftover in (out / ".config.partial.jsonq2.tmp", out / "replay" / ".300.npzk3.tmp"):
         leftover.write_bytes(b"half")
-    monkeypatch.setattr(runs, "settings", lambda args: {"total_timesteps": args.total_timesteps})
+    monkeypatch.setattr(runs, "settings", lambda args, curve=None: {"total_timesteps": args.total_timesteps})
     args = _Args()
     args.seeds = (1,)
     (run,) = runs.plan_runs(tmp_path / "exp", args, {})
