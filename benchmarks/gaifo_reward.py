@@ -16,6 +16,7 @@ A finished run removes its checkpoints; a run stopped (Ctrl-C) keeps its last on
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -64,12 +65,16 @@ def main():
     parser.add_argument("runs", nargs="+", help="GAIfO run folders (runs/<experiment>/gaifo/seed<k>)")
     parser.add_argument("--checkpoint", nargs="*", default=None,
                         help="checkpoint files, one a run (default: each run's checkpoint.pt)")
+    parser.add_argument("--wait", action="store_true",
+                        help="the task's data first, then wait until each run has finished (its metrics.csv)")
     options = parser.parse_args()
     torch.set_num_threads(1)
     data = task(options.script)
     found = {}
     for k, folder in enumerate(options.runs):
         folder = Path(folder)
+        while options.wait and not (folder / "metrics.csv").exists():
+            time.sleep(30)
         checkpoint = Path(options.checkpoint[k]) if options.checkpoint else folder / "checkpoint.pt"
         found[folder.name] = measure(folder, checkpoint, data)
         print(options.script, folder.name, found[folder.name], flush=True)

@@ -276,6 +276,19 @@ SCRIPTS = ("reacher", "mover", "flappy", "mario")
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+def test_gaifos_penalty_weight_is_in_gaifos_config_alone(script):
+    """An option only GAIfO reads (Args.curve_options) changes GAIfO's config.json, not another curve's:
+    a new weight reruns GAIfO's runs and leaves the others finished."""
+    module = __import__(script)
+    args = module.Args()
+    changed = dataclasses.replace(args, gaifo_gp=args.gaifo_gp + 1)
+    assert runs.settings(args, "gaifo")["gaifo_gp"] == args.gaifo_gp
+    assert runs.settings(changed, "gaifo") != runs.settings(args, "gaifo")
+    assert "gaifo_gp" not in runs.settings(args, "proposed") and "gaifo_gp" not in runs.settings(args)
+    assert runs.settings(changed, "proposed") == runs.settings(args, "proposed")
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_a_preset_starts_from_its_settings_and_a_flag_overrides_them(script, tmp_path):
     module = __import__(script)
     assert set(module.PRESETS) == set(runs.PRESET_NAMES)
