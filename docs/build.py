@@ -207,7 +207,7 @@ def build(source, data=None):
     readers = ("score", "final", "at_step", "level", "cell", "suite", "iqm", "poi", "verdict", "analysis",
                "after", "results", "last", "videos", "state_only", "penalty", "chosen", "paid")
     names = {name: getattr(data, name) for name in readers}
-    names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max)
+    names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max, float=float)
 
     def fill(match):
         value = str(eval(match.group(1), {"__builtins__": {}, **names}))  # our own sources, no user input
