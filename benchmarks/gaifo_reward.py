@@ -68,6 +68,8 @@ def main():
     parser.add_argument("--wait", action="store_true",
                         help="the task's data first, then wait until each run has finished (its metrics.csv)")
     options = parser.parse_args()
+    if options.checkpoint is not None and len(options.checkpoint) != len(options.runs):
+        parser.error(f"--checkpoint: {len(options.checkpoint)} files for {len(options.runs)} runs (one a run)")
     torch.set_num_threads(1)
     data = task(options.script)
     found = {}
