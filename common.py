@@ -604,22 +604,24 @@ class AbsorbingState(gym.Wrapper):
     step leads to the absorbing state s_a, the all-zero observation, and one more step, whatever the action,
     leads from s_a to s_a; then the episode is cut (truncated). The learner stores both transitions as
     ones it bootstraps through (not "done"), so that the value of an end is what D pays at s_a for ever
-    after, r(s_a, s_a) / (1 - gamma): an end that the expert never reaches is then a loss, not the end of
-    the losses. D scores the transitions into s_a like any other (the expert's own ends: with_absorbing).
-    No real observation of these tasks is all zeros (the Mover's holds its obstacle's place, in 0.3-0.7 of
-    the arena; a frame holds the ground or the sky: tests), so s_a needs no indicator of its own, as DAC's
-    does in MuJoCo. An episode cut at its time limit is cut as before."""
+    after, r(s_a, s_a) / (1 - gamma): an end is worth what D pays for it, not the end of the losses. D
+    scores the transitions into s_a like any other (the expert's own ends: with_absorbing). No real
+    observation of these tasks is all zeros (the Mover's holds its obstacle's place, in 0.3-0.7 of the
+    arena; a frame holds the ground or the sky: tests), so s_a needs no indicator of its own, as DAC's does
+    in MuJoCo. An episode cut at its time limit is cut as before."""
 
     def reset(self, **kwargs):
         self.absorbed = False
         return self.env.reset(**kwargs)
 
     def step(self, action):
-        zero = np.zeros(self.observation_space.shape, self.observation_space.dtype)
         if self.absorbed:  # (s_a, s_a), then the cut
-            return zero, 0.0, False, True, {}
+            return self.absorbing(), 0.0, False, True, {}
         obs, reward, terminated, truncated, info = self.env.step(action)
         if terminated:  # (s_T-1, s_a): the episode goes on, to the self-loop
             self.absorbed = True
-            return zero, reward, False, False, info
+            return self.absorbing(), reward, False, False, info
         return obs, reward, terminated, truncated, info
+
+    def absorbing(self):
+        return np.zeros(self.observation_space.shape, self.observation_space.dtype)
