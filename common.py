@@ -518,22 +518,22 @@ def discriminator_loss(d, expert, agent, mix, gp_weight=10.0):
     transitions (label 1) and the agent's own (label 0), plus the gradient penalty of WGAN-GP, weight
     gp_weight (DAC's: 10, Kostrikov et al. 2019), at the points mix * expert + (1 - mix) * agent. expert,
     agent: tuples of the tensors D reads, one row per transition; mix: (rows,) numbers in [0, 1] from the
-    run's RNG. Returns the loss and D's accuracy on the batch: the share of expert transitions it calls
-    expert (logit > 0), and of the agent's it calls the agent's."""
+    run's RNG. Returns the loss, D's accuracy on the batch (the share of expert transitions it calls
+    expert, logit > 0, and of the agent's it calls the agent's) and D's logits of the agent's, detached."""
     expert_logit = d(*expert)
     agent_logit = d(*agent)
     loss = (F.binary_cross_entropy_with_logits(expert_logit, torch.ones_like(expert_logit))
             + F.binary_cross_entropy_with_logits(agent_logit, torch.zeros_like(agent_logit)))
     accuracy = torch.stack([(expert_logit > 0).float().mean(), (agent_logit < 0).float().mean()]).detach()
     if gp_weight == 0:  # no penalty: none of its second-order gradients
-        return loss, accuracy
+        return loss, accuracy, agent_logit.detach()
     mixed = []
     for e, a in zip(expert, agent):
         w = torch.as_tensor(mix, dtype=torch.float32, device=e.device).view(-1, *[1] * (e.dim() - 1))
         mixed.append((w * e.float() + (1 - w) * a.float()).requires_grad_(True))
     grads = torch.autograd.grad(d(*mixed).sum(), mixed, create_graph=True)
     norm = torch.cat([g.flatten(1) for g in grads], 1).norm(dim=1)
-    return loss + gp_weight * ((norm - 1) ** 2).mean(), accuracy
+    return loss + gp_weight * ((norm - 1) ** 2).mean(), accuracy, agent_logit.detach()
 
 
 GAIFO_LR = 1e-3  # the learning rate of D's Adam (DAC; docs/state_only.md)
@@ -565,22 +565,21 @@ class GAIfO:
 
     def update(self, agent, rng):
         """One Adam step of D: `agent` the batch of the agent's transitions, rng the run's numpy Generator
-        (which expert transitions, where the penalty's points lie)."""
+        (which expert transitions, where the penalty's points lie). Returns D's logit of each of the agent's
+        transitions before the step, without gradient: what relabel pays them."""
         idx = torch.as_tensor(rng.integers(0, len(self.expert[0]), len(agent[0])), device=self.device)
         expert = tuple(v[idx] for v in self.expert)
-        loss, self.accuracy = discriminator_loss(self.d, expert, agent, rng.random(len(agent[0])),
-                                                 self.gp_weight)
+        loss, self.accuracy, agent_logit = discriminator_loss(self.d, expert, agent, rng.random(len(agent[0])),
+                                                              self.gp_weight)
         self.opt.zero_grad()
         loss.backward()
         self.opt.step()
-        return loss.detach()
+        return agent_logit
 
     def relabel(self, *transition, rng):
         """A replayed batch's reward from the current D, then D's step on that batch (an off-policy learner's
-        form, Discriminator-Actor-Critic's)."""
-        reward = self.reward(*transition)
-        self.update(transition, rng)
-        return reward
+        form, Discriminator-Actor-Critic's): one pass of D over the batch serves both."""
+        return self.update(transition, rng)
 
     def modules(self):
         """What a run's checkpoint saves of it: D and its Adam."""

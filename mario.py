@@ -1163,9 +1163,8 @@ def transition(states):
     states = torch.as_tensor(states)
     return torch.cat([states[:-1], states[1:, -1:]], 1)
 
-def expert_transitions(args):
-    """Every transition of the expert videos (expert_data, from the cache), as D and M read them."""
-    demos = expert_data(args, Path(args.job.run_dir) / "cache" / "mario")[0]
+def expert_transitions(demos):
+    """Every transition of the expert videos (expert_data's frames), as D and M read them."""
     return torch.cat([transition(stack(d)) for d in demos])
 
 
@@ -1175,7 +1174,7 @@ def gaifo_for(args, run):
     (common.with_absorbing) after each video whose player reached the flag (the level's end)."""
     demos, _, report, _ = expert_data(args, Path(args.job.run_dir) / "cache" / "mario")
     ends = [stack(d)[-1] for d, video in zip(demos, report) if video.get("flag")]
-    expert = common.with_absorbing((torch.cat([transition(stack(d)) for d in demos]),),
+    expert = common.with_absorbing((expert_transitions(demos),),
                                    torch.as_tensor(np.array(ends)).view(-1, STACK, OBS_SIZE, OBS_SIZE),
                                    lambda s, s_next: (torch.cat([s, s_next[:, -1:]], 1),))
     d = Discriminator().share_memory()
@@ -1214,7 +1213,7 @@ def train_bco(args, run):
     them and scored (greedy_episode); then eval_every steps of its own play, drawn from its softmax."""
     common.seed_everything(run.seed)
     rng = np.random.default_rng(run.seed)
-    expert = expert_transitions(args)
+    expert = expert_transitions(expert_data(args, Path(args.job.run_dir) / "cache" / "mario")[0])
     inverse = InverseModel()
     policy = TransitionNet(len(ACTIONS), channels=STACK)
 

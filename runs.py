@@ -760,8 +760,10 @@ class RunLog:
             self.train_return = float(info["episode"]["r"])
 
     def update(self, *losses):
-        measures = self.learnt.accuracy.to(losses[0].device) if self.learnt else losses[0].new_zeros(0)
-        self.updates.append(torch.cat([torch.stack(losses).detach(), measures]))
+        values = torch.stack(losses).detach()
+        if self.learnt:  # its measures of the update: GAIfO's D accuracy
+            values = torch.cat([values, self.learnt.accuracy.to(values.device)])
+        self.updates.append(values)
 
     def env_reset(self, env):
         """env.reset(), its RNG state before it kept: a resume from this step's checkpoint does it again."""
