@@ -652,16 +652,16 @@ def evaluations(nets):
     return EVALUATIONS + list(common.GAIfO.columns) * ("d" in nets)
 
 
-def greedy_episode(env, ac, stuck_limit=200, frames=None):
+def greedy_episode(env, ac, stuck_limit=200, frames=None, stop=None):
     """Score: the furthest x Mario reaches with greedy actions. Game and policy are deterministic: one
     episode is the evaluation; it ends after `stuck_limit` steps without a new furthest x. `frames`: a list
-    that gets the NES screen at half size after every step."""
+    that gets the NES screen at half size after every step. `stop` set (Ctrl-C): None at once."""
     obs, info = env.reset()
     hc = None
     since = 0
     best = info["x_pos"]
     with torch.no_grad():
-        while True:
+        while stop is None or not stop.is_set():
             logits, _, hc = ac(torch.as_tensor(obs[None]), hc)
             obs, _, terminated, truncated, info = env.step(int(logits.argmax()))
             if frames is not None:
@@ -704,7 +704,10 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
             stats[:] = [0.0] * len(sums)
         steps = sums.pop("steps") or float("nan")
         means = {"reward_mean" if k == "reward" else k: v / steps for k, v in sums.items()}
-        x, flag = greedy_episode(env, local["model"], args.eval_patience)
+        episode = greedy_episode(env, local["model"], args.eval_patience, stop=stop)
+        if episode is None:
+            return  # stopped in the episode: its row is not written
+        x, flag = episode
         seconds = now - start
         sps = (snapshot_step - last_step) / max(now - last_time, 1e-9)
         log.log(step=step, score=float(x), flag=int(flag), snapshot_step=snapshot_step, **means,

@@ -1,28 +1,36 @@
-"""Times the two test suites in this checkout and writes benchmarks/suites.json, which the docs build reads
-(the README's "the quick tests: ... on 2 cores"):
+"""Times the two test suites and writes benchmarks/suites.json, which the docs build reads (the README's "the
+quick tests: ... on 2 cores"), and the lines of pytest.ini and benchmarks/README.md that state the times:
 
-    python benchmarks/time_suites.py     # in a fresh clone, after `pip install -r requirements.txt`
+    python benchmarks/time_suites.py --fresh   # as CI runs them: a fresh clone of this checkout's last
+                                               # commit, a new virtual environment, the install timed
+    python benchmarks/time_suites.py           # in this checkout, after `pip install -r requirements.txt`
 
 Each suite is `python -m pytest -q` (the quick one, the README's test command) and `python -m pytest -q -m slow`,
 timed from outside (pytest's own time leaves out its start). Run it with nothing else on the machine.
 """
 
+import argparse
 import json
 import os
 import platform
 import re
 import subprocess
 import sys
+import tempfile
+import textwrap
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = Path(__file__).resolve().parent / "suites.json"
+README = Path(__file__).resolve().parent / "README.md"
+PYTEST_INI = ROOT / "pytest.ini"
+BEGIN, END = "<!-- suites: written by benchmarks/time_suites.py -->", "<!-- /suites -->"
 
 
-def run(*marks):
+def run(root, python, *marks):
     start = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *marks], cwd=ROOT,
+    out = subprocess.run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider", *marks], cwd=root,
                          capture_output=True, text=True)
     seconds = time.perf_counter() - start
     tail = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
@@ -32,13 +40,86 @@ def run(*marks):
     return {"seconds": round(seconds, 1), **counts}
 
 
+def fresh():
+    """A clone of HEAD, a new venv of this interpreter, the install timed: what .ci/run does before the tests."""
+    tmp = Path(tempfile.mkdtemp(prefix="suites-"))
+    clone, venv = tmp / "clone", tmp / "venv"
+    subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python = str(venv / ("Scripts" if os.name == "nt" else "bin") / "python")
+    start = time.perf_counter()
+    subprocess.run([python, "-m", "pip", "install", "-q", "--upgrade", "pip"], check=True)
+    subprocess.run([python, "-m", "pip", "install", "-q", "-r", "requirements.txt"], cwd=clone, check=True)
+    return clone, python, round(time.perf_counter() - start)
+
+
+def duration(seconds):
+    seconds = round(seconds)
+    return f"{seconds} s" if seconds < 60 else f"{seconds // 60} min {seconds % 60} s"
+
+
+def counted(suite):
+    return ", ".join(f"{suite[k]} {k}" for k in ("passed", "skipped", "xfailed") if suite.get(k))
+
+
+def statement(results):
+    """The sentence pytest.ini and benchmarks/README.md carry, from the measurement."""
+    quick, slow = results["quick"], results["slow"]
+    where = "a fresh clone, its install included" if "install_seconds" in results else "this checkout"
+    text = (f"measured by `python benchmarks/time_suites.py{' --fresh' if 'install_seconds' in results else ''}` "
+            f"({where}; {results['cores']} cores, Python {results['python']}): the quick suite "
+            f"{duration(quick['seconds'])} ({counted(quick)}), the slow suite {duration(slow['seconds'])} "
+            f"({counted(slow)})")
+    if "install_seconds" in results:
+        total = results["install_seconds"] + quick["seconds"] + slow["seconds"]
+        text += f", the install {duration(results['install_seconds'])}: {duration(total)} the three"
+    return text + "."
+
+
+def rewrite(results):
+    """pytest.ini's `# measured ...` line and benchmarks/README.md's block between its markers."""
+    text = statement(results)
+    lines, kept = PYTEST_INI.read_text().splitlines(), []
+    for line in lines:  # the statement written before: its first line and the indented ones after it
+        if not (line.startswith("# measured") or (line.startswith("#   ") and kept and kept[-1] is None)):
+            kept.append(line)
+        elif not kept or kept[-1] is not None:
+            kept.append(None)
+    lines = [line for line in kept if line is not None]
+    at = next(i for i, line in enumerate(lines) if line.startswith("addopts"))
+    lines[at:at] = textwrap.wrap(text, 108, initial_indent="# ", subsequent_indent="#   ", break_on_hyphens=False,
+                                 break_long_words=False)
+    write(PYTEST_INI, "\n".join(lines) + "\n")
+    readme = README.read_text()
+    if BEGIN not in readme:
+        raise SystemExit(f"error: {README} has no {BEGIN} line to write the times after")
+    head, rest = readme.split(BEGIN, 1)
+    write(README, head + BEGIN + "\n" + text[0].upper() + text[1:] + "\n" + END + rest.split(END, 1)[1])
+
+
+def write(path, text):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def main():
-    results = {"quick": run(), "slow": run("-m", "slow"), "cpu": platform.processor() or platform.machine(),
-               "cores": os.cpu_count(), "python": platform.python_version()}
-    tmp = OUT.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    os.replace(tmp, OUT)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--fresh", action="store_true", help="a fresh clone of HEAD and a new venv, as CI has")
+    args = parser.parse_args()
+    if args.fresh:
+        root, python, install = fresh()
+    else:
+        root, python, install = ROOT, sys.executable, None
+    results = {"quick": run(root, python), "slow": run(root, python, "-m", "slow"),
+               "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+               "python": platform.python_version()}
+    if install is not None:
+        results["install_seconds"] = install
+    write(OUT, json.dumps(results, indent=1) + "\n")
+    rewrite(results)
     print(json.dumps(results, indent=1))
+    print(statement(results))
 
 
 if __name__ == "__main__":

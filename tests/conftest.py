@@ -73,20 +73,41 @@ def repo_root():
     return Path(__file__).resolve().parent.parent
 
 
+AS_ON_WINDOWS = '''
+import multiprocessing, os, sys
+sys.modules["fcntl"] = None  # `import fcntl` raises ImportError, as on Windows
+if hasattr(os, "sched_getaffinity"):
+    del os.sched_getaffinity
+multiprocessing.get_all_start_methods = lambda: ["spawn"]
+'''
+
+
+def as_on_windows(tmp_path):
+    """The environment of an interpreter (and of its worker processes) that starts where Linux's own modules
+    are missing, as on Windows: no fcntl, no fork server, no CPU affinity call. A sitecustomize.py, which
+    Python imports first, takes them away."""
+    site = tmp_path / "site"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(AS_ON_WINDOWS)
+    return {**os.environ, "PYTHONPATH": str(site)}
+
+
 @pytest.fixture
 def smoke_run(repo_root, tmp_path):
-    """smoke_run(module, rewards=None, workers=1, gif=False): `python <script>.py --preset smoke` in a
-    subprocess, every curve or those `rewards`; it must end with exit 0. Returns the experiment folder and each
-    curve's metrics (seed 1), for the test's own checks."""
+    """smoke_run(module, rewards=None, workers=1, gif=False, windows=False): `python <script>.py --preset
+    smoke` in a subprocess, every curve or those `rewards` (windows: as on Windows, as_on_windows); it must
+    end with exit 0. Returns the experiment folder and each curve's metrics (seed 1), for the test's own
+    checks."""
     import subprocess
 
     import plots
 
-    def run(module, rewards=None, workers=1, gif=False):
+    def run(module, rewards=None, workers=1, gif=False, windows=False):
         script = Path(module.__file__).name
         argv = [sys.executable, script, "--preset", "smoke", "--workers", str(workers), "--run-dir", str(tmp_path)]
         argv += (["--rewards", *rewards] if rewards else []) + (["--gif"] if gif else [])
-        out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=600)
+        out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=600,
+                             env=as_on_windows(tmp_path) if windows else None)
         assert out.returncode == 0, out.stderr[-2000:]
         exp = tmp_path / f"{Path(script).stem}_smoke"
         curves = {name: plots.read_metrics(exp / name / "seed1" / "metrics.csv") for name in rewards or module.CURVES}

@@ -337,18 +337,8 @@ def test_contrast_reward_pays_expert_play_more_than_random_play_and_standing_sti
 
 @needs_game
 def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smoke_run):
-    """The quick suite's run of the script, end to end (every curve: the slow suite's test below)."""
+    """The quick suite's run of the script, end to end (every curve, on two workers: test_mario_runs.py)."""
     exp, curves = smoke_run(mario, ("position", "proposed"))
-    for metrics in curves.values():
-        assert list(metrics["step"]) == [0, 20] and (metrics["score"] >= 40).all()  # Mario starts at x = 40
-    assert "| proposed (17) max(0, -e + zeta)" in (exp / "reward_analysis.md").read_text()
-    assert (exp / "reward_series.png").stat().st_size > 10_000 and (exp / "figure.png").stat().st_size > 10_000
-
-
-@pytest.mark.slow
-@needs_game
-def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run):
-    exp, curves = smoke_run(mario)
     for metrics in curves.values():
         assert list(metrics["step"]) == [0, 20] and (metrics["score"] >= 40).all()  # Mario starts at x = 40
     assert "| proposed (17) max(0, -e + zeta)" in (exp / "reward_analysis.md").read_text()
@@ -387,8 +377,8 @@ def test_one_agent_step_from_a_standstill_moves_mario_by_under_a_pixel_at_42_x_4
 
 @pytest.fixture(scope="module")
 def random_play(env):
-    """1000 random transitions to train D or M on, and 200 fresh ones to test them on."""
-    return random_transitions(env, 1000, seed=1), random_transitions(env, 200, seed=2)
+    """500 random transitions to train D or M on, and 200 fresh ones to test them on."""
+    return random_transitions(env, 500, seed=1), random_transitions(env, 200, seed=2)
 
 
 @pytest.mark.slow

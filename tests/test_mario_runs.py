@@ -15,7 +15,7 @@ import pytest
 import common
 import plots
 import runs
-from conftest import gif_frames, needs_game
+from conftest import board_scalars, gif_frames, needs_game
 import mario
 
 pytestmark = pytest.mark.slow  # `python -m pytest -m slow`
@@ -39,31 +39,36 @@ TINY = ["--workers", "2", "--rollout-len", "10", "--episode-len", "60", "--n-vid
 
 @pytest.fixture(scope="module")
 def tiny_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("tiny")  # shared: the second test reuses the first one's videos and model
+    return tmp_path_factory.mktemp("tiny")  # shared: the later tests reuse the first one's videos and model
 
 
 @needs_game
-def test_a_tiny_multi_worker_run_ends_cleanly_and_writes_the_contract_files(repo_root, tiny_dir):
-    """Four curves (every curve: the smoke test), GIFs, and the finished runs reused."""
-    curves = ["position", "proposed", "gaifo", "bco"]
-    argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--total-timesteps", "40",
-            "--eval-every", "20", "--rewards", *curves, "--gif"]
+def test_the_smoke_preset_runs_every_curve_on_two_workers_and_a_second_command_reuses_them(repo_root, tiny_dir):
+    """Every curve end to end (the quick suite runs two, on one worker), GIFs, TensorBoard beside each
+    metrics.csv, and the finished runs reused by the same command."""
+    argv = [sys.executable, "mario.py", "--preset", "smoke", "--workers", "2", "--total-timesteps", "40",
+            "--run-dir", str(tiny_dir), "--gif"]
     out = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
-    exp = tiny_dir / "mario"
-    assert (exp / "figure.png").stat().st_size > 0 and "proposed" in (exp / "summary.md").read_text()
-    assert "zeta" in (exp / "reward_analysis.md").read_text()
-    for name in curves:
+    exp = tiny_dir / "mario_smoke"
+    assert "proposed" in (exp / "summary.md").read_text() and (exp / "figure.png").stat().st_size > 10_000
+    assert "| proposed (17) max(0, -e + zeta)" in (exp / "reward_analysis.md").read_text()
+    assert (exp / "reward_series.png").stat().st_size > 10_000
+    for name in mario.CURVES:
         metrics = plots.read_metrics(exp / name / "seed1" / "metrics.csv")
-        assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all()
+        assert list(metrics["step"]) == [0, 20, 40] and (metrics["score"] >= 40).all(), name  # x starts at 40
         assert (exp / name / "seed1" / "config.json").exists()
+        board = board_scalars(exp / name / "seed1")  # TensorBoard has each evaluation, at the CSV's steps
+        assert [step for step, _ in board["charts/score"]] == [0, 20, 40], name
+        assert np.allclose([v for _, v in board["charts/score"]], metrics["score"], rtol=1e-5), name
         if name != "bco":  # BCO clones: no A3C, no losses
             assert (metrics["snapshot_step"] >= metrics["step"]).all()
             assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
         frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step of the greedy episode
         assert 1 <= frames <= 60 and size == (128, 120)
     again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
-    assert again.returncode == 0 and again.stdout.count("finished earlier with the same settings") == len(curves)
+    assert again.returncode == 0
+    assert again.stdout.count("finished earlier with the same settings") == len(mario.CURVES)
 
 
 @needs_game
@@ -76,7 +81,7 @@ def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tin
                          capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "submitted 2 runs" in out.stdout and "| Δposition (dense) |" in out.stdout
-    local = tiny_dir / "mario" / "position" / "seed1"  # the local run of the tiny test above
+    local = tiny_dir / "mario_smoke" / "position" / "seed1"  # the local run of the smoke test above
     for seed in (1, 2):
         run = tiny_dir / "cluster" / "position" / f"seed{seed}"
         assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in local.iterdir())
@@ -86,12 +91,12 @@ def test_two_seeds_through_submitit_write_what_a_local_run_writes(repo_root, tin
     assert gathered.returncode == 0 and "| 2 |" in gathered.stdout
 
 
-def interrupt_after_rows(argv, cwd, partial, rows):
-    """Start the command, Ctrl-C it once metrics.partial.csv holds `rows` evaluations; its stdout."""
+def interrupt_when(argv, cwd, partial, ready):
+    """Start the command, Ctrl-C it once ready(the lines of metrics.partial.csv) holds; its stdout."""
     proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     deadline = time.time() + 300
-    while time.time() < deadline and (not partial.exists() or len(partial.read_text().splitlines()) <= rows):
+    while time.time() < deadline and not (partial.exists() and ready(partial.read_text().splitlines())):
         time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
@@ -112,13 +117,13 @@ def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_e
     argv = [sys.executable, "mario.py", *TINY, "--run-dir", str(tiny_dir), "--exp-name", "stopped",
             "--rewards", "gaifo", "--total-timesteps", "1000000", "--eval-every", "20"]
     partial = tiny_dir / "stopped" / "gaifo" / "seed1" / "metrics.partial.csv"
-    interrupt_after_rows(argv, repo_root, partial, 3)
+    interrupt_when(argv, repo_root, partial, lambda lines: len(lines) > 3)
     assert not (partial.parent / "metrics.csv").exists()
     first = partial.read_text().splitlines()
     checkpoint = common.read_pt(partial.parent / "checkpoint.pt")
     assert checkpoint["step"] >= 40 and checkpoint["values"]["counter"] >= checkpoint["step"]
     assert set(checkpoint["modules"]) == {"model", "d"} and float(checkpoint["values"]["adam"]["d"][0]["step"]) > 0
-    out = interrupt_after_rows(argv, repo_root, partial, len(first))
+    out = interrupt_when(argv, repo_root, partial, lambda lines: len(lines) > len(first))
     assert f"resumed from step {checkpoint['step']}" in out
     rows = plots.read_metrics(partial)
     assert list(rows["step"]) == list(range(0, int(rows["step"][-1]) + 1, 20))  # none lost, none twice
@@ -130,7 +135,8 @@ def test_ctrl_c_stops_every_process_and_the_same_command_resumes_from_the_last_e
     assert (partial.parent / "checkpoint.pt").exists()
     lines = partial.read_text().splitlines()
     partial.write_text(partial.read_text().replace("score", "SCORE", 1))
-    out = interrupt_after_rows(argv, repo_root, partial, len(lines))
+    # stopped once it has written its first row anew (the header back, the row of step 0)
+    out = interrupt_when(argv, repo_root, partial, lambda new: len(new) > 1 and new[0] == lines[0])
     assert "has another header than the run writes, the run starts anew" in out and "resumed from" not in out
     assert partial.read_text().splitlines()[0] == lines[0] and partial.read_text().splitlines()[1].startswith("0,")
 

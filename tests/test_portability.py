@@ -9,29 +9,15 @@ from pathlib import Path
 import pytest
 
 import plots
-from conftest import HAVE_GAME
+from conftest import HAVE_GAME, as_on_windows
 
 ROOT = Path(__file__).resolve().parent.parent
-AS_ON_WINDOWS = '''
-import multiprocessing, os, sys
-sys.modules["fcntl"] = None  # `import fcntl` raises ImportError, as on Windows
-if hasattr(os, "sched_getaffinity"):
-    del os.sched_getaffinity
-multiprocessing.get_all_start_methods = lambda: ["spawn"]
-'''
-
-
-def as_on_windows(tmp_path):
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(AS_ON_WINDOWS)
-    return {"PYTHONPATH": str(site)}
 
 
 @pytest.mark.slow  # three interpreters that import torch
 def test_without_fcntl_a_run_folder_is_locked_by_a_file_lock_that_a_second_process_respects(tmp_path):
     """The run folder's lock (filelock) where there is no fcntl: held by one process, another skips the run."""
-    env = {**__import__("os").environ, **as_on_windows(tmp_path)}
+    env = as_on_windows(tmp_path)
     code = f"""
 import sys; sys.path.insert(0, {str(ROOT)!r})
 from pathlib import Path
@@ -55,19 +41,16 @@ sys.stdin.readline()
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["reacher", "mario"])  # a pool of runs; A3C's processes (the others: reacher's)
-def test_a_script_runs_its_smoke_preset_without_linux_only_modules(script, tmp_path):
-    if script == "mario" and not HAVE_GAME:
+def test_mario_runs_its_smoke_preset_without_linux_only_modules(tmp_path):
+    """A3C's processes spawned, the internal model (the pool of runs, spawned: test_reacher.py's every-curve
+    smoke test runs as on Windows)."""
+    if not HAVE_GAME:
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
-    env = {**__import__("os").environ, **as_on_windows(tmp_path)}
-    argv = [sys.executable, f"{script}.py", "--preset", "smoke", "--workers", "2", "--run-dir", str(tmp_path)]
-    # a pool of runs, or A3C's processes, spawned; the internal model
-    argv += ["--rewards", "dense", "proposed"] if script == "reacher" else [
-        "--rewards", "position", "proposed", "--n-videos", "2", "--search-budget", "100", "--model-filters", "4",
-        "--model-epochs", "1", "--episode-len", "60", "--rollout-len", "10"]  # Mario's smoke, smaller
-    out = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    argv = [sys.executable, "mario.py", "--preset", "smoke", "--workers", "2", "--run-dir", str(tmp_path),
+            "--rewards", "position", "proposed"]
+    out = subprocess.run(argv, cwd=ROOT, env=as_on_windows(tmp_path), capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    exp = tmp_path / f"{script}_smoke"
+    exp = tmp_path / "mario_smoke"
     assert (exp / "figure.png").stat().st_size > 0 and (exp / "summary.md").exists()
     for metrics in exp.glob("*/seed1/metrics.csv"):
         assert len(plots.read_metrics(metrics)["step"]) >= 1

@@ -253,9 +253,10 @@ def test_the_smoke_preset_runs_the_papers_curve_beside_the_hand_crafted_one(smok
 
 
 @pytest.mark.slow
-def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run, repo_root):
-    """Every curve, two workers, GIFs, and a finished run reused."""
-    exp, curves = smoke_run(reacher, workers=2, gif=True)
+def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run, command):
+    """Every curve, two workers, GIFs, and a finished run reused; the pool of runs started as on Windows (no
+    fcntl, no fork server, no CPU affinity call: conftest.as_on_windows), which must end as on Linux."""
+    exp, curves = smoke_run(reacher, workers=2, gif=True, windows=True)
     for name, metrics in curves.items():
         assert len(metrics["step"]) == (1 if name == "bc" else 2) and np.isfinite(metrics["score"]).all()
     assert "| proposed (8), as trained" in (exp / "reward_analysis.md").read_text()
@@ -264,8 +265,8 @@ def test_the_smoke_preset_runs_every_curve_end_to_end(smoke_run, repo_root):
     assert 2 <= frames <= 30 and size == (200, 200)  # merges a frame equal to the one before it)
     header = (exp / "proposed" / "seed1" / "metrics.csv").read_text().splitlines()[0]
     assert header.split(",")[4:8] == ["reward_mean", "critic_loss", "actor_loss", "q_mean"]
-    again = run_cli("--preset", "smoke", "--rewards", "dense", "--run-dir", str(exp.parent), cwd=repo_root)
-    assert again.returncode == 0 and "reused" in again.stdout  # finished runs are reused, not retrained
+    code, _ = command(reacher, "--preset", "smoke", "--rewards", "dense", "--run-dir", exp.parent)
+    assert code == 0 and "reused" in command.out  # finished runs are reused, not retrained
 
 
 def transitions(states):
