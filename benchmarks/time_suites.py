@@ -79,13 +79,8 @@ def statement(results):
 def rewrite(results):
     """pytest.ini's `# measured ...` line and benchmarks/README.md's block between its markers."""
     text = statement(results)
-    lines, kept = PYTEST_INI.read_text().splitlines(), []
-    for line in lines:  # the statement written before: its first line and the indented ones after it
-        if not (line.startswith("# measured") or (line.startswith("#   ") and kept and kept[-1] is None)):
-            kept.append(line)
-        elif not kept or kept[-1] is not None:
-            kept.append(None)
-    lines = [line for line in kept if line is not None]
+    # the statement written before: its `# measured` line and the `#   ` lines that continue it
+    lines = re.sub(r"^# measured.*\n(?:#   .*\n)*", "", PYTEST_INI.read_text(), flags=re.M).splitlines()
     at = next(i for i, line in enumerate(lines) if line.startswith("addopts"))
     lines[at:at] = textwrap.wrap(text, 108, initial_indent="# ", subsequent_indent="#   ", break_on_hyphens=False,
                                  break_long_words=False)
