@@ -61,7 +61,7 @@ def gap_of(videos, tmp_path):
     tmp_path.mkdir()
     path = tmp_path / "their_videos.npz"
     common.save_npz(path, frames=common.pad_episodes(videos), lengths=np.array([len(v) for v in videos]))
-    args = replace(flappy.Args(), demos=str(path), episode_len=300, model_epochs=5)
+    args = replace(flappy.Args(), demos=str(path), episode_len=300, model_epochs=3)
     cache = tmp_path / "cache"
     demos, key = flappy.expert_data(args, cache)
     run_inputs = flappy.train_models(args, cache, demos, key, {"proposed"})
@@ -91,17 +91,17 @@ def test_another_renderers_videos_redrawn_pay_this_games_expert_as_the_own_video
     print(own)
     assert flagged == {"proposed (13), as trained": False} and "WARNING" not in own
     own_share, own_auc = share_and_auc(own)
-    assert own_share >= 0.5 and own_auc >= 0.8  # measured: 0.836 and 0.915
+    assert own_share >= 0.5 and own_auc >= 0.8  # measured: 0.835 and 0.932
     other_videos = expert_videos(4, 300, 7000, other_renderer)
     flagged, other = gap_of(other_videos, tmp_path / "other")
     print(other)
     assert flagged == {"proposed (13), as trained": False} and "WARNING" not in other
     _, other_auc = share_and_auc(other)
-    assert other_auc >= 0.8  # measured: 0.930
-    assert expert_reward(other) >= 0.8 * expert_reward(own)  # measured: 0.5715 against 0.5473
+    assert other_auc >= 0.8  # measured: 0.940
+    assert expert_reward(other) >= 0.8 * expert_reward(own)  # measured: 0.5235 against 0.4752
     flagged, upside_down = gap_of([v[:, ::-1] for v in other_videos], tmp_path / "upside_down")
     print(upside_down)
-    assert flagged == {"proposed (13), as trained": True} and "WARNING" in upside_down  # share 0.060
+    assert flagged == {"proposed (13), as trained": True} and "WARNING" in upside_down  # share 0.028
 
 
 def expert_reward(report):

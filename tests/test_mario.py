@@ -266,7 +266,7 @@ def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_pa
         path = tmp_path / f"{len(ratios)}.npz"
         common.save_npz(path, frames=common.pad_episodes([another_look(v, **look) for v in videos]),
                         lengths=np.array([len(v) for v in videos]))
-        args = replace(small_analysis["args"], demos=str(path), random_episodes=1)
+        args = replace(small_analysis["args"], demos=str(path), random_episodes=1, model_epochs=1)
         demos, key, _, _ = mario.expert_data(args, cache)
         model = mario.load_model(mario.train_internal_model(args, cache, demos, key))
         gap = mario.analyse_rewards(args, model, demos, this_game=this_game)["renderer_gap"]

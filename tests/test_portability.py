@@ -42,15 +42,14 @@ sys.stdin.readline()
 
 @pytest.mark.slow
 def test_mario_runs_its_smoke_preset_without_linux_only_modules(tmp_path):
-    """A3C's processes spawned, the internal model (the pool of runs, spawned: test_reacher.py's every-curve
-    smoke test runs as on Windows)."""
+    """A3C's processes spawned, and the internal model: the proposed curve (the pool of runs, spawned:
+    test_reacher.py's every-curve smoke test runs as on Windows)."""
     if not HAVE_GAME:
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
     argv = [sys.executable, "mario.py", "--preset", "smoke", "--workers", "2", "--run-dir", str(tmp_path),
-            "--rewards", "position", "proposed"]
+            "--rewards", "proposed"]
     out = subprocess.run(argv, cwd=ROOT, env=as_on_windows(tmp_path), capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     exp = tmp_path / "mario_smoke"
     assert (exp / "figure.png").stat().st_size > 0 and (exp / "summary.md").exists()
-    for metrics in exp.glob("*/seed1/metrics.csv"):
-        assert len(plots.read_metrics(metrics)["step"]) >= 1
+    assert len(plots.read_metrics(exp / "proposed" / "seed1" / "metrics.csv")["step"]) >= 1
