@@ -10,6 +10,7 @@ timed from outside (pytest's own time leaves out its start). Run it with nothing
 """
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -40,17 +41,22 @@ def run(root, python, *marks):
     return {"seconds": round(seconds, 1), **counts}
 
 
+@contextlib.contextmanager
 def fresh():
-    """A clone of HEAD, a new venv of this interpreter, the install timed: what .ci/run does before the tests."""
-    tmp = Path(tempfile.mkdtemp(prefix="suites-"))
-    clone, venv = tmp / "clone", tmp / "venv"
-    subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    python = str(venv / ("Scripts" if os.name == "nt" else "bin") / "python")
-    start = time.perf_counter()
-    subprocess.run([python, "-m", "pip", "install", "-q", "--upgrade", "pip"], check=True)
-    subprocess.run([python, "-m", "pip", "install", "-q", "-r", "requirements.txt"], cwd=clone, check=True)
-    return clone, python, round(time.perf_counter() - start)
+    """A clone of HEAD, a new venv of this interpreter, the install timed: what .ci/run does before the tests.
+
+    Both are removed afterwards, whatever happens: a venv with torch is about 5 GB, and a few left behind
+    fill the disk.
+    """
+    with tempfile.TemporaryDirectory(prefix="suites-") as tmp:
+        clone, venv = Path(tmp) / "clone", Path(tmp) / "venv"
+        subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+        python = str(venv / ("Scripts" if os.name == "nt" else "bin") / "python")
+        start = time.perf_counter()
+        subprocess.run([python, "-m", "pip", "install", "-q", "--upgrade", "pip"], check=True)
+        subprocess.run([python, "-m", "pip", "install", "-q", "-r", "requirements.txt"], cwd=clone, check=True)
+        yield clone, python, round(time.perf_counter() - start)
 
 
 def duration(seconds):
@@ -102,13 +108,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fresh", action="store_true", help="a fresh clone of HEAD and a new venv, as CI has")
     args = parser.parse_args()
-    if args.fresh:
-        root, python, install = fresh()
-    else:
-        root, python, install = ROOT, sys.executable, None
-    results = {"quick": run(root, python), "slow": run(root, python, "-m", "slow"),
-               "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version()}
+    with fresh() if args.fresh else contextlib.nullcontext((ROOT, sys.executable, None)) as (root, python, install):
+        results = {"quick": run(root, python), "slow": run(root, python, "-m", "slow"),
+                   "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                   "python": platform.python_version()}
     if install is not None:
         results["install_seconds"] = install
     write(OUT, json.dumps(results, indent=1) + "\n")
