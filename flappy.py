@@ -18,7 +18,6 @@ contrast's theta_0, the reward analysis and series, GAIfO, BCO and the GIF.
 import copy
 import functools
 import os
-import warnings
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -925,6 +924,16 @@ def pipe_speed(video):
     return int(np.argmin(mismatch)) * scale
 
 
+def median_over_frames(frames):
+    """Each pixel's median over the frames (axis 0), its NaNs left out; NaN where all are: np.nanmedian's
+    values, ten times quicker here (numpy's goes through masked arrays). Sorted, NaNs come last; the median
+    is the mean of the middle two of the n numbers (the middle one twice where n is odd)."""
+    ordered = np.sort(frames, axis=0)
+    n = (~np.isnan(frames)).sum(0)[None]
+    middle = [np.take_along_axis(ordered, k, 0)[0] for k in (np.maximum(n - 1, 0) // 2, n // 2)]
+    return (middle[0] + middle[1]) / 2
+
+
 def redraw(video, source="demos"):
     """A video drawn elsewhere -> as this game draws its videos (256 x 144, black sky): the play area (the
     frame's top to its ground line) scaled to this game's; the background (each pixel's median over the
@@ -935,9 +944,7 @@ def redraw(video, source="demos"):
     T, _, w, _ = video.shape
     sample = video[::max(1, T // 60)].astype(np.float32)
     sample[_yellow(sample)] = np.nan  # the bird: where it stays for a while, still not the background
-    with warnings.catch_warnings():  # a pixel yellow in every frame sampled: all NaN, then 0
-        warnings.simplefilter("ignore", RuntimeWarning)
-        background = np.nan_to_num(np.nanmedian(sample, axis=0)).astype(np.int16)
+    background = np.nan_to_num(median_over_frames(sample)).astype(np.int16)  # all NaN (always yellow): 0
     # 100 frames at a time: a long video at full size does not fit in memory as int16
     masks = [_moving_and_yellow(video[k:k + 100], background) for k in range(0, T, 100)]
     pipes = np.concatenate([m[0] for m in masks])

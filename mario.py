@@ -723,12 +723,13 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
 def a3c_context():
     """New processes fork from one server process that imported torch and the game once, not from this
     process, whose threads a fork would copy in a bad state: one starts in 0.02 s, not the 2-4 s of
-    importing torch again. (Its own imports are quick then.) Windows has no fork server: there each
+    importing torch again. (Its own imports are quick then.) torch._dynamo too: a process's first torch
+    optimizer imports it (about a second, in every worker). Windows has no fork server: there each
     process starts anew (spawn) and imports them itself."""
     if "forkserver" not in torch.multiprocessing.get_all_start_methods():
         return torch.multiprocessing.get_context("spawn")
     ctx = torch.multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["torch", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
+    ctx.set_forkserver_preload(["torch", "torch._dynamo", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
     return ctx
 
 
@@ -1267,7 +1268,7 @@ def save_gif(ac, args, path, seconds=60):
     frames at 60 a second)."""
     frames = []
     env = make_env(args)
-    greedy_episode(env, ac, frames=frames)
+    greedy_episode(env, ac, args.eval_patience, frames=frames)
     env.close()
     fps = 60 / args.action_repeat
     common.save_gif(path, frames[:int(seconds * fps)], fps)

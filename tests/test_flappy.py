@@ -1,6 +1,7 @@
 import copy
 import subprocess
 import sys
+import warnings
 from dataclasses import replace
 
 import gymnasium as gym
@@ -316,6 +317,22 @@ def test_the_ground_line_of_a_renderer_with_scrolling_grass_stripes_is_where_the
         moving[t, 100:110, stripes] = True
     assert flappy.ground_row(moving) == 100
     assert flappy.ground_row(np.zeros_like(moving)) is None
+
+
+def test_the_background_of_a_video_is_numpys_nanmedian_over_its_frames_to_the_bit():
+    """redraw's background: median_over_frames gives np.nanmedian's values, NaN (a pixel yellow in every
+    frame sampled) left out, for odd and even counts, and NaN where a pixel has no number at all."""
+    rng = np.random.default_rng(0)
+    for frames in (1, 2, 7, 60):
+        sample = rng.integers(0, 256, (frames, 30, 20, 3)).astype(np.float32)
+        sample[rng.random(sample.shape) < 0.3] = np.nan
+        sample[:, :2] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels
+            expected = np.nanmedian(sample, axis=0)
+        got = flappy.median_over_frames(sample)
+        assert got.dtype == expected.dtype and np.array_equal(got, expected, equal_nan=True), frames
+        assert np.isnan(got[:2]).all()
 
 
 def run_cli(*argv, cwd):

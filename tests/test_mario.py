@@ -252,11 +252,20 @@ def another_look(video, palette=False, crop=False):
 
 
 @pytest.mark.slow
-def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_path):
+def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_path, monkeypatch):
     """--demos videos: theta learns from the first, and renderer_gap compares its error on the held-out
     second with that on this emulator's expert video (the third, never trained on). This emulator's own
     frames: not flagged; the same play in other colours or another crop: flagged (docs/mario.md, "Your
     own videos", quotes what this prints)."""
+    played, play = {}, mario.play
+
+    def play_once(env, policy, episodes=1, steps=None, seed=0):  # the three looks' standing still and random
+        key = (policy.__code__, episodes, steps, seed)             # play are the same game: played once
+        if key not in played:
+            played[key] = play(env, policy, episodes, steps, seed)
+        return played[key]
+
+    monkeypatch.setattr(mario, "play", play_once)
     videos = common.load_videos(small_analysis["videos"])[:2]
     cache = small_analysis["videos"].parent
     this_game = mario.this_games_expert(small_analysis["args"], cache)

@@ -63,7 +63,13 @@ def test_the_smoke_preset_runs_every_curve_on_two_workers_and_a_second_command_r
         assert np.allclose([v for _, v in board["charts/score"]], metrics["score"], rtol=1e-5), name
         if name != "bco":  # BCO clones: no A3C, no losses
             assert (metrics["snapshot_step"] >= metrics["step"]).all()
-            assert np.isfinite(metrics["value_loss"][1:]).all() and np.isfinite(metrics["entropy"][1:]).all()
+            # an interval no worker stepped in has no means at all (the workers may pass both steps before the
+            # evaluator's first snapshot); every other one has finite losses
+            stepped = np.isfinite(metrics["reward_mean"][1:])
+            assert stepped.any(), name
+            for loss in ("value_loss", "entropy"):
+                assert np.isfinite(metrics[loss][1:][stepped]).all(), (name, loss)
+                assert np.isnan(metrics[loss][1:][~stepped]).all(), (name, loss)
         frames, size = gif_frames(exp / name / "seed1" / "policy.gif")  # one a step of the greedy episode
         assert 1 <= frames <= 60 and size == (128, 120)
     again = subprocess.run(argv, cwd=repo_root, capture_output=True, text=True, timeout=400)
