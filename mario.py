@@ -729,7 +729,8 @@ def a3c_context():
     if "forkserver" not in torch.multiprocessing.get_all_start_methods():
         return torch.multiprocessing.get_context("spawn")
     ctx = torch.multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["torch", "torch._dynamo", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"])
+    preload = ["torch", "torch._dynamo", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"]
+    ctx.set_forkserver_preload(preload)
     return ctx
 
 

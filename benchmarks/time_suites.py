@@ -54,8 +54,9 @@ def fresh():
         subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
         python = str(venv / ("Scripts" if os.name == "nt" else "bin") / "python")
         start = time.perf_counter()
-        subprocess.run([python, "-m", "pip", "install", "-q", "--upgrade", "pip"], check=True)
-        subprocess.run([python, "-m", "pip", "install", "-q", "-r", "requirements.txt"], cwd=clone, check=True)
+        pip_install = [python, "-m", "pip", "install", "-q"]
+        subprocess.run([*pip_install, "--upgrade", "pip"], check=True)
+        subprocess.run([*pip_install, "-r", "requirements.txt"], cwd=clone, check=True)
         yield clone, python, round(time.perf_counter() - start)
 
 
@@ -108,7 +109,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fresh", action="store_true", help="a fresh clone of HEAD and a new venv, as CI has")
     args = parser.parse_args()
-    with fresh() if args.fresh else contextlib.nullcontext((ROOT, sys.executable, None)) as (root, python, install):
+    here = contextlib.nullcontext((ROOT, sys.executable, None))  # this checkout, this interpreter, no install
+    with fresh() if args.fresh else here as (root, python, install):
         results = {"quick": run(root, python), "slow": run(root, python, "-m", "slow"),
                    "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                    "python": platform.python_version()}
