@@ -257,10 +257,12 @@ def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_pa
     second with that on this emulator's expert video (the third, never trained on). This emulator's own
     frames: not flagged; the same play in other colours or another crop: flagged (docs/mario.md, "Your
     own videos", quotes what this prints)."""
-    played, play = {}, mario.play
+    played = {}
+    play = mario.play
 
-    def play_once(env, policy, episodes=1, steps=None, seed=0):  # the three looks' standing still and random
-        key = (policy.__code__, episodes, steps, seed)             # play are the same game: played once
+    def play_once(env, policy, episodes=1, steps=None, seed=0):
+        """The three looks' standing still and random play are the same game: played once."""
+        key = (policy.__code__, episodes, steps, seed)
         if key not in played:
             played[key] = play(env, policy, episodes, steps, seed)
         return played[key]
