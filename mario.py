@@ -17,7 +17,6 @@ reward analysis, GAIfO, BCO and the GIF.
 """
 
 import json
-import multiprocessing as mp
 import os
 import signal
 import sys
@@ -720,32 +719,12 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
     env.close()
 
 
-def a3c_context():
-    """New processes fork from one server process that imported torch and the game once, not from this
-    process, whose threads a fork would copy in a bad state: one starts in 0.02 s, not the 2-4 s of
-    importing torch again. (Its own imports are quick then.) torch._dynamo too: a process's first torch
-    optimizer imports it (about a second, in every worker). Windows has no fork server: there each
-    process starts anew (spawn) and imports them itself."""
-    if "forkserver" not in torch.multiprocessing.get_all_start_methods():
-        return torch.multiprocessing.get_context("spawn")
-    ctx = torch.multiprocessing.get_context("forkserver")
-    preload = ["torch", "torch._dynamo", "gymnasium", "gym_super_mario_bros", "tyro", "tqdm"]
-    ctx.set_forkserver_preload(preload)
-    return ctx
-
-
 def in_child(name, errors, stop, fn, *args):
     """fn(*args) in an A3C process: Ctrl-C is the parent's, which stops it through `stop`; an error goes to
     `errors` with its traceback, and sets `stop` for the others."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         runs.init_worker()
-        # a fork server lives while any process holds its "alive" pipe, and each child gets one: closed, the
-        # server ends with the script and this process with the server (multiprocessing has no public call)
-        server = getattr(getattr(mp, "forkserver", None), "_forkserver", None)
-        if getattr(server, "_forkserver_alive_fd", None) is not None:
-            os.close(server._forkserver_alive_fd)
-            server._forkserver_alive_fd = None
         fn(*args)
     except BaseException:
         errors.put(f"{name}: {traceback.format_exc()}")
@@ -758,7 +737,7 @@ def train_run(args, run, learnt_reward=None):
     minimalRL's are. An error in any of them, one killed, or Ctrl-C stops them all, in one line; the
     evaluated rows stay on disk. learnt_reward(args, run): for a reward learnt during the run (gaifo_for,
     Beyond the paper), its shared nets ({name: (net, Adam state)}) and the expert transitions it reads."""
-    ctx = a3c_context()
+    ctx = runs.worker_context(["gym_super_mario_bros"])  # its processes start in 0.02 s
     common.seed_everything(run.seed)
     shared = ActorCritic(run.reward == "curiosity").share_memory()
     nets = {"model": (shared, shared_adam_state(shared))}  # name -> (net, its Adam's state), all shared

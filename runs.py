@@ -815,6 +815,18 @@ def report_progress(steps):
         _progress.put(steps)
 
 
+def worker_context(preload=()):
+    """Where worker processes start: forked from one server process that imported torch (and `preload`)
+    once, not from this process, whose threads a fork would copy in a bad state. One starts in a fraction
+    of a second, not the 4-5 s of importing torch again, and torch._dynamo, which a process's first
+    optimizer step imports. Windows has no fork server: there each process starts anew (spawn)."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["torch", "torch._dynamo", "gymnasium", "tyro", "tqdm", *preload])
+    return ctx
+
+
 def init_worker(queue=None):
     """A worker process: one thread, progress to `queue`, and it dies with its parent."""
     global _progress
@@ -824,6 +836,18 @@ def init_worker(queue=None):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
+    # a fork server lives while any process holds its "alive" pipe, and each child gets one: closed, the
+    # server ends with the script, and this process with the server (multiprocessing has no public call)
+    server = getattr(getattr(mp, "forkserver", None), "_forkserver", None)
+    if getattr(server, "_forkserver_alive_fd", None) is not None:
+        os.close(server._forkserver_alive_fd)
+        server._forkserver_alive_fd = None
+
+
+def init_pool_worker(queue):
+    """run_parallel's worker: Ctrl-C is the parent's, which stops it (_stop); progress goes to `queue`."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    init_worker(queue)
 
 
 def one_blas_thread_per_child():
@@ -869,14 +893,14 @@ def run_parallel(fn, args, runs, workers, total_steps):
     (load_checkpoint), from which the same command resumes them."""
     signal.signal(signal.SIGTERM, interrupt)
     one_blas_thread_per_child()
-    ctx = mp.get_context("spawn")
+    ctx = worker_context()
     queue = ctx.Queue()  # not a Manager: no server process to outlive a killed parent
     results = [None] * len(runs)
     bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
     # the workers start with Ctrl-C ignored (a disposition that a new process keeps): the parent stops them
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker, initargs=(queue,))
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_pool_worker, initargs=(queue,))
     futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}
     signal.signal(signal.SIGINT, handler)
     try:

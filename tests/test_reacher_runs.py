@@ -163,16 +163,24 @@ def test_a_damaged_replay_file_makes_the_run_start_anew_with_one_line(whole_and_
     assert (Path(stopped.out) / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
 
 
-def session_alive(sid):
-    """Is any process of session `sid` still running (the run's workers included)?"""
+def session_processes(sid):
+    """{pid: (parent pid, command line)} of the running processes of session `sid` (the run's workers
+    included)."""
+    found = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
         except OSError:
             continue
         if int(fields[3]) == sid and fields[0] != "Z":
-            return True
-    return False
+            found[int(stat.parent.name)] = (int(fields[1]), cmdline)
+    return found
+
+
+def session_alive(sid):
+    """Is any process of session `sid` still running (the run's workers included)?"""
+    return bool(session_processes(sid))
 
 
 @pytest.mark.slow
@@ -191,6 +199,11 @@ def test_interrupted_run_stops_every_worker_and_keeps_no_half_file(repo_root, tm
     while len(list(tmp_path.glob("reacher/*/seed1/metrics.partial.csv"))) < 2 and time.time() < deadline:
         time.sleep(0.2)
     time.sleep(1.0)
+    # the workers fork from one fork server that imported torch, the script's child (runs.worker_context)
+    processes = session_processes(proc.pid)
+    servers = [pid for pid, (parent, cmdline) in processes.items() if parent == proc.pid and "forkserver" in cmdline]
+    assert len(servers) == 1, processes
+    assert sum(parent == servers[0] for parent, _ in processes.values()) == 2, processes  # its forks
     if sig == signal.SIGINT:
         for press in range(presses):
             os.killpg(proc.pid, sig)  # Ctrl-C hits the whole group
