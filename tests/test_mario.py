@@ -227,10 +227,11 @@ def test_each_reward_on_a_scripted_transition(env):
 
 @pytest.fixture(scope="module")
 def small_analysis(tmp_path_factory):
-    """A small internal model (8 filters, 3 epochs) on 3 short search videos, and its reward analysis."""
+    """A small internal model (4 filters, 3 epochs) on 3 short search videos, and its reward analysis (2
+    episodes of random play, 400 steps at most)."""
     if not HAVE_GAME:
         pytest.skip("gym-super-mario-bros >= 9 (Python 3.13 or newer) is not installed")
-    args = replace(mario.Args(), n_videos=3, search_budget=400, model_filters=8, model_epochs=3,
+    args = replace(mario.Args(), n_videos=3, search_budget=400, model_filters=4, model_epochs=3,
                    random_episodes=2, episode_len=400)
     cache = tmp_path_factory.mktemp("cache")
     demos, key, report, videos = mario.expert_data(args, cache)
@@ -292,24 +293,14 @@ def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_pa
 
 @pytest.mark.slow
 def test_expert_search_goes_far_beyond_random_play(small_analysis):
-    """The small analysis's three search videos (400 steps of search each) against random play."""
+    """The small analysis's three search videos (400 steps of search each) against its random play."""
     reached = [r["x"] for r in small_analysis["report"]]
     videos = common.load_videos(small_analysis["videos"])
     assert [len(v) for v in videos] == [r["frames"] for r in small_analysis["report"]]
     assert all(v.shape[1:] == (120, 128, 3) for v in videos)
-    args = mario.Args()
-    env = mario.make_env(args, stack=False)
-    rng, random_x = np.random.default_rng(0), []
-    for _ in range(3):
-        env.reset()
-        for _ in range(args.episode_len):
-            _, _, terminated, truncated, info = env.step(int(rng.integers(14)))
-            if terminated or truncated:
-                break
-        random_x.append(info["x_pos"])
-    env.close()
-    print(f"expert x {reached}; random play x {random_x}")  # [1869, 2850, 2472]; [644, 210, 215] here
-    assert max(reached) > 2000 and min(reached) > 2.5 * max(random_x)
+    random_x = small_analysis["random_play_x_max"]
+    print(f"expert x {reached}; random play x at most {random_x}")
+    assert max(reached) > 2000 and min(reached) > 2.5 * random_x
 
 
 @pytest.mark.slow
