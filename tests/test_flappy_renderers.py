@@ -59,8 +59,8 @@ def expert_videos(n, steps, seed, draw):
 
 def gap_of(videos, tmp_path):
     tmp_path.mkdir()
-    path = tmp_path / "their_videos.npz"
-    common.save_npz(path, frames=common.pad_episodes(videos), lengths=np.array([len(v) for v in videos]))
+    path = tmp_path / "their_videos.npz"  # as another program may write it: not compressed (quicker here)
+    np.savez(path, frames=common.pad_episodes(videos), lengths=np.array([len(v) for v in videos]))
     args = replace(flappy.Args(), demos=str(path), episode_len=300, model_epochs=3)
     cache = tmp_path / "cache"
     demos, key = flappy.expert_data(args, cache)
@@ -81,8 +81,8 @@ def test_another_renderers_videos_redrawn_pay_this_games_expert_as_the_own_video
     bright sky, as the original game's day theme; another frame, play area, bird sprite and anchor), redrawn
     as this game draws (flappy.redraw): the reward learnt from them ranks this game's expert above its random
     flapping as the own videos' does, pays it about as much, and is not flagged. The same videos upside down
-    (frames read bottom-up, as OpenGL's glReadPixels returns them): flagged. docs/flappy.md, "Your own
-    videos", has the numbers at this size and at full size."""
+    (frames read bottom-up, as OpenGL's glReadPixels returns them): flagged (docs/flappy.md, "Your own
+    videos")."""
     own_videos = expert_videos(4, 300, 7000, None)
     same = np.mean([(flappy.redraw(v) == v).all((1, 2, 3)).mean() for v in own_videos])
     print(f"this game's own frames redrawn: {same:.1%} byte for byte")
