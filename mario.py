@@ -18,7 +18,6 @@ reward analysis, GAIfO, BCO and the GIF.
 
 import json
 import os
-import signal
 import sys
 import time
 import traceback
@@ -722,9 +721,8 @@ def a3c_evaluator(args, run, nets, counter, stats, stop, resumed):
 def in_child(name, errors, stop, fn, *args):
     """fn(*args) in an A3C process: Ctrl-C is the parent's, which stops it through `stop`; an error goes to
     `errors` with its traceback, and sets `stop` for the others."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        runs.init_worker()
+        runs.init_child()
         fn(*args)
     except BaseException:
         errors.put(f"{name}: {traceback.format_exc()}")

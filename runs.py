@@ -844,8 +844,9 @@ def init_worker(queue=None):
         server._forkserver_alive_fd = None
 
 
-def init_pool_worker(queue):
-    """run_parallel's worker: Ctrl-C is the parent's, which stops it (_stop); progress goes to `queue`."""
+def init_child(queue=None):
+    """A process that a script started (run_parallel's workers, Mario's A3C processes): Ctrl-C is the
+    parent's, which stops it; then as every worker (init_worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     init_worker(queue)
 
@@ -900,7 +901,7 @@ def run_parallel(fn, args, runs, workers, total_steps):
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
     # the workers start with Ctrl-C ignored (a disposition that a new process keeps): the parent stops them
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_pool_worker, initargs=(queue,))
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_child, initargs=(queue,))
     futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}
     signal.signal(signal.SIGINT, handler)
     try:
