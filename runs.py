@@ -899,7 +899,8 @@ def run_parallel(fn, args, runs, workers, total_steps):
     results = [None] * len(runs)
     bar = tqdm(total=total_steps, desc=f"{len(runs)} runs on {workers} workers", unit="step", smoothing=0.05,
                mininterval=0.1 if sys.stderr.isatty() else 30)  # a log file: one line per 30 s
-    # the workers start with Ctrl-C ignored (a disposition that a new process keeps): the parent stops them
+    # the workers start with Ctrl-C ignored (a disposition that a new process keeps, before init_child sets
+    # it again): the parent stops them
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_child, initargs=(queue,))
     futures = {pool.submit(fn, args, run): i for i, run in enumerate(runs)}

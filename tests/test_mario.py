@@ -256,8 +256,8 @@ def another_look(video, palette=False, crop=False):
 def test_videos_of_another_look_are_flagged_before_any_rl(small_analysis, tmp_path, monkeypatch):
     """--demos videos: theta learns from the first, and renderer_gap compares its error on the held-out
     second with that on this emulator's expert video (the third, never trained on). This emulator's own
-    frames: not flagged; the same play in other colours or another crop: flagged (docs/mario.md, "Your
-    own videos", quotes what this prints)."""
+    frames: not flagged; the same play in other colours or another crop: flagged (benchmarks/README.md
+    quotes what this prints)."""
     played = {}
     play = mario.play
 
