@@ -13,6 +13,8 @@ import functools
 import json
 import os
 import random
+import re
+import shutil
 import tempfile
 import time
 import warnings
@@ -85,10 +87,15 @@ class DemoError(ValueError):
 
 
 def atomic_write(path, write):
-    """Call write(tmp_path) then rename onto `path`: readers never see a half file."""
+    """Call write(tmp_path) then rename onto `path`: readers never see a half file. The temporary file,
+    .<name>.<pid>-p<...>.tmp beside it, names its writer: what a killed one left goes at the next write."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    remove_stale_temporaries(path.parent, path.name)
+    if path.is_dir() and not path.is_symlink():  # a folder in its place: damage, as a flipped byte
+        print(f"{path}: a folder where a file belongs, removed")
+        shutil.rmtree(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}-p", suffix=".tmp")
     os.close(fd)
     try:
         try:
@@ -105,6 +112,30 @@ def atomic_write(path, write):
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def remove_stale_temporaries(folder, name=""):
+    """Remove the temporary files of atomic_write (of one file's name, or all) that a writer killed while it
+    wrote left in a folder: those whose process is gone, and those that name none. Where a process cannot be
+    asked about without a signal (Windows), only the latter."""
+    for tmp in Path(folder).glob(f".{name}*.tmp"):
+        writer = re.search(r"\.(\d+)-p\w*\.tmp$", tmp.name)
+        if writer and (os.name == "nt" or _alive(int(writer.group(1)))):
+            continue
+        try:
+            tmp.unlink()
+        except OSError:  # removed by another command meanwhile, or not a file
+            pass
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def save_npz(path, **arrays):
@@ -161,7 +192,16 @@ def load_demos(path, key="states", dim=None):
         raise DemoError(f"{path}: '{key}' contains NaN or infinite values")
     if any(np.abs(ep).max() > np.finfo(np.float32).max for ep in episodes if ep.dtype.kind == "f"):
         raise DemoError(f"{path}: '{key}' has values beyond float32's range (about 3.4e38)")
-    return [ep.astype(np.float32) for ep in episodes]
+    return moving([ep.astype(np.float32) for ep in episodes], path, f"'{key}'")
+
+
+def moving(episodes, path, what):
+    """The episodes, unless none of them ever changes from one step to the next: such demonstrations are
+    one transition, a state to itself, and no model learns anything from them (a DemoError)."""
+    if all((ep == ep[:1]).all() for ep in episodes):
+        raise DemoError(f"{path}: {what} never change within an episode (every transition is a state to "
+                        "itself): an internal model learns nothing from them")
+    return episodes
 
 
 def _require_file(path):
@@ -229,7 +269,7 @@ def load_videos(path):
         raise DemoError(
             f"{path}: frames of {frames.shape[2]}x{frames.shape[3]} pixels are too small to be a video"
         )
-    return split_episodes(path, frames, lengths, "video")
+    return moving(split_episodes(path, frames, lengths, "video"), path, "the frames")
 
 
 # ---------------------------------------------------------------------------

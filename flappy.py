@@ -384,6 +384,13 @@ def process_videos(episodes, actions=None, source="demos"):
     gray = []
     heights = []
     for k, video in enumerate(episodes):
+        speed = pipe_speed(video)  # the most telling check first: the pipes show another rate or a mirror
+        if speed is not None and not 0.6 <= speed / PIPE_SPEED <= 1.5:
+            raise common.DemoError(
+                f"{source}: video {k}: its pipes move {abs(speed):.0f} px a frame to the "
+                f"{'left' if speed > 0 else 'right'}, the game's {PIPE_SPEED} to the left: "
+                + ("a mirrored video?" if speed < 0 else "a video of another frame rate (every other frame "
+                   "kept?) would teach theta' other speeds; give one frame a game step"))
         y = np.array([bird_position(f) for f in video])
         missing = np.isnan(y)
         if missing.mean() > 0.05:
@@ -397,19 +404,16 @@ def process_videos(episodes, actions=None, source="demos"):
             rows = bird_rows(frame)
             spread.append(np.ptp(rows) / len(frame) if len(rows) else 0.0)
         not_bird = (np.array(spread) > 2 * BIRD_H / HEIGHT).mean()
+        if not_bird > 0.05:
+            raise common.DemoError(
+                f"{source}: video {k}: the yellow found spreads over more rows than one bird's in "
+                f"{not_bird:.0%} of the frames (over 5 % is refused): is it a Flappy Bird video?")
         jump = np.abs(np.diff(y[~missing])) if (~missing).sum() > 1 else np.zeros(1)
-        if not_bird > 0.05 or jump.max() > 2 * max(MAX_FALL, -FLAP_SPEED) / HEIGHT:
+        if jump.max() > 2 * max(MAX_FALL, -FLAP_SPEED) / HEIGHT:
             raise common.DemoError(
-                f"{source}: video {k}: the yellow found is not one bird in {not_bird:.0%} of the frames, "
-                f"and it jumps by up to {jump.max() * HEIGHT:.0f} px between frames (the game moves it at "
-                f"most {max(MAX_FALL, -FLAP_SPEED)} px a frame; over {2 * max(MAX_FALL, -FLAP_SPEED)} is "
-                "refused): is it a Flappy Bird video?")
-        speed = pipe_speed(video)
-        if speed is not None and not 0.6 <= speed / PIPE_SPEED <= 1.5:
-            raise common.DemoError(
-                f"{source}: video {k}: its pipes move {speed:.0f} px a frame, the game's {PIPE_SPEED}: a "
-                "video of another frame rate (every other frame kept?) would teach theta' other speeds; "
-                "give one frame a game step")
+                f"{source}: video {k}: the bird jumps by up to {jump.max() * HEIGHT:.0f} px between frames "
+                f"(the game moves it at most {max(MAX_FALL, -FLAP_SPEED)} px a frame; over "
+                f"{2 * max(MAX_FALL, -FLAP_SPEED)} is refused): is it a Flappy Bird video?")
         if missing.any():
             y[missing] = np.interp(np.flatnonzero(missing), np.flatnonzero(~missing), y[~missing])
         moving = (np.diff(y) != 0).mean()  # a bird in flight moves in nearly every frame (95 % here)
@@ -909,9 +913,10 @@ def main(args):
 # Stone 2018), the policy's GIF
 # ---------------------------------------------------------------------------
 def pipe_speed(video):
-    """How far the pipes move to the left between frames, in the game's pixels (its screen's width), from the
-    columns that an upper pipe's green covers in the top eighth (above every gap); None where none is seen,
-    or in a video of under 60 frames (too few for redraw() to tell the pipes from their background)."""
+    """How far the pipes move to the left between frames, in the game's pixels (its screen's width; negative:
+    to the right, as in a mirrored video), from the columns that an upper pipe's green covers in the top
+    eighth (above every gap); None where none is seen, or in a video of under 60 frames (too few for redraw()
+    to tell the pipes from their background)."""
     if len(video) < 60:
         return None
     top = video[:, :len(video[0]) // 8].astype(np.int16)
@@ -920,8 +925,11 @@ def pipe_speed(video):
     if not cols[:-1].any():
         return None
     scale = WIDTH / w
-    mismatch = [(cols[1:, :w - s] ^ cols[:-1, s:]).sum() for s in range(int(4 * PIPE_SPEED / scale) + 1)]
-    return int(np.argmin(mismatch)) * scale
+    most = int(4 * PIPE_SPEED / scale)
+    shifts = sorted(range(-most, most + 1), key=lambda s: (abs(s), -s))  # a tie: the smallest, leftwards
+    mismatch = [(cols[1:, :w - s] ^ cols[:-1, s:]).sum() if s >= 0 else
+                (cols[1:, -s:] ^ cols[:-1, :w + s]).sum() for s in shifts]
+    return shifts[int(np.argmin(mismatch))] * scale
 
 
 def median_over_frames(frames):

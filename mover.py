@@ -37,10 +37,11 @@ import common
 import plots
 import runs
 
-Curve = Literal["dense", "proposed", "proposed_pos", "contrast", "gaifo", "bco"]
+Curve = Literal["dense", "dense_bonus", "proposed", "proposed_pos", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
 LABELS = {
     "dense": "dense (9)",
+    "dense_bonus": "dense (9) with an arrival bonus, a designer's",
     "proposed": "proposed, next state (10)",
     "proposed_pos": "proposed, next position (11)",
     "contrast": "contrast: theta vs random-play theta_0",
@@ -87,10 +88,18 @@ class Args:
     sigma_quantile: float = 0.5
     """sigma of the Gaussian reward: the held-out expert error at this quantile is paid 0.5 (paper: fixed)"""
     # state-only peers
+    arrival_bonus: float = 1.0
+    """the curve dense_bonus, a designer's reward (not the paper's): (9), plus this at the target and minus it
+    at the obstacle"""
     gaifo_gp: float = 0.0
     """weight of the gradient penalty on GAIfO's discriminator (DAC: 10; here the largest that leaves D
     separating, benchmarks/gaifo_penalty.py)"""
-    curve_options: ClassVar = {"gaifo": ("gaifo_gp",)}  # in GAIfO's config.json alone (runs.settings)
+    curve_options: ClassVar = {"gaifo": ("gaifo_gp",), "dense_bonus": ("arrival_bonus",)}  # in their own
+    # config.json alone (runs.settings)
+    target_end: Literal["stay", "bootstrap", "terminal"] = "stay"
+    """what reaching the target is worth in RL: stay, its step's reward for ever after, r / (1 - gamma), as
+    if the agent stayed there; bootstrap, the critic's value of the state reached; terminal, nothing after
+    it (the paper's: the episode ends; docs/mover.md measures the three)"""
     # DDPG
     gamma: float = 0.9
     """discount factor (not stated in the paper)"""
@@ -142,7 +151,8 @@ PRESETS = {
                   model_epochs=1, episode_len=100),
     "lab": dict(rewards=("dense", "proposed"), seeds=(1, 2), total_timesteps=20_000, n_demos=400),
     "default": {},
-    "paper": dict(model_input="history"),  # the paper's input; its sigmas belong to its units (docs/mover.md)
+    # the paper's input and end at the target; its sigmas belong to its units (docs/mover.md)
+    "paper": dict(model_input="history", target_end="terminal"),
 }
 
 # ---------------------------------------------------------------------------
@@ -324,12 +334,13 @@ def generate_demos(args, seed=12345):
     return pad(episodes), np.array(outcomes)
 
 
-def demonstrate(env, seed, rng, steps):
-    """One episode of the human-like demonstrator from env.reset(seed): its states and last info."""
+def demonstrate(env, seed, rng, steps, straight=False):
+    """One episode of the human-like demonstrator from env.reset(seed): its states and last info. `straight`:
+    of the command on the target itself instead, a straight line (into the obstacle where it lies between)."""
     states = [env.reset(seed=seed)[0]]
     demonstrator = HumanLikeDemonstrator(env, rng)
     for _ in range(steps):
-        obs, _, done, _, info = env.step(demonstrator())
+        obs, _, done, _, info = env.step(env.target / (ARENA / 2) - 1 if straight else demonstrator())
         states.append(obs)
         if done:
             break
@@ -474,10 +485,18 @@ def expert_data(args, cache):
     """Generated (or --demos) expert states, their cache key and their file."""
     if args.demos:
         states = common.load_demos(args.demos, "states", dim=12)
+        steps = np.median([len(s) - 1 for s in states])
+        print(f"{args.demos}: {len(states)} episodes, {demos_arrivals(states).mean():.1%} reach the target, "
+              f"median {steps:.0f} steps (the figure's 'demonstrator' is ours)")
         return states, "file-" + runs.file_hash(args.demos), args.demos
     key = runs.config_hash("demos", args.n_demos, args.episode_len)
     path = runs.cached(cache / f"demos_{key}.npz", lambda: expert_demos(args))
     return common.load_demos(path, "states", dim=12), key, str(path)
+
+
+def demos_arrivals(states):
+    """Whether each episode ends touching the target: its last state within the two radii of it."""
+    return np.array([np.linalg.norm(s[-1, 8:10]) * ARENA <= TARGET_R + AGENT_R + 1 for s in states])
 
 
 def expert_demos(args):
@@ -573,6 +592,8 @@ class ShapedReward(gym.Wrapper):
             reward = float(common.contrast_reward(*self.error(self.obs, next_obs), self.sigma2))
         elif self.name == "gaifo":  # GAIfO: r = log D - log(1 - D) of the current D
             reward = float(self.model.reward(self.obs[None], next_obs[None])[0])
+        elif self.name == "dense_bonus":  # a designer's: (9), + B at the target, - B at the obstacle
+            reward += self.args.arrival_bonus * (info["success"] - info["collision"])
         elif self.name != "dense":  # (10), (11): r = exp(-e / 2 sigma^2)
             reward = float(common.gaussian_reward(self.error(self.obs, next_obs), self.sigma))
         self.obs = next_obs
@@ -723,8 +744,7 @@ def train_run(args, run, learnt_reward=None):
                 action = actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy()
             action = np.clip(action + noise(), -1, 1).astype(np.float32)
         next_obs, reward, terminated, truncated, info = env.step(action)
-        # truncation bootstraps: only terminations are "done"
-        rb.add(obs, next_obs, action, reward, terminated)
+        rb.add(obs, next_obs, action, *replayed(args, reward, terminated, info))
         log.step(reward, info)
         obs = next_obs
         if terminated or truncated:
@@ -762,6 +782,19 @@ def train_run(args, run, learnt_reward=None):
     log.finish()
 
 
+def replayed(args, reward, terminated, info):
+    """(reward, done) of a step as the replay stores it. A truncation bootstraps and a collision ends the
+    episode with nothing after it; the target's end is --target-end's: stay, the step's reward for ever
+    after (r + gamma r + gamma^2 r + ... = r / (1 - gamma), as if the agent stayed there); bootstrap, the
+    critic's value of the state reached; terminal, nothing after it (the paper's rewards pay a step near the
+    target more than nothing, so the agent learns to hover beside it: docs/mover.md)."""
+    if not (terminated and info["success"]) or args.target_end == "terminal":
+        return reward, terminated
+    if args.target_end == "stay":
+        return reward / (1 - args.gamma), True
+    return reward, False
+
+
 EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
 
 
@@ -791,19 +824,11 @@ def evaluate(policy, args, device, episodes=None):
 # ---------------------------------------------------------------------------
 # The figure, and main
 # ---------------------------------------------------------------------------
-def demonstrator_level(args):
-    """Success rate of the human-like demonstrator on the evaluation seeds."""
-    wins = []
-    for i in range(args.eval_episodes):
-        env = MoverEnv()
-        env.reset(seed=EVAL_SEED + i)
-        demonstrator = HumanLikeDemonstrator(env, np.random.default_rng(i))
-        for _ in range(args.episode_len):
-            *_, done, _, info = env.step(demonstrator())
-            if done:
-                break
-        wins.append(info["success"])
-    return float(np.mean(wins))
+def demonstrator_level(args, straight=False):
+    """Success rate of the human-like demonstrator (or of the straight line) on the evaluation seeds."""
+    episodes = [demonstrate(MoverEnv(), EVAL_SEED + i, np.random.default_rng(i), args.episode_len, straight)
+                for i in range(args.eval_episodes)]
+    return float(np.mean([info["success"] for _, info in episodes]))
 
 
 def train_curve(args, run):
@@ -833,10 +858,15 @@ def main(args):
     finished = plots.gather_runs(exp_dir, args.rewards, lambda curve: runs.settings(args, curve))
     if not finished:
         raise SystemExit(f"error: no finished runs under {exp_dir}")
+    levels = {"demonstrator": demonstrator_level(args),
+              "straight at the target": demonstrator_level(args, straight=True)}
+    if args.demos:  # what the given demonstrations reach, beside our demonstrator's level
+        levels["the --demos episodes"] = float(demos_arrivals(common.load_demos(args.demos, dim=12)).mean())
     text = plots.plot_and_summarise(
-        exp_dir, finished, LABELS, {"demonstrator": demonstrator_level(args)}, "success rate",
+        exp_dir, finished, LABELS, levels, "success rate",
         "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
-        compare=("dense", STATE_ONLY, 0.0),  # doing nothing never reaches the target
+        # against the designer's reward, which arrives, where it ran; doing nothing never reaches the target
+        compare=("dense_bonus" if "dense_bonus" in finished else "dense", STATE_ONLY, 0.0),
         note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
              f"{args.episode_len} steps) that reach the target, after {args.total_timesteps} training steps; "
              "metrics.csv also holds steps_to_target and collisions.")

@@ -288,10 +288,21 @@ def expert_data(args, cache):
         states = common.load_demos(args.demos, "states", dim=7)  # raises first on a file it cannot read
         has_actions = "actions" in common.npz_names(args.demos)
         actions = common.load_demos(args.demos, "actions", dim=2) if has_actions else None
+        final = demos_final_distances(states)
+        print(f"{args.demos}: {len(states)} episodes, final distance median {np.median(final):.4f}, "
+              f"{(final < 0.01).mean():.1%} within 0.01 (the figure's 'expert' is the analytic expert)")
         return states, actions, "file-" + runs.file_hash(args.demos), args.demos
     key = runs.config_hash("demos", args.n_demos, args.episode_len, args.expert_gain)
     path = runs.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
     return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key, str(path)
+
+def demos_final_distances(states):
+    """Each episode's distance from the end-effector to the target at its last state (from p2 and theta2)."""
+    last = np.array([episode[-1] for episode in states])
+    theta1 = np.arctan2(last[:, 1], last[:, 0])
+    _, p_ee = forward_kinematics(theta1, last[:, 2])
+    return np.linalg.norm(p_ee.T - last[:, 5:7], axis=1)
+
 
 def expert_demos(args):
     """The analytic expert's episodes (states, and the actions that only PM and BC read): a cache file."""
@@ -744,6 +755,9 @@ def reference_levels(args):
             for _ in range(args.episode_len):
                 env.step(act(env))
         levels[label] = float(np.mean([env.distance() for env in envs]))
+    if args.demos:  # what the given demonstrations reach, beside the analytic expert's level
+        final = demos_final_distances(common.load_demos(args.demos, dim=7))
+        levels["the --demos episodes"] = float(final.mean())
     return levels
 
 

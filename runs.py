@@ -7,12 +7,14 @@ each, `MetricsLog`, checkpoints, `RunLog`); the launchers (`launch`: processes h
 through submitit). The figure and summary are plots.py's.
 """
 
+import ast
 import contextlib
 import csv
 import ctypes
 import dataclasses
 import functools
 import hashlib
+import inspect
 import json
 import math
 import multiprocessing as mp
@@ -248,6 +250,18 @@ def config_hash(*parts):
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+def code_id(script):
+    """What identifies the code that makes a run or a cached file: a hash of the syntax trees (comments and
+    layout left out) of its script (a path) and of the shared modules a run goes through."""
+    files = [Path(script).resolve(), Path(common.__file__).resolve(), Path(__file__).resolve()]
+    return config_hash(*[_syntax_hash(str(f), os.stat(f).st_mtime_ns) for f in files])
+
+
+@functools.lru_cache(maxsize=16)
+def _syntax_hash(path, mtime_ns):
+    return config_hash(ast.dump(ast.parse(Path(path).read_text())))
+
+
 def file_hash(path):
     """A file's content hash, read once while the file stays as it is (plan_runs asks it for each run that
     reads the demos, and the demos were hashed before)."""
@@ -289,19 +303,26 @@ def cached(path, build):
     arrays for an .npz. A file already there is kept (its name carries its settings' hash), unless it does
     not read: then it is made again, in a line."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folders(path.parent.parent.parent, path.parent)  # <run-dir>/cache/<script>/
+    common.remove_stale_temporaries(path.parent)  # the cache's other files' too
     # one command builds it at a time (another waits, then reads it); what a kill left half written goes
     with filelock.FileLock(path.parent / f".{path.name}.lock"):
-        for stale in path.parent.glob(f".{path.name}*.tmp"):
-            stale.unlink()
-        if path.exists() and not _readable(path):
+        if path.exists() and not _readable(path):  # a folder in its place too
             print(f"{path}: a damaged cache file (it does not read), made again")
-            path.unlink()
+            remove_path(path)
+        # the code that builds it (the script that `build` is written in) is recorded beside it; an entry
+        # made by other code is reused, its settings being the same, with a word (Mario's theta' takes 40 min)
+        code = path.with_name(path.name + ".code")
+        made_by = code_id(inspect.getfile(build))
         if not path.exists():
             if path.suffix == ".npz":
                 common.save_npz(path, **build())
             else:
                 common.save_torch(path, build())
+            common.atomic_write(code, lambda tmp: Path(tmp).write_text(made_by))
+        elif common.read_if_whole(common.read_text, code, "") != made_by:
+            print(f"{path}: made by other code than this {Path(inspect.getfile(build)).name} and the run "
+                  "library's, reused: its settings are the same (remove it to make it again)")
     return path
 
 
@@ -373,22 +394,71 @@ class Run:
         return files[0] if len(files) == 1 else files or ""
 
 
+def clear_wrong_kinds(folder, files=(), folders=()):
+    """Remove, in a line each, what stands in a folder where one of its `files` belongs but is a folder, or
+    where one of its `folders` belongs but is not one: a path of the wrong kind is damage."""
+    for name, folder_wanted in [*((f, False) for f in files), *((f, True) for f in folders)]:
+        path = Path(folder) / name
+        if (path.is_dir() and not path.is_symlink()) != folder_wanted and os.path.lexists(path):
+            print(f"{path}: a {'file' if folder_wanted else 'folder'} where a "
+                  f"{'folder' if folder_wanted else 'file'} belongs, removed")
+            remove_path(path)
+
+
+def make_folders(top, folder):
+    """mkdir -p of `folder`, a folder below `top`; a file in the place of one of the folders below `top`
+    (clear_wrong_kinds) is removed in a line, never one at `top` or above it (the user's)."""
+    top = Path(top)
+    below = [f for f in reversed(Path(folder).relative_to(top).parents) if f != Path(".")]
+    for part in [*below, Path(folder).relative_to(top)]:
+        clear_wrong_kinds((top / part).parent, folders=[part.name])
+    Path(folder).mkdir(parents=True, exist_ok=True)
+
+
+def remove_path(path):
+    """A file, a link or a folder with all in it; nothing where there is none."""
+    path = Path(path)
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
 def experiment_dir(args, script):
     """run_dir/exp_name, marked there (script.txt) as the folder of `script` (reacher.py, ...), before
     anything is written in it. The same --exp-name given to two scripts would have rerun one's curves of
     the same name with the other's settings and overwritten its reward analysis: one line, exit 1."""
     exp_dir = Path(args.job.run_dir) / args.exp_name
+    if not args.job.plot_only:
+        make_folders(args.job.run_dir, exp_dir)
+    common.remove_stale_temporaries(exp_dir)  # what a kill left half written (its figure, summary, ...)
     owner = exp_dir / "script.txt"
-    there = common.read_if_whole(common.read_text, owner, "") if owner.is_file() else None
+    there = common.read_if_whole(common.read_text, owner, "").strip() if owner.is_file() else None
     if there is not None and there not in [p.name for p in Path(__file__).parent.glob("*.py")]:
-        print(f"{owner}: damaged (it names no script of this folder), written anew for {script}")
-        there = None
+        # edited or damaged: the runs' config.json say whose the folder is
+        there = None if _only_runs_of(args, exp_dir) else "another script (its script.txt names none)"
+        if there is None:
+            print(f"{owner}: damaged (it names no script of this folder), written anew for {script}")
     if there is not None and there != script:
         raise SystemExit(f"error: {exp_dir} holds the runs of {there}: give {script} another "
                          "--exp-name (or --run-dir)")
     if there is None and not args.job.plot_only:  # atomic_write makes the folder
         common.atomic_write(owner, lambda tmp: Path(tmp).write_text(script))
     return exp_dir
+
+
+def _only_runs_of(args, exp_dir):
+    """Whether every run of an experiment's folder whose config.json reads can be this script's: none holds
+    a setting that this script has not (one of an older version of it may lack some)."""
+    for path in Path(exp_dir).glob("*/seed*/config.json"):
+        try:
+            config = common.read_json(path)
+        except (OSError, common.DamagedFile):  # a damaged one is its run's to redo
+            continue
+        made = {"reward", "seed", "model", "calibration", "code"}
+        if isinstance(config, dict) and not set(config) <= {*settings(args, config.get("reward")), *made}:
+            return False
+    return True
 
 
 # run folder -> its lock, held by the process that planned it until that ends (or lets go): a FileLock
@@ -415,6 +485,10 @@ def release_lock(out):
     _locks.pop(Path(out).resolve()).release()
 
 
+RUN_FILES = ("config.json", "config.partial.json", "metrics.csv", "metrics.partial.csv", "timing.csv",
+             "timing.partial.csv", "checkpoint.pt", "policy.gif")  # and its folders replay/, tensorboard/
+
+
 def plan_runs(exp_dir, args, run_inputs):
     """One Run per (reward, seed) in exp_dir/<reward>/seed<k>/, skipping runs that finished with the same
     settings (config.json) unless --force, and runs that another command is running now (their lock).
@@ -422,22 +496,28 @@ def plan_runs(exp_dir, args, run_inputs):
     nothing is not in it. The previous result of a rerun stays until the new one has finished
     (MetricsLog.finish); --force also drops a run's checkpoint."""
     runs = []
+    code = code_id(inspect.getfile(type(args)))  # the script whose Args these are, and the run library
     for name in args.rewards:
         for seed in args.seeds:
             out = Path(exp_dir) / name / f"seed{seed}"
-            out.mkdir(parents=True, exist_ok=True)
+            make_folders(exp_dir, out)
             if not lock(out):
                 print(f"{name} seed {seed}: another command is running it now, skipped (give this command "
                       "again when that one has ended to plot it)")
                 continue
-            for stale in [*out.glob(".*.tmp"), *out.glob("replay/.*.tmp")]:  # a kill while it was written
-                stale.unlink()
+            for folder in (out, out / "replay"):  # what a kill left half written
+                common.remove_stale_temporaries(folder)
+            clear_wrong_kinds(out, RUN_FILES, ("replay", "tensorboard", "tensorboard.partial"))
+            clear_wrong_kinds(out / "replay", [p.name for p in out.glob("replay/*.npz")])
             run = Run(name, seed, str(out), **run_inputs.get((name, seed), run_inputs.get(name, {})))
             config = dict(settings(args, name), reward=name, seed=seed, model=run.inputs(),
-                          calibration=run.constants())
+                          calibration=run.constants(), code=code)
             cfg = json.dumps(config, indent=1)
             done = common.read_if_whole(common.read_json, out / "config.json")
             finished = (out / "metrics.csv").exists() and done == json.loads(cfg)
+            if not finished and isinstance(done, dict) and {**done, "code": code} == json.loads(cfg):
+                print(f"{name} seed {seed}: finished earlier with the same settings by other code (its "
+                      "script or the run library changed since): run again")
             problem = plots.metrics_problem(out / "metrics.csv", config) if finished else None
             if problem:
                 print(f"{name} seed {seed}: its metrics.csv {problem}: run again")
@@ -558,7 +638,7 @@ class MetricsLog:
     def finish(self):
         self.check()
         self.board.close()
-        shutil.rmtree(self.dir / "tensorboard", ignore_errors=True)
+        remove_path(self.dir / "tensorboard")
         os.replace(self.dir / "tensorboard.partial", self.dir / "tensorboard")
         os.replace(self.dir / "timing.partial.csv", self.dir / "timing.csv")
         os.replace(self.dir / "metrics.partial.csv", self.dir / "metrics.csv")
@@ -697,10 +777,8 @@ def remove_checkpoint(out):
     """A run's checkpoint.pt and replay/, with what a kill while they were written left (atomic_write's
     .tmp files): a folder that stays would stop the run's end, and every later --force, with an error."""
     out = Path(out)
-    shutil.rmtree(out / "replay", ignore_errors=True)
     for path in [out / "replay", out / "checkpoint.pt", *out.glob(".checkpoint.pt*.tmp")]:
-        if path.exists():
-            path.unlink()
+        remove_path(path)
 
 
 class RunLog:

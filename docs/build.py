@@ -89,6 +89,41 @@ class Data:
         mean, ci = plots.mean_ci(self.finals(exp, curve))
         return f"{mean:.{digits}f} ± {ci:.{digits}f}"
 
+    def versus(self, exp, a, b, digits=2, exp_b=None):
+        """Curve a's final score against b's (of experiment exp_b where given), in words from their runs:
+        'a ± i, above (below, level with) b ± j, the 95 % intervals apart (overlapping)'."""
+        exp_b = exp_b or exp
+        (mean_a, ci_a), (mean_b, ci_b) = (plots.mean_ci(self.finals(e, c)) for e, c in ((exp, a), (exp_b, b)))
+        side = "above" if mean_a > mean_b else "below" if mean_a < mean_b else "level with"
+        apart = "apart" if abs(mean_a - mean_b) > ci_a + ci_b else "overlapping"
+        return (f"{self.score(exp, a, digits)}, {side} {self.score(exp_b, b, digits)}, the 95 % intervals "
+                f"{apart}")
+
+    def holds(self, exp, a, b):
+        """Whether curve a ends above b, in a word from their runs: yes (the 95 % intervals apart), not shown
+        (above, the intervals overlapping), or no."""
+        (mean_a, ci_a), (mean_b, ci_b) = (plots.mean_ci(self.finals(exp, curve)) for curve in (a, b))
+        if mean_a <= mean_b:
+            return "no"
+        return "yes" if mean_a - mean_b > ci_a + ci_b else "not shown (above, inside the intervals)"
+
+    def ranked(self, exp, curves, lower_is_better=False):
+        """The curves, best mean final score first."""
+        return sorted(curves, key=lambda c: self.finals(exp, c).mean() * (1 if lower_is_better else -1))
+
+    def place(self, exp, curve, curves, lower_is_better=False):
+        """A curve's place among `curves` by mean final score, in a word: 'first', 'second', ..."""
+        places = ["first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth"]
+        return places[self.ranked(exp, curves, lower_is_better).index(curve)]
+
+    def reaching(self, exp, curves, level):
+        """The labels of the curves whose mean final score is at `level` or above ('none' where none is)."""
+        return ", ".join(self.label(exp, c) for c in curves if self.finals(exp, c).mean() >= level) or "none"
+
+    def label(self, exp, curve):
+        """A curve's name in the figure (the script's LABELS)."""
+        return {c: label for label, c in self.curves(exp).items()}[curve]
+
     def final(self, exp, curve, digits, seed=None):
         """A curve's mean final score across seeds, or one seed's."""
         value = self.finals(exp, curve).mean() if seed is None else self.at_step(exp, curve, None, seed)
@@ -204,8 +239,9 @@ def number(text, digits, k=0):
 def build(source, data=None):
     """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
-    readers = ("score", "final", "at_step", "level", "cell", "suite", "iqm", "poi", "verdict", "analysis",
-               "after", "results", "last", "videos", "state_only", "penalty", "chosen", "paid")
+    readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "final", "at_step",
+               "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
+               "videos", "state_only", "penalty", "chosen", "paid")
     names = {name: getattr(data, name) for name in readers}
     names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max, float=float)
 
@@ -227,7 +263,8 @@ CONSTANTS = {
     "0.5": "a setting (gamma) or one half",
     "0.99": "DDPG's gamma, the paper's", "0.01": "the Reacher's action cost w, a setting",
     "0.005": "the Mover's sigma_1 in the paper", "0.002": "its sigma_2",
-    "0.9": "a setting (gamma, a quantile)",
+    "0.9": "a setting (gamma, a quantile) or the Mover's goal, nine demonstrator episodes in ten",
+    "0.97": "a setting (gamma) the Mover tries beside its default",
     "0.95": "the AUC a gradient-penalty weight must keep (benchmarks/gaifo_penalty.py's rule)",
     "0.0001": "Flappy Bird's last epsilon (Keras-FlappyBird's)",
 }

@@ -6,8 +6,9 @@ Reads the committed runs of the four experiments (docs/runs/<experiment>/<curve>
 each summary.md's reference levels) and writes overview.png and overview.md: each method's final score
 normalised per task (doing nothing = 0, the expert = 1), the interquartile mean (IQM) across tasks and runs
 with a 95 % stratified-bootstrap interval, the probability that each method beats the paper's reward, and a
-performance profile. Only the methods that every task has are aggregated; the others (PM, GM, BC, the
-next-position model, curiosity, Δscore) are in the per-task table only. The bootstrap's seed is fixed: the
+performance profile. Only the methods that every task has are aggregated (the Mover's hand-crafted reward
+is its designer's, which arrives); the others (PM, GM, BC, the next-position model, the Mover's dense (9),
+curiosity, Δscore) are in the per-task table only. The bootstrap's seed is fixed: the
 same runs give the same bytes.
 """
 
@@ -27,12 +28,12 @@ import plots  # noqa: E402
 # each task: its figure's hand-crafted reward, the paper's internal-model curve, and the names of its levels
 TASKS = {
     "reacher": dict(title="Reacher", hand_crafted="dense", proposed="proposed", expert="expert"),
-    "mover": dict(title="Mover", hand_crafted="dense", proposed="proposed", expert="demonstrator"),
+    "mover": dict(title="Mover", hand_crafted="dense_bonus", proposed="proposed", expert="demonstrator"),
     "flappy": dict(title="Flappy Bird", hand_crafted="game", proposed="proposed", expert="expert"),
     "mario": dict(title="Super Mario Bros.", hand_crafted="position", proposed="proposed",
                   expert="expert videos (mean x)"),
 }
-METHODS = {"hand-crafted": "the task's hand-crafted reward (dense, dense, game, Δposition)",
+METHODS = {"hand-crafted": "the task's hand-crafted reward (dense; dense with an arrival bonus; game; Δposition)",
            "proposed": "proposed: the paper's internal-model reward", "contrast": "contrast (ours)",
            "gaifo": "GAIfO", "bco": "BCO"}
 SHORT = {"hand-crafted": "hand-crafted", "proposed": "proposed (paper)", "contrast": "contrast (ours)",
@@ -52,8 +53,9 @@ def levels(summary, expert):
     except (OSError, common.DamagedFile) as err:  # missing, a folder, or bytes that are not text
         raise SystemExit(f"error: {summary} does not read ({type(err).__name__}): the script's command "
                          "without --plot-only writes it again") from None
-    nothing = re.search(r"from doing nothing \((-?[\d.]+)\)", text)
-    found = dict(re.findall(r"^- (.+): (-?[\d.]+)$", text, flags=re.M))
+    value = r"(-?\d+(?:\.\d+)?)"  # a number as the scripts write it: "0.0.0" or "0..197" is none
+    nothing = re.search(rf"from doing nothing \({value}\)", text)
+    found = dict(re.findall(rf"^- (.+): {value}$", text, flags=re.M))
     if nothing is None or expert not in found:
         what = "doing nothing's score" if nothing is None else f"the level '{expert}'"
         raise SystemExit(f"error: {summary} holds no {what}: the script's command without --plot-only writes "
@@ -207,11 +209,12 @@ def in_words(result, names=WORDS, baseline=BASELINE):
         panels.append("profile")
     text += (f"{names[last][0].upper() + names[last][1:]} is last ({iqm[last]:.3f}) on " +
              ("every panel" if len(panels) == 3 else "the " + " and the ".join(panels)) + ".")
-    for m in order:
-        if m in poi and poi[m] > 0.5 and iqm[m] < iqm[baseline]:
-            text += (f" The probability of improvement counts how often a run beats the other, not by how much: "
-                     f"{names[m]} beats {names[baseline]} more often than not ({poi[m]:.2f}) yet has the lower "
-                     f"IQM ({iqm[m]:.3f} against {iqm[baseline]:.3f}), winning by little and losing by much.")
+    often = [m for m in order if m in poi and poi[m] > 0.5 and iqm[m] < iqm[baseline]]
+    if often:  # beats the baseline more often than not, by less
+        text += (" The probability of improvement counts how often a run beats the other, not by how much: "
+                 + "; ".join(f"a run of {names[m]} beats one of {names[baseline]} more often than not "
+                             f"({poi[m]:.2f}), with the lower IQM ({iqm[m]:.3f} against {iqm[baseline]:.3f})"
+                             for m in often) + ": winning by little and losing by much.")
     return text
 
 
@@ -250,7 +253,8 @@ def report(result, per_task, methods=METHODS, tasks=TASKS):
             poi = f"{result['poi'][m]:.2f} ({p_low:.2f} to {p_high:.2f})"
         lines.append(f"| {label} | {result['iqm'][m]:.3f} ({low:.3f} to {high:.3f}) | {poi} |")
     lines += ["", "Every curve of every task, normalised final score per seed (the aggregate reads only the "
-              "methods above; PM, GM, BC, the next-position model, curiosity and Δscore are here only):", ""]
+              "methods above; PM, GM, BC, the next-position model, the Mover's dense (9), curiosity and Δscore "
+              "are here only):", ""]
     for task, curves in per_task.items():
         lines.append(f"- {tasks[task]['title']}: " + "; ".join(
             f"{curve} " + ", ".join(f"{v:.3f}" for _, v in sorted(values.items()))

@@ -1,9 +1,11 @@
 import dataclasses
+import json
 import os
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -108,7 +110,7 @@ def test_fused_adam_of_fast_takes_the_same_step_to_float_rounding():
 
 
 def test_load_demos_ragged_with_lengths(tmp_path):
-    states = np.zeros((2, 5, 7), np.float32)
+    states = np.arange(70, dtype=np.float32).reshape(2, 5, 7)
     common.save_npz(tmp_path / "d.npz", states=states, lengths=np.array([5, 3]))
     eps = common.load_demos(tmp_path / "d.npz", dim=7)
     assert [len(e) for e in eps] == [5, 3] and eps[0].dtype == np.float32
@@ -130,6 +132,8 @@ def test_load_demos_ragged_with_lengths(tmp_path):
     (lambda p: np.savez(p, states=np.zeros((0, 50, 7))), "no episodes in it"),
     (lambda p: zip_member(p, "states.npy", b"\x80\x04garbage, or a raw pickle"), "not a .npy array"),
     (lambda p: p.mkdir(), "a folder, not a file"),
+    (lambda p: np.savez(p, states=np.zeros((20, 61, 7), "f4")), "never change within an episode"),
+    (lambda p: np.savez(p, states=np.tile(np.arange(7.0), (3, 9, 1))), "never change within an episode"),
 ])
 def test_bad_demo_files_are_refused(tmp_path, make, message):
     path = tmp_path / "bad.npz"
@@ -141,6 +145,16 @@ def test_bad_demo_files_are_refused(tmp_path, make, message):
 def zip_member(path, name, data):
     with zipfile.ZipFile(path, "w") as zf:
         zf.writestr(name, data)
+
+
+def test_videos_whose_frames_never_change_are_refused_in_one_line(tmp_path):
+    frames = np.zeros((2, 10, 64, 64, 3), np.uint8)
+    np.savez(tmp_path / "still.npz", frames=frames + 30)
+    with pytest.raises(common.DemoError, match="still.npz: the frames never change within an episode"):
+        common.load_videos(tmp_path / "still.npz")
+    frames[1, 5:] = 200  # one video in which something moves: usable
+    np.savez(tmp_path / "moving.npz", frames=frames)
+    assert len(common.load_videos(tmp_path / "moving.npz")) == 2
 
 
 def test_zero_videos_are_refused_in_one_line(tmp_path):
@@ -164,6 +178,31 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
     with pytest.raises(RuntimeError):
         common.atomic_write(tmp_path / "f.txt", failing)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_what_a_killed_writer_left_half_written_goes_at_the_next_command_and_a_live_ones_stays(tmp_path):
+    """A kill -9 while figure.png (or a cache file) was written leaves atomic_write's .tmp: the next write of
+    that file, the next command's experiment folder and the next cache look remove it, never the .tmp of a
+    writer that still runs."""
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    exp = tmp_path / "runs" / "reacher_smoke"
+    for folder, name in ((exp, "figure.png"), (tmp_path / "runs" / "cache" / "reacher", "demos_1.npz")):
+        folder.mkdir(parents=True)
+        stale = [folder / f".{name}.{gone}-pab12cd.tmp", folder / f".{name}x1y2z3w4.tmp"]  # killed; an old name
+        alive = folder / f".{name}.{os.getpid()}-pef34gh.tmp"
+        for path in (*stale, alive):
+            path.write_bytes(b"half")
+        if folder == exp:
+            args = SimpleNamespace(job=SimpleNamespace(run_dir=str(tmp_path / "runs"), plot_only=False),
+                                   exp_name="reacher_smoke")
+            runs.experiment_dir(args, "reacher.py")
+        else:
+            runs.cached(folder / "other.npz", lambda: dict(x=np.zeros(2)))
+        assert not any(path.exists() for path in stale) and alive.exists()
+        stale[0].write_bytes(b"half")
+        common.atomic_write(folder / name, lambda tmp: Path(tmp).write_bytes(b"whole"))
+        assert not stale[0].exists() and alive.exists() and (folder / name).read_bytes() == b"whole"
 
 
 def test_mean_ci():
@@ -231,6 +270,63 @@ def test_a_second_script_given_the_same_exp_dir_is_refused_and_changes_nothing(t
     (exp / "script.txt").write_bytes(bytes(range(128, 256)))  # damaged: it names no script
     assert runs.experiment_dir(first, "reacher.py") == exp and (exp / "script.txt").read_text() == "reacher.py"
     assert runs.experiment_dir(mover.Args(exp_name="other", job=here), "mover.py") == tmp_path / "other"
+
+
+def test_a_result_made_by_other_code_is_never_handed_back_without_a_word(tmp_path, capsys, monkeypatch):
+    """A student's first edit: the script's reward line changed, the same command given. The finished run was
+    made by other code: it runs again, in a line. A cached model is reused (its settings are the same and
+    Mario's theta' takes 40 minutes), in a line that says so; comments and layout are not code."""
+    import importlib
+
+    script = tmp_path / "edited_script.py"
+    source = ("import dataclasses\nimport runs\n\n@dataclasses.dataclass\nclass Args:\n"
+              "    rewards: tuple = ('dense',)\n    seeds: tuple = (1,)\n"
+              "    job: runs.RunOptions = dataclasses.field(default_factory=runs.RunOptions)\n\n"
+              "def build():\n    return dict(states=runs.np.arange(5.0))\n\n"
+              "def reward(distance):\n    return -distance\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def edited(text):
+        script.write_text(text)
+        os.utime(script, ns=(os.stat(script).st_mtime_ns + 10 ** 9,) * 2)  # as an editor saves it, later
+        importlib.invalidate_caches()
+        return importlib.reload(sys.modules["edited_script"]) if "edited_script" in sys.modules else \
+            importlib.import_module("edited_script")
+
+    module = edited(source)
+    (run,) = runs.plan_runs(tmp_path / "exp", module.Args(), {})
+    finish(run)
+    cache = runs.cached(tmp_path / "cache" / "demos.npz", module.build)
+    module = edited(source.replace("# nothing", "") + "# a comment, and a blank line\n\n")
+    assert runs.plan_runs(tmp_path / "exp", module.Args(), {}) == []  # not code: reused
+    runs.cached(cache, module.build)
+    assert "other code" not in capsys.readouterr().out
+    module = edited(source.replace("return -distance", "return -2.0 * distance"))
+    assert len(runs.plan_runs(tmp_path / "exp", module.Args(), {})) == 1
+    assert "dense seed 1: finished earlier with the same settings by other code" in capsys.readouterr().out
+    runs.cached(cache, module.build)
+    assert "demos.npz: made by other code than this edited_script.py" in capsys.readouterr().out
+
+
+def test_a_folder_whose_script_txt_a_person_edited_is_never_handed_to_another_script(tmp_path):
+    """script.txt with a newline after the name still names its script; one that names none leaves the folder
+    to the script whose runs (their config.json) are in it, and another script is refused, the runs kept."""
+    import mover
+    import reacher
+
+    here = runs.RunOptions(run_dir=str(tmp_path))
+    exp = runs.experiment_dir(mover.Args(exp_name="shared", job=here), "mover.py")
+    run = exp / "dense" / "seed1"
+    run.mkdir(parents=True)
+    config = dict(runs.settings(mover.Args(), "dense"), reward="dense", seed=1, model="", calibration={})
+    (run / "config.json").write_text(json.dumps(config))
+    for text in ("mover.py\n", "the mover's runs", ""):
+        (exp / "script.txt").write_text(text)
+        with pytest.raises(SystemExit, match=f"error: {exp} holds the runs of (mover.py|another script)"):
+            runs.experiment_dir(reacher.Args(exp_name="shared", job=here), "reacher.py")
+        assert (exp / "script.txt").read_text() == text and json.loads((run / "config.json").read_text()) == config
+        assert runs.experiment_dir(mover.Args(exp_name="shared", job=here), "mover.py") == exp
+    assert (exp / "script.txt").read_text() in ("mover.py", "mover.py\n")
 
 
 def test_a_rerun_keeps_the_old_result_until_it_finishes_and_a_running_run_is_skipped(tmp_path, capsys):

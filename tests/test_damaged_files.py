@@ -6,6 +6,7 @@ metrics.csv of a run never stopped, or the file is written anew."""
 import shutil
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 import common
@@ -100,6 +101,82 @@ def test_a_finished_runs_config_json_changed_at_any_byte_makes_it_run_again_to_t
         runs.release_lock(run.out)
         assert (out / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes(), offset
         assert (out / "config.json").read_bytes() == original
+
+
+def wrong_kind(path):
+    """The path made the other kind: a file a folder (with a file in it), a folder (or nothing) a plain file."""
+    if path.is_file():
+        path.unlink()
+        path.mkdir()
+        (path / "x").write_text("a file inside")
+    else:
+        runs.remove_path(path)
+        path.write_text("a plain file")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["checkpoint.pt", "replay/60.npz", "replay", "metrics.partial.csv",
+                                  "timing.partial.csv", "config.partial.json", "tensorboard.partial",
+                                  "tensorboard", "../seed3"])
+def test_a_path_of_the_wrong_kind_in_a_stopped_run_is_damage_the_next_command_recovers_from(
+        whole_and_stopped, tmp_path, capsys, name):
+    """A stopped run's file that is a folder, or folder that is a file (or a file where its finished run's
+    tensorboard/ goes): the next command says so in a line and ends with the bytes of the run never stopped;
+    the command after it reuses that run."""
+    whole, stopped = whole_and_stopped
+    args = replace(TINY, job=runs.RunOptions(run_dir=str(tmp_path)))
+    out = tmp_path / "reacher" / "dense" / "seed3"
+    shutil.copytree(stopped, out)
+    wrong_kind((out / name).resolve())
+    capsys.readouterr()
+    (run,) = runs.plan_runs(tmp_path / "reacher", args, {})
+    reacher.train_run(args, run)
+    runs.release_lock(run.out)
+    said = capsys.readouterr().out
+    assert "belongs, removed" in said and "Traceback" not in said, said
+    assert (out / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
+    assert (out / "tensorboard").is_dir() and runs.plan_runs(tmp_path / "reacher", args, {}) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["config.json", "metrics.csv", "timing.csv", "tensorboard"])
+def test_a_path_of_the_wrong_kind_in_a_finished_run_is_damage_the_next_command_recovers_from(
+        whole_and_stopped, tmp_path, capsys, name):
+    whole, _ = whole_and_stopped
+    args = replace(TINY, job=runs.RunOptions(run_dir=str(tmp_path)))
+    out = tmp_path / "reacher" / "dense" / "seed3"
+    shutil.copytree(whole, out)
+    wrong_kind(out / name)
+    for run in runs.plan_runs(tmp_path / "reacher", args, {}):  # a folder's config.json, metrics.csv: again
+        reacher.train_run(args, run)
+        runs.release_lock(run.out)
+    assert "belongs, removed" in capsys.readouterr().out
+    assert (out / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
+    assert (out / "config.json").is_file() and not (out / "tensorboard").is_file()
+
+
+@pytest.mark.parametrize("name", ["figure.png", "summary.md", "script.txt", "demos.npz", "theta.pt", "."])
+def test_a_path_of_the_wrong_kind_where_a_figure_or_the_cache_is_written_is_replaced_in_a_line(
+        tmp_path, capsys, name):
+    """The experiment's folder and the cache: a folder where a figure, a summary or a cached model belongs,
+    or a file where the cache's folder belongs, is removed in a line and the file written."""
+    folder = tmp_path / "runs" / ("cache/reacher" if name in ("demos.npz", "theta.pt", ".") else "reacher")
+    folder.parent.mkdir(parents=True)
+    if name == ".":
+        folder.write_text("a plain file")
+        path = folder / "demos.npz"
+    else:
+        path = folder / name
+        path.mkdir(parents=True)
+        (path / "x").write_text("a file inside")
+    if path.parent.name == "reacher" and path.parent.parent.name == "runs":
+        common.atomic_write(path, lambda tmp: open(tmp, "w").write("whole"))
+        assert path.read_text() == "whole"
+    else:
+        runs.cached(path, lambda: dict(x=np.zeros(2)) if path.suffix == ".npz" else {"init": {}, "state": {}})
+        assert path.is_file() and runs._readable(path)
+    said = capsys.readouterr().out
+    assert "belongs, removed" in said or "damaged cache file (it does not read), made again" in said
 
 
 @pytest.mark.parametrize("how", ["flip", "next"])

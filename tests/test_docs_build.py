@@ -80,3 +80,23 @@ def test_pytest_ini_and_the_benchmarks_page_state_the_suite_times_that_time_suit
     assert sentence in ini, "run `python benchmarks/time_suites.py --fresh`, then commit pytest.ini"
     block = time_suites.README.read_text().split(time_suites.BEGIN)[1].split(time_suites.END)[0]
     assert block.strip() == sentence[0].upper() + sentence[1:]
+
+
+
+def test_a_ranking_in_words_follows_the_runs(tmp_path):
+    """The Mover's best state-only curve and the contrast's place are written from the runs, not typed: the
+    best curve's runs made to end at 0 in a copy, the README's Mover row names another as best."""
+    curves = ["proposed", "proposed_pos", "contrast", "gaifo", "bco"]
+    best = build.Data().ranked("mover", curves)[0]
+    docs = tmp_path / "docs"
+    shutil.copytree(ROOT / "docs", docs, ignore=shutil.ignore_patterns("*.png", "*.gif", "tensorboard"))
+    for metrics in (docs / "runs" / "mover" / best).glob("seed*/metrics.csv"):
+        header, *rows = metrics.read_text().splitlines()
+        rows = [",".join([row.split(",")[0], "0", *row.split(",")[2:]]) for row in rows]
+        metrics.write_text("\n".join([header, *rows]) + "\n")
+    data = build.Data(docs)
+    assert data.ranked("mover", curves)[0] != best and data.place("mover", best, curves) != "first"
+    row = next(line for line in build.build((build.SOURCES / "README.md").read_text(), data).splitlines()
+               if line.startswith("| [Mover"))
+    now = data.ranked("mover", curves)[0]
+    assert row.endswith(f"| {data.label('mover', now)}, {data.score('mover', now, 2)} |"), row

@@ -281,7 +281,7 @@ def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
 
 def test_a_noise_video_and_an_object_actions_array_are_refused_in_one_line(tmp_path):
     noise = np.random.default_rng(0).integers(0, 256, (20, flappy.HEIGHT, flappy.WIDTH, 3), dtype=np.uint8)
-    with pytest.raises(common.DemoError, match="not one bird in 100% of the frames"):
+    with pytest.raises(common.DemoError, match="spreads over more rows than one bird's in 100% of the frames"):
         flappy.process_videos([noise], source="noise.npz")
     still = np.zeros((20, flappy.HEIGHT, flappy.WIDTH, 3), np.uint8)
     still[:, 250:274, flappy.BIRD_X:flappy.BIRD_X + flappy.BIRD_W] = flappy.BIRD_RGB  # a yellow rectangle
@@ -300,8 +300,11 @@ def test_videos_at_another_frame_rate_are_refused_by_their_pipes_speed():
     video = frames[0, :lengths[0]]
     assert flappy.pipe_speed(video) == flappy.PIPE_SPEED
     flappy.process_videos([video])
-    with pytest.raises(common.DemoError, match="video 0: its pipes move 8 px a frame, the game's 4"):
+    with pytest.raises(common.DemoError, match="video 0: its pipes move 8 px a frame to the left, the game's 4"):
         flappy.process_videos([video[::2]])
+    assert flappy.pipe_speed(video[:, :, ::-1]) == -flappy.PIPE_SPEED  # mirrored: named before the bird's checks
+    with pytest.raises(common.DemoError, match="video 0: its pipes move 4 px a frame to the right.*mirrored"):
+        flappy.process_videos([video[:, :, ::-1]])
 
 
 def test_the_ground_line_of_a_renderer_with_scrolling_grass_stripes_is_where_the_pipes_end():

@@ -95,8 +95,11 @@ def test_videos_of_another_size_are_usable_and_bad_ones_refused(tmp_path):
     with pytest.raises(common.DemoError, match="too few frames"):
         mario.expert_data(replace(args, demos=str(tmp_path / "short.npz"), demo_skip=2), tmp_path)
     common.save_npz(tmp_path / "black.npz", frames=np.zeros_like(frames))
-    with pytest.raises(common.DemoError, match="video 0: its frames are all the same"):
+    with pytest.raises(common.DemoError, match="black.npz: the frames never change within an episode"):
         mario.expert_data(replace(args, demos=str(tmp_path / "black.npz")), tmp_path)
+    common.save_npz(tmp_path / "one_black.npz", frames=np.stack([frames, np.zeros_like(frames)]))
+    with pytest.raises(common.DemoError, match="video 1: its frames are all the same"):
+        mario.expert_data(replace(args, demos=str(tmp_path / "one_black.npz")), tmp_path)
 
 
 def test_curves_that_read_no_internal_model_train_none_and_analyse_nothing(tmp_path, monkeypatch):

@@ -69,6 +69,55 @@ def test_collision_and_success_are_detected():
             )
 
 
+def test_with_the_stay_end_arriving_pays_the_dense_reward_more_than_hovering_beside_the_target():
+    """One step from the target (the demonstrator's path), the discounted return of arriving against that of
+    standing still there to the time limit, as the replay's (reward, done) make DDPG's targets: with the
+    paper's terminal end standing still pays more (the hovering every curve learnt), with `stay` arriving."""
+    def discounted(args, env, command):
+        steps = []
+        for _ in range(args.episode_len):
+            _, reward, terminated, truncated, info = env.step(command())
+            steps.append(mover.replayed(args, reward, terminated, info))
+            if terminated or truncated:
+                break
+        value = 0.0
+        for reward, done in reversed(steps):
+            value = reward + args.gamma * (1 - done) * value
+        return value
+
+    for seed in range(5):
+        values = {}
+        for end in ("terminal", "stay"):
+            args = replace(mover.Args(), target_end=end)
+            returns = []
+            for arrive in (True, False):
+                env = gym.make("InternalModelMover-v0", max_episode_steps=args.episode_len)
+                env.reset(seed=seed)
+                demonstrator = mover.HumanLikeDemonstrator(env.unwrapped, np.random.default_rng(seed))
+                while env.unwrapped._info()["distance"] > (mover.TARGET_R + mover.AGENT_R + 2) / mover.ARENA:
+                    env.step(demonstrator())
+                here = env.unwrapped.body.position
+                aim = env.unwrapped.target if arrive else np.array(here)
+                returns.append(discounted(args, env, lambda: (aim / (mover.ARENA / 2) - 1).astype(np.float32)))
+            values[end] = returns
+        assert values["terminal"][1] > values["terminal"][0], (seed, values)
+        assert values["stay"][0] > values["stay"][1], (seed, values)
+    paper = runs.cli(mover.Args, mover.PRESETS, mover.__doc__, ["--preset", "paper"])
+    assert paper.target_end == "terminal" and mover.Args().target_end == "stay"  # the paper's end, reachable
+
+
+def test_a_demos_file_is_described_by_its_arrivals(tmp_path, capsys):
+    """--demos: the file's episodes that end at the target are counted from their states alone, as the
+    generated demonstrations' are (random play's never arrive)."""
+    (states, lengths), outcomes = mover.generate_demos(replace(mover.Args(), n_demos=8), seed=7)
+    random = mover.random_play(mover.Args(), 4, seed=3)
+    episodes = [s[:n] for s, n in zip(states, lengths)] + random
+    padded, lengths = mover.pad(episodes)
+    common.save_npz(tmp_path / "mine.npz", states=padded, lengths=lengths)
+    mover.expert_data(replace(mover.Args(), demos=str(tmp_path / "mine.npz")), tmp_path)
+    assert outcomes.all() and "12 episodes, 66.7% reach the target" in capsys.readouterr().out
+
+
 def test_walls_stop_the_agent():
     env = mover.MoverEnv()
     env.reset(seed=5)

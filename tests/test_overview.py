@@ -50,6 +50,16 @@ def test_a_task_without_one_of_the_aggregates_seeds_is_named():
         overview.normalised(ROOT / "docs" / "runs", seeds=(1, 2, 3))  # Mario has two
 
 
+@pytest.mark.parametrize("damage", [("- expert: 10.0000", "- expert: 0.0.0"),
+                                    ("doing nothing (0)", "doing nothing (0..197)")])
+def test_a_summary_whose_level_is_not_a_number_is_named_in_one_line(tmp_path, damage):
+    made_up_runs(tmp_path, {"hand-crafted": 5})
+    summary = tmp_path / "reacher" / "summary.md"
+    summary.write_text(summary.read_text().replace(*damage))
+    with pytest.raises(SystemExit, match=f"error: {summary} holds no"):
+        overview.levels(summary, "expert")
+
+
 def test_the_committed_runs_normalise_as_their_summaries_say():
     matrix, per_task = overview.normalised(ROOT / "docs" / "runs")
     assert per_task["reacher"]["bco"][1] == pytest.approx((0.197 - 0.002197) / 0.197, abs=1e-3)

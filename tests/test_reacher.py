@@ -129,7 +129,7 @@ def test_models_are_cached_and_a_changed_setting_retrains(tmp_path):
 
 
 def test_demo_file_without_actions_is_refused_for_bc(tmp_path):
-    states = np.zeros((3, 10, 7), np.float32)
+    states = np.random.default_rng(0).uniform(-0.1, 0.1, (3, 10, 7)).astype(np.float32)
     common.save_npz(tmp_path / "demos.npz", states=states)
     args = replace(reacher.Args(), demos=str(tmp_path / "demos.npz"))
     with pytest.raises(common.DemoError, match="need them"):
@@ -203,6 +203,28 @@ def test_cli_bad_demo_file_gives_one_line(command, tmp_path):
     code, err = command(reacher, "--demos", bad, "--rewards", "proposed", "--run-dir", tmp_path)
     assert code == 1 and "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith("error:") and "needs 7" in err
+
+
+def test_demonstrations_that_never_move_are_refused_before_any_work(command, tmp_path):
+    still = tmp_path / "z.npz"
+    np.savez(still, states=np.zeros((20, 61, 7), "f4"))
+    code, err = command(reacher, "--preset", "smoke", "--demos", still, "--rewards", "proposed", "--run-dir",
+                        tmp_path / "runs")
+    assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "z.npz: 'states' never change within an episode" in err
+    assert not list((tmp_path / "runs").glob("cache/*/*.pt"))  # no model was fitted
+
+
+def test_a_demos_file_is_described_and_its_level_stands_beside_the_analytic_experts(tmp_path, capsys):
+    args = replace(reacher.Args(), n_demos=10, episode_len=50, eval_episodes=2)
+    states, actions, final = reacher.generate_demos(args)
+    common.save_npz(tmp_path / "demos.npz", states=states, actions=actions)
+    args = replace(args, demos=str(tmp_path / "demos.npz"))
+    reacher.expert_data(args, tmp_path)
+    said = capsys.readouterr().out
+    assert f"10 episodes, final distance median {np.median(final):.4f}" in said and "analytic expert" in said
+    levels = reacher.reference_levels(args)
+    assert levels["the --demos episodes"] == pytest.approx(final.mean(), abs=1e-6) and "expert" in levels
 
 
 def test_user_demo_file_with_actions_feeds_bc_and_bad_actions_are_refused(tmp_path):

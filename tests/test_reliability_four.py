@@ -129,7 +129,8 @@ def test_what_a_kill_left_half_written_is_removed_by_the_next_command_that_write
     model.parent.mkdir()
     (model.parent / ".model_0123.ptx81k.tmp").write_bytes(b"half a model")
     runs.cached(model, lambda: common.model_file(__import__("torch").nn.Linear(2, 2), in_features=2, out_features=2))
-    assert sorted(p.name for p in model.parent.iterdir() if p.suffix != ".lock") == ["model_0123.pt"]
+    assert sorted(p.name for p in model.parent.iterdir() if p.suffix != ".lock") == ["model_0123.pt",
+                                                                                   "model_0123.pt.code"]
     out = tmp_path / "exp" / "dense" / "seed1"
     (out / "replay").mkdir(parents=True)
     for leftover in (out / ".config.partial.jsonq2.tmp", out / "replay" / ".300.npzk3.tmp"):
