@@ -20,6 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
+
 import plots  # noqa: E402
 
 SOURCES = ROOT / "docs" / "source"
@@ -27,6 +29,7 @@ SOURCES = ROOT / "docs" / "source"
 PAGES = {p.name: ROOT / p.name if p.name == "README.md" else ROOT / "docs" / p.name
          for p in sorted(SOURCES.glob("*.md"))}
 FIELD = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
+PLACES = ["first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth"]
 
 
 class Data:
@@ -99,13 +102,14 @@ class Data:
         return (f"{self.score(exp, a, digits)}, {side} {self.score(exp_b, b, digits)}, the 95 % intervals "
                 f"{apart}")
 
-    def holds(self, exp, a, b):
-        """Whether curve a ends above b, in a word from their runs: yes (the 95 % intervals apart), not shown
-        (above, the intervals overlapping), or no."""
+    def holds(self, exp, a, b, lower_is_better=False):
+        """Whether curve a ends ahead of b, in a word from their runs: yes (the 95 % intervals apart), not
+        shown (ahead, the intervals overlapping), or no."""
         (mean_a, ci_a), (mean_b, ci_b) = (plots.mean_ci(self.finals(exp, curve)) for curve in (a, b))
-        if mean_a <= mean_b:
+        ahead = (mean_a - mean_b) * (-1 if lower_is_better else 1)
+        if ahead <= 0:
             return "no"
-        return "yes" if mean_a - mean_b > ci_a + ci_b else "not shown (above, inside the intervals)"
+        return "yes" if ahead > ci_a + ci_b else "not shown (ahead, inside the intervals)"
 
     def ranked(self, exp, curves, lower_is_better=False):
         """The curves, best mean final score first."""
@@ -113,8 +117,95 @@ class Data:
 
     def place(self, exp, curve, curves, lower_is_better=False):
         """A curve's place among `curves` by mean final score, in a word: 'first', 'second', ..."""
-        places = ["first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth"]
-        return places[self.ranked(exp, curves, lower_is_better).index(curve)]
+        return PLACES[self.ranked(exp, curves, lower_is_better).index(curve)]
+
+    def best(self, exp, curves, lower_is_better=False):
+        """The label of the curve of `curves` with the best mean final score."""
+        return self.label(exp, self.ranked(exp, curves, lower_is_better)[0])
+
+    def than(self, exp, a, b, better, worse, level="level with", lower_is_better=False):
+        """The word of `better`, `worse` or `level` that says how curve a's mean final score stands to b's (b
+        a curve of exp, or a number: a reference level)."""
+        mean_a = self.finals(exp, a).mean()
+        mean_b = b if isinstance(b, float) else self.finals(exp, b).mean()
+        ahead = (mean_a - mean_b) * (-1 if lower_is_better else 1)
+        return better if ahead > 0 else worse if ahead < 0 else level
+
+    def apart(self, exp, a, b):
+        """'apart' where the 95 % intervals of two curves' final scores do not overlap, else 'overlapping'."""
+        (mean_a, ci_a), (mean_b, ci_b) = (plots.mean_ci(self.finals(exp, c)) for c in (a, b))
+        return "apart" if abs(mean_a - mean_b) > ci_a + ci_b else "overlapping"
+
+    def beside_level(self, summary, label, level, lower_is_better=False, name="doing nothing"):
+        """How a curve of a summary without runs (docs/<summary>, its row `label`) ends against one of its
+        reference levels, in words: better or worse than it, or inside its 95 % interval."""
+        mean, ci = (float(number(self.cell(summary, label, "final score"), 6, k)) for k in (0, 1))
+        value = float(re.search(rf"^- {re.escape(level)}: (\S+)$", (self.docs / summary).read_text(),
+                                flags=re.M).group(1))
+        if abs(mean - value) <= ci:
+            return f"not distinguishable from {name} ({value:g}, inside its 95 % interval)"
+        worse = (mean > value) == lower_is_better
+        return f"{'worse' if worse else 'better'} than {name} ({value:g}, outside its 95 % interval)"
+
+    def seeds_where(self, exp, a, b, lower_is_better=False):
+        """In how many seeds curve a ends ahead of curve b (seed by seed), or of a number b: 'in every seed', 'in 2 of 3
+        seeds', 'in no seed'."""
+        ahead = (self.finals(exp, a) - (b if isinstance(b, float) else self.finals(exp, b))) * (
+            -1 if lower_is_better else 1) > 0
+        if ahead.all():
+            return "in every seed"
+        return f"in {ahead.sum()} of {len(ahead)} seeds" if ahead.any() else "in no seed"
+
+    def ahead_from(self, exp, a, others, lower_is_better=False, seed=None):
+        """From which evaluation on curve a's mean score (or one seed's) is ahead of each of `others` at every
+        later evaluation: 'from its first evaluation on', 'from step 8000 on', or 'at no evaluation to
+        the end'."""
+        runs = plots.gather_runs(self.docs / "runs" / exp, [a, *others])
+        steps = runs[a][0]
+        scores = {c: runs[c][1].mean(0) if seed is None else runs[c][1][seed - 1] for c in runs}
+        sign = -1 if lower_is_better else 1
+        ahead = np.all([(scores[a] - scores[c]) * sign > 0 for c in others], axis=0)
+        start = len(ahead) - np.argmin(ahead[::-1]) if not ahead.all() else 0
+        if start == len(ahead):
+            return "at no evaluation to the end"
+        return "from its first evaluation on" if start == 0 else f"from step {int(steps[start])} on"
+
+    def _first_at(self, exp, curve, goal):
+        """Each seed's first evaluation index at a score of `goal` or above (len(steps) where it never is)."""
+        scores = plots.gather_runs(self.docs / "runs" / exp, [curve])[curve][1]
+        return np.array([np.argmax(seed >= goal) if (seed >= goal).any() else len(seed) for seed in scores])
+
+    def first_to(self, exp, a, b, goal):
+        """In how many seeds curve a reaches a score of `goal` at an earlier evaluation than curve b, seed by
+        seed: 'in every seed', 'in 1 of 3 seeds', 'in no seed'."""
+        sooner = self._first_at(exp, a, goal) < self._first_at(exp, b, goal)
+        if sooner.all():
+            return "in every seed"
+        return f"in {sooner.sum()} of {len(sooner)} seeds" if sooner.any() else "in no seed"
+
+    def sooner(self, exp, a, b, goal):
+        """Whether curve a reaches `goal` before curve b, in a word: yes (in every seed), no (in none), or in
+        how many seeds."""
+        return {"in every seed": "yes", "in no seed": "no"}.get(self.first_to(exp, a, b, goal),
+                                                                 self.first_to(exp, a, b, goal))
+
+    def share_at(self, exp, curve, goal, seed):
+        """How many of one seed's evaluations score `goal` or above: '9 of 11'."""
+        scores = self.at_steps(exp, curve, seed)
+        return f"{(scores >= goal).sum()} of {len(scores)}"
+
+    def at_steps(self, exp, curve, seed):
+        """One seed's score at each evaluation."""
+        return plots.read_metrics(self.docs / "runs" / exp / curve / f"seed{seed}" / "metrics.csv")["score"]
+
+    def ending_at(self, exp, curves, goal):
+        """The labels of the curves of `curves` whose every seed ends at `goal` or above ('none')."""
+        return ", ".join(self.label(exp, c) for c in curves if (self.finals(exp, c) >= goal).all()) or "none"
+
+    def place_at(self, exp, curve, curves, step, seed=1, lower_is_better=False):
+        """A curve's place among `curves` by one seed's score at an evaluation step: 'first', 'last', ..."""
+        order = sorted(curves, key=lambda c: self.at_step(exp, c, step, seed) * (1 if lower_is_better else -1))
+        return "last" if order[-1] == curve else PLACES[order.index(curve)]
 
     def reaching(self, exp, curves, level):
         """The labels of the curves whose mean final score is at `level` or above ('none' where none is)."""
@@ -217,6 +308,32 @@ class Data:
         """A cell of an experiment's reward_analysis.md (cell)."""
         return self.cell(f"runs/{exp}/reward_analysis.md", row, column, digits, k)
 
+    def _analysis_rows(self, exp, column):
+        """{row label: its cells by column} of the table of an experiment's reward_analysis.md that has
+        `column` (the ranking table: 'AUC expert > random')."""
+        lines = (self.docs / "runs" / exp / "reward_analysis.md").read_text().splitlines()
+        start = next(i for i, line in enumerate(lines) if line.startswith("|") and column in cells(line))
+        header = cells(lines[start])
+        rows = [cells(line) for line in lines[start + 2:] if line.startswith("|")]
+        return {row[0]: dict(zip(header, row)) for row in rows}
+
+    def analysis_place(self, exp, row, column="AUC expert > random"):
+        """A reward form's place among the forms of a reward analysis by a column (highest first), in words:
+        'first of the 6 forms'."""
+        rows = self._analysis_rows(exp, column)
+        order = sorted(rows, key=lambda label: -float(number(rows[label][column], 6)))
+        label = next(label for label in order if label.startswith(row))
+        return f"{PLACES[order.index(label)]} of the {len(order)} forms"
+
+    def forms_above(self, exp, nothing):
+        """The reward forms of a reward analysis that rank expert play above random play (AUC over 0.5) and
+        pay it more than `nothing` (the do-nothing play's name in its table), by their names up to a comma."""
+        rows = self._analysis_rows(exp, "AUC expert > random")
+        above = [label.split(",")[0].split(":")[0] for label, row in rows.items()
+                 if float(row["AUC expert > random"]) > 0.5
+                 and float(row["expert mean"]) > float(row[f"{nothing} mean"])]
+        return ", ".join(above) or "none"
+
     def after(self, path, line, label):
         """The number printed after `label` on the line of docs/<path> that starts with `line`."""
         text = next(t for t in (self.docs / path).read_text().splitlines() if t.startswith(line))
@@ -239,7 +356,8 @@ def number(text, digits, k=0):
 def build(source, data=None):
     """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
-    readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "final", "at_step",
+    readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "best", "than", "apart",
+               "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "final", "at_step",
                "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
                "videos", "state_only", "penalty", "chosen", "paid")
     names = {name: getattr(data, name) for name in readers}
@@ -281,6 +399,68 @@ def typed_numbers(source):
     allowed = {"95 %", "90 %"}  # the intervals' and the goal's levels, constants of the analysis
     return [m.group(0) for m in MEASURED.finditer(text)
             if m.group(0) not in CONSTANTS and m.group(0) not in allowed]
+
+
+# words that rank, order or qualify results: outside a field, only in these phrases, each a statement of the
+# paper, of the method or of a setting (its reason), never of what a run measured
+COMPARING = re.compile(r"\b(?:best|worst|second|beats?|beaten|wins?|faster|slower|sooner|soonest|worse|better|"
+                       r"the only|every seed|in every|every task|highest|lowest|ahead|behind|outperforms?|never|"
+                       r"from (?:its|the|step|\d)[^.,:;|]{0,30}? on)\b", flags=re.I)
+PHRASES = {
+    # the paper's claims, quoted as the claims the pages judge
+    "the internal-model reward beats the sparse reward": "the paper's Reacher claim",
+    "the internal-model reward beats sparse, nearly reaches dense, and beats PM and GM": "the same, in full",
+    "the internal-model reward beats sparse*": "the claim, as a judged item's title",
+    "predicting the next position is best": "the paper's Mover claim",
+    "Predicting only the next position is best": "the same, as a judged item's title",
+    "converges faster than the game reward and beats behaviour cloning": "the paper's Flappy Bird claim",
+    "converges faster than the game reward, whose reward is delayed, and beats behaviour cloning":
+        "the same, in full",
+    "The proposed reward converges faster than the game reward": "the same, as a judged item's title",
+    "It beats behaviour cloning on the same": "the same, as a judged item's title",
+    "learns faster than curiosity and Δscore": "the paper's Mario claim",
+    "It is faster than Δposition early on": "the paper's Mario claim, its second part",
+    # the scores' directions and the methods' definitions
+    "lower is better": "the Reacher's score is a distance",
+    "never flapping": "a policy: the bird that never flaps", "never flap": "the same",
+    "never actions": "what the demonstrations hold (the paper's setting)",
+    "seeds never used in training": "the evaluation's seeds, a setting", "training never sees": "the same",
+    "look-ahead": "the Flappy expert's name", "steps a second": "a unit",
+    "a second model": "theta_0, the contrast's definition", "a second virtual environment": "a setting up",
+    "the second reuses": "the lab's second command", "beats a run of": "the probability of improvement's definition",
+    "X beats Y": "the same", "can beat another": "the same",
+    "better than ζ": "the hinge's definition", "explains a transition better than θ₀": "the contrast's definition",
+    "explains better than": "the same", "predicts the next position better than θ": "the same",
+    "leads to": "DAC's absorbing state",
+    "never stops the next command": "an engineering rule", "never change": "the refused demonstrations' definition",
+    "a run never stopped": "resume's definition", "never saturates": "the linear psi's property",
+    "it never saw": "held-out's definition", "never saw a transition": "the critic's lack of data, by construction",
+    "in every summary": "what the summaries print", "in every script": "the one definition of the contrast",
+    "better or worse than tanh": "a lab question", "better at every level": "a performance profile's reading",
+    "faster kernels": "--fast's definition", "a better-fitted θ": "a question to try",
+    "do better": "a definition's aim", "the lowest row where pipes move": "an image-processing rule",
+    "behind the target": "a place in the arena",
+    "where θ₀ predicts better": "the contrast's sign, its definition",
+    "(every task and seed together)": "the IQM's definition",
+    "where its wins are small and its losses large": "the probability of improvement's reading",
+    "Where is the proposed reward highest": "a lab question",
+    # a question whose answer the field right after it writes from the runs
+    "best state-only method |": "the column's cells", "ahead of both": "ahead_from's answer follows",
+    "ahead of next state:": "holds' answer follows", "ahead of sparse:": "the same", "ahead of BC at the end:": "the same",
+    "is ahead of BC's": "ahead_from's answer follows",
+}
+
+
+def typed_comparisons(source):
+    """The comparing words (COMPARING) typed into a source's sentences outside fields, code and PHRASES. A test
+    requires none: a ranking of results is written by a field from the run files."""
+    text = FIELD.sub(" ", source)
+    text = re.sub(r"```.*?```", " ", text, flags=re.S)
+    text = re.sub(r"`[^`]*`", " ", text)
+    text = re.sub(r"\s+", " ", text)  # a phrase broken over lines, or in a list item, is the same phrase
+    for phrase in PHRASES:
+        text = text.replace(phrase, " ")
+    return [text[max(0, m.start() - 40):m.end() + 20].replace("\n", " ") for m in COMPARING.finditer(text)]
 
 
 def main(argv=None):

@@ -34,6 +34,20 @@ def test_a_number_typed_into_a_sentence_or_a_field_written_out_is_red():
     assert len(build.typed_numbers(written_out)) == 2
 
 
+@pytest.mark.parametrize("name", sorted(build.PAGES))
+def test_no_comparison_of_results_is_typed_by_hand_into_a_source(name):
+    """A word that ranks results ("best", "beats", "faster", "in every seed", "from step ... on") stands only in
+    a field, written from the runs, or in a phrase of build.PHRASES (the paper's claims, the method's terms)."""
+    assert build.typed_comparisons((build.SOURCES / name).read_text()) == []
+
+
+def test_a_comparison_typed_into_a_sentence_is_red():
+    source = (build.SOURCES / "state_only.md").read_text()
+    typed = source + "\nBCO is the best curve, faster than GAIfO in every seed and ahead from its first evaluation on.\n"
+    assert len(build.typed_comparisons(typed)) == 5  # best, faster, in every seed, ahead, from ... on
+    assert build.typed_comparisons("A bird that is never flapping, on seeds never used in training.") == []
+
+
 def test_a_changed_run_file_changes_the_built_page(tmp_path):
     """The README's Reacher row reads the runs' metrics.csv: seed 1's final distance of `proposed` changed
     there, the built page quotes the new mean and interval, and differs from the committed one."""
@@ -100,3 +114,6 @@ def test_a_ranking_in_words_follows_the_runs(tmp_path):
                if line.startswith("| [Mover"))
     now = data.ranked("mover", curves)[0]
     assert row.endswith(f"| {data.label('mover', now)}, {data.score('mover', now, 2)} |"), row
+    page = build.build((build.SOURCES / "mover.md").read_text(), data)
+    assert f"What stops the first of them, {data.label('mover', now)}," in page
+    assert f"What stops the first of them, {data.label('mover', best)}," in build.PAGES["mover.md"].read_text()
