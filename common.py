@@ -396,11 +396,9 @@ def split_episodes(path, arr, lengths, what):
 
 def gray_resize(rgb, size):
     """RGB (H, W, 3) of any size, or gray (H, W) -> gray (size, size) uint8, by area averaging."""
-    img = (
-        rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-        if rgb.ndim == 3
-        else rgb.astype(np.float32)
-    )
+    img = rgb.astype(np.float32)
+    if rgb.ndim == 3:
+        img = img @ np.array([0.299, 0.587, 0.114], np.float32)
     rows = _area_matrix(img.shape[0], size)
     cols = _area_matrix(img.shape[1], size)
     return np.clip(rows @ img @ cols.T + 0.5, 0, 255).astype(np.uint8)

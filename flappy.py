@@ -424,11 +424,9 @@ def process_videos(episodes, actions=None, source="demos"):
         gray.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in video]))
         heights.append(y.astype(np.float32))
     if actions is not None:
-        if (
-            actions.ndim != 2
+        if (actions.ndim != 2
             or len(actions) != len(episodes)
-            or any(actions.shape[1] < len(v) - 1 for v in episodes)
-        ):
+            or any(actions.shape[1] < len(v) - 1 for v in episodes)):
             raise common.DemoError(f"{source}: 'actions' must be (episodes, steps - 1), got {actions.shape}")
         if actions.dtype.kind not in "iub" or not np.isin(actions, (0, 1)).all():
             raise common.DemoError(f"{source}: 'actions' must be 0 (no flap) or 1 (flap)")
@@ -714,11 +712,9 @@ class FrameReplay:
             cand = (oldest + STACK + rng.integers(0, self.count - STACK - 1, 2 * n)) % self.size
             idx = np.concatenate([idx, cand[self.has_next[cand]]])[:n]
         nxt = (idx + 1) % self.size
-        return [
-            torch.as_tensor(v, device=device)
-            for v in (self._stack(idx), self.actions[idx], self.rewards[idx], self._stack(nxt),
-                      self.dones[idx])
-        ]
+        return [torch.as_tensor(v, device=device)
+                for v in (self._stack(idx), self.actions[idx], self.rewards[idx], self._stack(nxt),
+                          self.dones[idx])]
 
 def epsilon(args, step):
     span = args.exploration_fraction * args.total_timesteps
@@ -1030,10 +1026,8 @@ def train_reference(args, cache, demos, theta_path):
     path = runs.cached(cache / f"contrast_theta0_{key}.pt",
                        lambda: train_theta0(args, cache, n_transitions, theta))
     sigma2 = common.contrast_sigma2(bird_errors(theta, demos["frames"][-1:], demos["heights"][-1:]))
-    print(
-        f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "
-        "held-out video)"
-    )
+    print(f"contrast: sigma = {np.sqrt(sigma2) * HEIGHT:.2f} px (root median squared error of theta, "
+          "held-out video)")
     return dict(model_file=theta_path, reference_file=path, sigma2=sigma2)
 
 

@@ -943,10 +943,8 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
     frames of one of this emulator's expert videos, for renderer_gap."""
     env = make_env(args)
     held_out = demos[-1]
-    sets = {
-        "expert": (stack(held_out)[:-1], held_out[1:]),
-        "still": play(env, lambda obs, rng: NOOP, steps=300)[0],
-    }
+    sets = {"expert": (stack(held_out)[:-1], held_out[1:]),
+            "still": play(env, lambda obs, rng: NOOP, steps=300)[0]}
     sets["random"], random_x = play(
         env, lambda obs, rng: int(rng.integers(len(ACTIONS))), args.random_episodes
     )
@@ -957,15 +955,13 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
     zeta = float(still[:100].min())
     # the error of predicting "nothing moves" (the last frame again)
     copy_last = np.sqrt((((held_out[:-1].astype(float) - held_out[1:]) / 255.0) ** 2).mean((1, 2)))
-    out = {
-        "zeta": zeta,
-        "expert_error_median": float(np.median(expert)),
-        "random_error_median": float(np.median(random_errors)),
-        "still_error_median": float(np.median(still)),
-        "expert_copy_last_median": float(np.median(copy_last)),
-        "random_play_x_mean": float(np.mean(random_x)),
-        "random_play_x_max": int(np.max(random_x)),
-    }
+    out = {"zeta": zeta,
+           "expert_error_median": float(np.median(expert)),
+           "random_error_median": float(np.median(random_errors)),
+           "still_error_median": float(np.median(still)),
+           "expert_copy_last_median": float(np.median(copy_last)),
+           "random_play_x_mean": float(np.mean(random_x)),
+           "random_play_x_max": int(np.max(random_x))}
     per_step = {"proposed": [common.hinge_reward(e, zeta) for e in (expert, random_errors, still)],
                 "naive": [common.linear_reward(e, 1.0) for e in (expert, random_errors, still)]}  # 1 - e
     if reference is not None:
@@ -1020,24 +1016,20 @@ def plot_reward_series(path, per_step):
     common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
     plt.close(fig)
 
-RANKED = {
-    "proposed": "proposed (17) max(0, -e + zeta)",
-    "naive": "naive -e + 1",
-    "contrast": "contrast, as trained: k(e) - k(e_0)",
-    "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
-    "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
-    "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio",
-}
+RANKED = {"proposed": "proposed (17) max(0, -e + zeta)",
+          "naive": "naive -e + 1",
+          "contrast": "contrast, as trained: k(e) - k(e_0)",
+          "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
+          "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
+          "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio"}
 
 def write_analysis(exp_dir, args, report, r, train_frames):
     lines = [
         "# Super Mario Bros. 1-1: the internal-model reward from the videos\n",
         "| video | player | x reached | " "flag | frames |",
         "|---|---|---|---|---|",
-    ] + [
-        f"| {i + 1} | {v['player']} | {v['x']} | {v['flag']} | " f"{v['frames']} |"
-        for i, v in enumerate(report)
-    ]
+    ] + [f"| {i + 1} | {v['player']} | {v['x']} | {v['flag']} | " f"{v['frames']} |"
+         for i, v in enumerate(report)]
     lines += [
         "",
         f"Internal model: trained on {train_frames} transitions; error e (RMS per pixel, intensities 0-1), "
@@ -1055,11 +1047,9 @@ def write_analysis(exp_dir, args, report, r, train_frames):
     ]
     for name, label in RANKED.items():
         if name in r:
-            lines.append(
-                f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | "
-                f"{r[name]['margin']:.4f} | {r[name]['auc']:.3f} | "
-                f"{r[name]['standing_still_300_steps']:.3f} |"
-            )
+            lines.append(f"| {label} | {r[name]['expert_mean']:.4f} | {r[name]['random_mean']:.4f} | "
+                         f"{r[name]['margin']:.4f} | {r[name]['auc']:.3f} | "
+                         f"{r[name]['standing_still_300_steps']:.3f} |")
     if "sigma2" in r:
         lines += [
             "",
@@ -1068,13 +1058,11 @@ def write_analysis(exp_dir, args, report, r, train_frames):
             f"random play {r['reference_error_median']['random']:.4f}, standing still "
             f"{r['reference_error_median']['still']:.4f}.",
         ]
-    lines += [
-        "",
-        "The same rewards in the table every script writes (AUC with ties counted half; the AUC above "
-        "counts a tie as a loss):",
-        "",
-        r["ranking_table"],
-    ]
+    lines += ["",
+              "The same rewards in the table every script writes (AUC with ties counted half; the AUC above "
+              "counts a tie as a loss):",
+              "",
+              r["ranking_table"]]
     text = "\n".join(lines) + "\n"
     common.atomic_write(exp_dir / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     common.atomic_write(

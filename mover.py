@@ -39,15 +39,13 @@ import runs
 
 Curve = Literal["dense", "dense_bonus", "proposed", "proposed_pos", "contrast", "gaifo", "bco"]
 CURVES = get_args(Curve)
-LABELS = {
-    "dense": "dense (9)",
-    "dense_bonus": "dense (9) with an arrival bonus, a designer's",
-    "proposed": "proposed, next state (10)",
-    "proposed_pos": "proposed, next position (11)",
-    "contrast": "contrast: theta vs random-play theta_0",
-    "gaifo": "GAIfO, state-only peer",
-    "bco": "BCO, state-only peer",
-}
+LABELS = {"dense": "dense (9)",
+          "dense_bonus": "dense (9) with an arrival bonus, a designer's",
+          "proposed": "proposed, next state (10)",
+          "proposed_pos": "proposed, next position (11)",
+          "contrast": "contrast: theta vs random-play theta_0",
+          "gaifo": "GAIfO, state-only peer",
+          "bco": "BCO, state-only peer"}
 STATE_ONLY = ("proposed", "proposed_pos", "contrast", "gaifo", "bco")  # learn from expert states alone
 
 
@@ -191,12 +189,8 @@ class MoverEnv(gym.Env):
     def _build(self, agent, target, obstacle):
         self.space = space = pymunk.Space()
         corners = [(0, 0), (ARENA, 0), (ARENA, ARENA), (0, ARENA)]
-        space.add(
-            *[
-                pymunk.Segment(space.static_body, a, b, 1.0)
-                for a, b in zip(corners, corners[1:] + corners[:1])
-            ]
-        )
+        space.add(*[pymunk.Segment(space.static_body, a, b, 1.0)
+                    for a, b in zip(corners, corners[1:] + corners[:1])])
         self.body = pymunk.Body(1.0, float("inf"))
         self.body.position = tuple(agent)
         shape = pymunk.Circle(self.body, AGENT_R)
@@ -259,11 +253,9 @@ class MoverEnv(gym.Env):
             col = int(point[0] * size / ARENA)
             row = int(size - point[1] * size / ARENA)
             img[max(row - 1, 0):row + 1, max(col - 1, 0):col + 1] = (150, 190, 240)
-        for center, radius, color in (
-            (self.obstacle, OBSTACLE_R, (230, 190, 30)),
-            (self.target, TARGET_R, (220, 30, 30)),
-            (np.array(self.body.position), AGENT_R, (40, 90, 200)),
-        ):
+        for center, radius, color in ((self.obstacle, OBSTACLE_R, (230, 190, 30)),
+                                      (self.target, TARGET_R, (220, 30, 30)),
+                                      (np.array(self.body.position), AGENT_R, (40, 90, 200))):
             img[np.linalg.norm(world - center, axis=-1) < radius] = color
         return img
 
@@ -889,10 +881,8 @@ def train_reference(args, cache, theta_path, train, test):
                        lambda: train_theta0(args, cache, n_transitions, theta))
     x, y = model_windows(args, test)
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y))
-    print(
-        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
-        "episodes)"
-    )
+    print(f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
+          "episodes)")
     return dict(model_file=theta_path, reference_file=path, sigma2=sigma2)
 
 
@@ -926,11 +916,9 @@ def analyse_rewards(args, run_inputs, exp_dir, episodes=60, seed=30_000):
     position). Writes reward_analysis.md; returns its rows' numbers."""
     expert = [demonstrate(MoverEnv(), seed + i, np.random.default_rng(seed + i), args.episode_len)[0]
               for i in range(episodes)]
-    sets = [
-        expert,
-        random_play(args, episodes, seed + 1000),
-        random_play(args, episodes, seed + 2000, still=True),
-    ]
+    sets = [expert,
+            random_play(args, episodes, seed + 1000),
+            random_play(args, episodes, seed + 2000, still=True)]
 
     def errors(model, outputs):
         out = []

@@ -745,10 +745,8 @@ def evaluate(actor, args, device):
 def reference_levels(args):
     """Scores of the analytic expert and of doing nothing, on the evaluation seeds."""
     levels = {}
-    for label, act in (
-        ("expert", lambda env: expert_action(env, args.expert_gain)),
-        ("no action", lambda env: np.zeros(2)),
-    ):
+    for label, act in (("expert", lambda env: expert_action(env, args.expert_gain)),
+                       ("no action", lambda env: np.zeros(2))):
         envs = [ReacherEnv() for _ in range(args.eval_episodes)]
         for i, env in enumerate(envs):
             env.reset(seed=EVAL_SEED + i)
@@ -828,10 +826,8 @@ def train_reference(args, cache, states, demo_key, mean, std):
     x, y = model_windows(args, test)
     theta = load_model("contrast", files[0])
     sigma2 = common.contrast_sigma2(prediction_error(theta, x, y, args.standardize))
-    print(
-        f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
-        "episodes)"
-    )
+    print(f"contrast: sigma^2 = {sigma2:.4f} (median squared error of theta on {len(test)} held-out expert "
+          "episodes)")
     return dict(model_file=files[0], reference_file=files[1], sigma2=sigma2)
 
 

@@ -67,6 +67,16 @@ class Data:
         value = json.loads((self.benchmarks / "gaifo_reward.json").read_text())[task][f"seed{seed}"][what]
         return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
 
+    def paid_below_end(self):
+        """The tasks where, at every measured GAIfO checkpoint (benchmarks/gaifo_reward.py), D pays a step of
+        the agent's own less than the absorbing state s_a, in words ('none' where none is): the tasks that
+        have an end before the time limit."""
+        measured = json.loads((self.benchmarks / "gaifo_reward.json").read_text())
+        names = {"reacher": "the Reacher", "mover": "the Mover", "flappy": "Flappy Bird", "mario": "Mario"}
+        tasks = [names[task] for task, seeds in measured.items()
+                 if all("s_a to s_a" in v and v["agent (reward_mean)"] < v["s_a to s_a"] for v in seeds.values())]
+        return ", ".join(tasks) or "none"
+
     def iqm(self, method):
         """A method's across-task IQM, from docs/overview.md (docs/overview.py writes it)."""
         return self.cell("overview.md", method, "IQM", 3)
@@ -220,6 +230,11 @@ class Data:
         value = self.finals(exp, curve).mean() if seed is None else self.at_step(exp, curve, None, seed)
         return f"{value:.{digits}f}"
 
+    def mean_at(self, exp, curve, step, digits):
+        """A curve's mean score across seeds at one evaluation step."""
+        steps, scores = plots.gather_runs(self.docs / "runs" / exp, [curve])[curve]
+        return f"{scores[:, list(steps).index(step)].mean():.{digits}f}"
+
     def at_step(self, exp, curve, step, seed=1, column="score"):
         """A seed's score (or another column of its metrics.csv) at an evaluation step (None: its last)."""
         metrics = plots.read_metrics(self.docs / "runs" / exp / curve / f"seed{seed}" / "metrics.csv")
@@ -334,6 +349,29 @@ class Data:
                  and float(row["expert mean"]) > float(row[f"{nothing} mean"])]
         return ", ".join(above) or "none"
 
+    def lab_time(self, command):
+        """A lab command's wall time from nothing on the reference CPU (docs/runs/lab_times.json, which
+        docs/make_lab_reference.py measures): 'about 4 min', 'under a minute'."""
+        seconds = json.loads((self.docs / "runs" / "lab_times.json").read_text())[command]
+        return "under a minute" if seconds < 60 else f"about {round(seconds / 60)} min"
+
+    def agents(self, exp, digits):
+        """The trained agents of an experiment, as its page shows them: each curve's policy.gif of
+        docs/runs/gifs_<exp>/ (seed 1 run again with the figure's settings and --gif, command.txt), its own
+        run's final score beside the figure's seed 1."""
+        folder = f"gifs_{exp}"
+        command = (self.docs / "runs" / folder / "command.txt").read_text().strip()
+        argv = command.split()
+        curves = argv[argv.index("--rewards") + 1:]
+        curves = curves[:next((i for i, a in enumerate(curves) if a.startswith("--")), len(curves))]
+        rows = ["| " + " | ".join(self.label(exp, c) for c in curves) + " |", "|---" * len(curves) + "|",
+                "| " + " | ".join(f"![{c}](runs/{folder}/{c}/seed1/policy.gif)" for c in curves) + " |",
+                "| " + " | ".join(f"this run's final score {self.final(folder, c, digits)} (the figure's seed 1: "
+                                  f"{self.final(exp, c, digits, seed=1)})" for c in curves) + " |"]
+        return (f"`{command}`: seed 1 of each, run again with the figure's settings; the greedy policy after "
+                "training, on the episodes that [benchmarks/README.md](../benchmarks/README.md#what-the-trained-"
+                "agents-do---gif) names:\n\n" + "\n".join(rows))
+
     def after(self, path, line, label):
         """The number printed after `label` on the line of docs/<path> that starts with `line`."""
         text = next(t for t in (self.docs / path).read_text().splitlines() if t.startswith(line))
@@ -357,7 +395,7 @@ def build(source, data=None):
     """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
     readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "best", "than", "apart",
-               "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "final", "at_step",
+               "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "mean_at", "paid_below_end", "final", "at_step",
                "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
                "videos", "state_only", "penalty", "chosen", "paid")
     names = {name: getattr(data, name) for name in readers}
@@ -427,7 +465,7 @@ PHRASES = {
     "seeds never used in training": "the evaluation's seeds, a setting", "training never sees": "the same",
     "look-ahead": "the Flappy expert's name", "steps a second": "a unit",
     "a second model": "theta_0, the contrast's definition", "a second virtual environment": "a setting up",
-    "the second reuses": "the lab's second command", "beats a run of": "the probability of improvement's definition",
+    "the second reuses": "the lab's second command", "second command": "the same", "beats a run of": "the probability of improvement's definition",
     "X beats Y": "the same", "can beat another": "the same",
     "better than ζ": "the hinge's definition", "explains a transition better than θ₀": "the contrast's definition",
     "explains better than": "the same", "predicts the next position better than θ": "the same",

@@ -10,33 +10,40 @@ metrics.csv and config.json, and command.txt (the commands, which tests/test_doc
 """
 
 import argparse
+import json
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 HANDOUT = ROOT / "docs" / "lab.md"
+INSTRUCTOR = ROOT / "docs" / "lab_answers.md"  # its teacher's notes name the Mover's command
+TIMES = ROOT / "docs" / "runs" / "lab_times.json"
 SCRIPTS = ("reacher.py", "mover.py", "flappy.py", "mario.py", "common.py", "runs.py", "plots.py")
 KEPT = ("figure.png", "summary.md", "reward_analysis.md", "reward_maps.png", "reward_series.png", "script.txt")
 
 
 def exercises(text=None):
     """(title, commands, files to look at, (script, old line, new line) or None) of each '## Exercise' of
-    the handout, and of its teacher's notes (title 'teacher'). A command is a line 'python X.py ...'."""
+    the handout, and of the instructor page's teacher's notes (title 'teacher'). A command is a line
+    'python X.py ...' (or '.venv313/bin/python X.py ...')."""
     text = text if text is not None else HANDOUT.read_text()
+    given = text
     found = []
     for part in text.split("\n## Exercise ")[1:]:
         title = part.splitlines()[0]
         body = part.split("\n## ")[0]
-        commands = re.findall(r"^python (\S+\.py .*)$", body, flags=re.M)
+        commands = re.findall(r"^(?:\.venv313/bin/)?python (\S+\.py .*)$", body, flags=re.M)
         files = re.findall(r"`(runs/[^`]+\.(?:png|md|csv))`", body)
         edit = re.search(r"In `(\w+\.py)`, replace\n+```python\n(.*?)\n```\n+with\n+```python\n(.*?)\n```", body,
                          flags=re.S)
         found.append((title, commands, files, edit.groups() if edit else None))
-    teacher = text.split("\n## For the teacher")[1] if "\n## For the teacher" in text else ""
+    notes = INSTRUCTOR.read_text() if "\n## For the teacher" not in given else given
+    teacher = notes.split("\n## For the teacher")[1].split("\n## ")[0] if "\n## For the teacher" in notes else ""
     commands = re.findall(r"`python (\S+\.py --preset lab[^`]*)`", teacher)
     if commands:
         found.append(("teacher", commands, [], None))
@@ -95,8 +102,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--python313", default=None, help="a Python 3.13 with the game, for mario.py")
     parser.add_argument("--only", nargs="*", default=None, help="exercise titles' first words (default: all)")
+    parser.add_argument("--times-only", action="store_true", help="measure the commands' times, keep no output")
     opts = parser.parse_args()
     written = {}  # experiment -> the commands that wrote it, in order
+    times = json.loads(TIMES.read_text()) if TIMES.exists() else {}  # command -> its wall time from nothing, s
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "runs"  # one for every exercise, as a student's checkout: the cache is shared
         for k, (_, _, _, edit) in enumerate(exercises()):  # every copy first: the scripts as they are now
@@ -112,10 +121,15 @@ def main():
             for command in commands:
                 argv = command.split("#")[0].split()
                 print(f"python {command}", flush=True)
+                start = time.perf_counter()
                 subprocess.run([python, *argv, "--run-dir", str(run_dir)], cwd=tree, check=True)
+                times[command.split("#")[0].strip()] = round(time.perf_counter() - start, 1)
                 written.setdefault(experiment(command), ([], edit))[0].append(command)
         for name, (commands, edit) in written.items():
-            keep(run_dir, name, commands, edit)
+            if not opts.times_only:
+                keep(run_dir, name, commands, edit)
+    TIMES.write_text(json.dumps(times, indent=1) + "\n")
+    print(f"wrote {TIMES.relative_to(ROOT)}")
 
 if __name__ == "__main__":
     main()

@@ -66,14 +66,13 @@ def test_every_number_of_the_answers_is_one_of_the_reference_outputs_at_its_prec
     assert not stray, stray
 
 
-def test_the_readmes_lab_table_quotes_the_reference_outputs():
-    """The README's lab runs table reads the same reference outputs as the answers."""
-    readme = (ROOT / "README.md").read_text()
-    table = readme.split("The lab runs;")[1].split("## What a run writes")[0].replace("Python 3.13", "")
-    numbers = reference_numbers()
-    tokens = NUMBER.findall(table)
-    stray = [token for token in tokens if not is_one_of(token, numbers)]
-    assert len(tokens) >= 10 and not stray, stray
+def test_the_handout_holds_no_answer_and_the_instructors_page_links_it():
+    """lab.md names no answer: no link to the instructor's page or to the reference outputs, and no number
+    of a run but the commands' times; the instructor's page links the handout."""
+    source = (ROOT / "docs" / "source" / "lab.md").read_text()
+    assert "lab_answers" not in source and not re.search(r"runs/\w+_lab", source.replace("`runs/", "`"))
+    assert set(re.findall(r"\{\{\s*(\w+)\(", source)) <= {"lab_time"}
+    assert "](lab.md)" in ANSWERS
 
 
 @pytest.mark.slow
