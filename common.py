@@ -403,6 +403,7 @@ def gray_resize(rgb, size):
     cols = _area_matrix(img.shape[1], size)
     return np.clip(rows @ img @ cols.T + 0.5, 0, 255).astype(np.uint8)
 
+
 @functools.lru_cache(maxsize=16)
 def _area_matrix(n, out):
     """(out, n) weights: output pixel i averages input pixels [i n/out, (i+1) n/out)."""

@@ -296,6 +296,7 @@ def expert_data(args, cache):
     path = runs.cached(cache / f"expert_{key}.npz", lambda: expert_demos(args))
     return common.load_demos(path, "states", dim=7), common.load_demos(path, "actions", dim=2), key, str(path)
 
+
 def demos_final_distances(states):
     """Each episode's distance from the end-effector to the target at its last state (from p2 and theta2)."""
     last = np.array([episode[-1] for episode in states])

@@ -528,9 +528,9 @@ def plan_runs(exp_dir, args, run_inputs):
             if finished and not args.job.force:
                 print(f"{name} seed {seed}: finished earlier with the same settings, reused (--force reruns)")
                 remove_checkpoint(out)  # what a rerun with --force, stopped, left beside it
-                for leftover in ("metrics.partial.csv", "timing.partial.csv", "config.partial.json"):
-                    (out / leftover).unlink(missing_ok=True)
-                shutil.rmtree(out / "tensorboard.partial", ignore_errors=True)
+                for leftover in ("metrics.partial.csv", "timing.partial.csv", "config.partial.json",
+                                 "tensorboard.partial"):
+                    remove_path(out / leftover)
                 continue
             if args.job.force:
                 remove_checkpoint(out)
@@ -552,11 +552,6 @@ def _config_text(out):
 def _csv_rows(path):
     """The rows of a csv file: [] where there is none, [["damaged"]] where it does not read."""
     return common.read_if_whole(common.read_csv, path, [["damaged"]]) if Path(path).exists() else []
-
-
-def _metrics_rows(out):
-    """The header and rows of a run's metrics.partial.csv (_csv_rows)."""
-    return _csv_rows(Path(out) / "metrics.partial.csv")
 
 
 # a metrics column's TensorBoard tag, CleanRL's names where CleanRL has the column
@@ -629,7 +624,7 @@ class MetricsLog:
         if not there:
             raise OSError(f"{self.dir}: its folder or metrics.partial.csv was removed while the run went; it "
                           "stopped (the same command starts it again)")
-        header, *rows = _metrics_rows(self.dir) or [[]]
+        header, *rows = _csv_rows(self.dir / "metrics.partial.csv") or [[]]
         if header != self.columns or len(rows) != self.rows or not all(plots.whole_row(r, header) for r in rows):
             raise OSError(f"{self.dir}: its metrics.partial.csv lost rows or was changed while the run went "
                           f"({len(rows)} of {self.rows} rows are there); it stopped (the same command starts "
@@ -660,21 +655,16 @@ def log_once(out, columns, **row):
 # replay memory in replay/<slots written>.npz, each file only the slots written since the one before. The
 # same command resumes from it; for DDPG and DQN the result is the same metrics.csv.
 # ---------------------------------------------------------------------------
-def rng_state(generator):
-    """A numpy Generator's state, a dict of ints that torch.load(weights_only=True) reads back."""
-    return generator.bit_generator.state
-
-
 def save_checkpoint(out, step, modules, rngs, replay=None, **values):
     """Atomically: `modules` (nets and optimizers, by name), the `rngs` (numpy Generators, by name),
     torch's RNG, the new slots of `replay` (a buffer whose numpy arrays have one row per slot and
     that counts its slot writes in `writes`), and `values` (numbers, tensors, dicts of them)."""
     out = Path(out)
-    rows = _metrics_rows(out)
+    rows = _csv_rows(out / "metrics.partial.csv")
     state = {"config": _config_text(out), "step": step, "rows": len(rows[1:]), "rows_hash": config_hash(rows),
              "values": values, "torch_rng": torch.get_rng_state(),
              "modules": {k: m.state_dict() for k, m in modules.items()},
-             "rngs": {k: rng_state(g) for k, g in rngs.items()}}
+             "rngs": {k: g.bit_generator.state for k, g in rngs.items()}}  # dicts of ints: weights_only
     if replay is not None:
         saved = max([n for n in _replay_files(out) if n <= replay.writes], default=0)
         if replay.writes > saved:
@@ -738,7 +728,7 @@ def load_checkpoint(out, modules, rngs, replay=None, columns=None):
         return remove_checkpoint(out)
     if not isinstance(state, dict) or state.get("config") != _config_text(out):
         return _starts_anew(out, "its checkpoint.pt is of other settings (or of another run)")
-    header, *rows = _metrics_rows(out) or [[]]
+    header, *rows = _csv_rows(out / "metrics.partial.csv") or [[]]
     rows = rows[:state.get("rows", 0)]
     if columns is not None and header != list(columns):
         return _starts_anew(out, "its metrics.partial.csv has another header than the run writes")
@@ -845,7 +835,7 @@ class RunLog:
 
     def env_reset(self, env):
         """env.reset(), its RNG state before it kept: a resume from this step's checkpoint does it again."""
-        self.reset_rng = rng_state(env.unwrapped.np_random)
+        self.reset_rng = env.unwrapped.np_random.bit_generator.state
         return env.reset()
 
     def log(self, step, **evaluation):

@@ -27,7 +27,7 @@ PLUMBING = {
     "save_gif", "gif", "report_progress", "bar",  # what a row logs, the GIF, the progress bar
     "train_return", "reward_sum", "updates", "losses", "sums", "means", "sps", "seconds", "start", "time",
     "now", "last_step", "last_time", "snapshot",  # the interval's statistics, kept by hand
-    "nets", "rngs", "load_checkpoint", "save_checkpoint", "rng_state", "reset_rng", "checkpoint_due",
+    "nets", "rngs", "load_checkpoint", "save_checkpoint", "reset_rng", "checkpoint_due",
     "resumed", "first_step", "saved", "out", "resume_shared", "wait_for",  # checkpoints and resume
     "errors", "traceback", "init_worker", "SIGINT", "SIG_IGN", "run_processes", "in_child",  # processes
 }

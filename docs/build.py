@@ -221,6 +221,15 @@ class Data:
         """The labels of the curves whose mean final score is at `level` or above ('none' where none is)."""
         return ", ".join(self.label(exp, c) for c in curves if self.finals(exp, c).mean() >= level) or "none"
 
+    def solved_by(self, rows, level):
+        """The rows (label, exp, curve) whose mean final score is at `level` or above, in a sentence; where
+        none is, the sentence says that none of the rewards tried solves the task."""
+        hits = [label for label, exp, curve in rows if self.finals(exp, curve).mean() >= level]
+        if hits:
+            return f"Rows at {level:g} or above: {', '.join(hits)}."
+        return (f"Rows at {level:g} or above: none. So no hand-crafted reward tried here solves the task with "
+                "the paper's DDPG: the figure compares rewards that each leave it unsolved.")
+
     def label(self, exp, curve):
         """A curve's name in the figure (the script's LABELS)."""
         return {c: label for label, c in self.curves(exp).items()}[curve]
@@ -395,7 +404,7 @@ def build(source, data=None):
     """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
     readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "best", "than", "apart",
-               "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "mean_at", "paid_below_end", "final", "at_step",
+               "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "solved_by", "mean_at", "paid_below_end", "final", "at_step",
                "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
                "videos", "state_only", "penalty", "chosen", "paid")
     names = {name: getattr(data, name) for name in readers}
