@@ -7,7 +7,7 @@ each summary.md's reference levels) and writes overview.png and overview.md: eac
 normalised per task (doing nothing = 0, the expert = 1), the interquartile mean (IQM) across tasks and runs
 with a 95 % stratified-bootstrap interval, the probability that each method beats the paper's reward, and a
 performance profile. Only the methods that every task has are aggregated (the Mover's hand-crafted reward
-is its designer's, which arrives); the others (PM, GM, BC, the next-position model, the Mover's dense (9),
+is its designer's, paid at the target); the others (PM, GM, BC, the next-position model, the Mover's dense (9),
 curiosity, Δscore) are in the per-task table only. The bootstrap's seed is fixed: the
 same runs give the same bytes.
 """
