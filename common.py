@@ -4,8 +4,8 @@ In the order a reader of a script meets them: seeding; the reward r_t = -psi(||s
 of the paper and ours, the contrast; demonstration files (npz, no pickle, validated), atomic writes and
 the one reader of each kind of file read back (a damaged file: one DamagedFile line);
 the internal models' windows and fit loop; what a reward pays (AUC, the contrast's forms, the ranking
-table and reward maps); GAIfO's discriminator, the state-only peer, and DAC's absorbing state. How the runs of a figure
-are planned, run and resumed is runs.py's; their figure and summary, plots.py's.
+table and reward maps); GAIfO's discriminator, the state-only peer, and DAC's absorbing state. How the
+runs of a figure are planned, run and resumed is runs.py's; their figure and summary, plots.py's.
 """
 
 import csv
@@ -248,11 +248,12 @@ def load_videos(path):
     if frames.dtype != np.uint8:
         raise DemoError(f"{path}: frames have dtype {frames.dtype}, expected uint8 pixels (0-255)")
     rgb = frames.ndim >= 4 and frames.shape[-1] in (3, 4)  # else gray: (T, H, W) or (E, T, H, W)
-    if frames.ndim == (4 if rgb else 3) and lengths is not None:  # a recorder's: the episodes one after another
+    # a recorder's layout: the episodes one after another, split by their lengths
+    if frames.ndim == (4 if rgb else 3) and lengths is not None:
         if lengths.ndim != 1 or lengths.dtype.kind not in "iu" or lengths.sum() != len(frames):
-            raise DemoError(f"{path}: frames {frames.shape} of episodes one after another need 'lengths' that sum "
-                            f"to {len(frames)}, got {lengths.shape} summing to {lengths.sum()}; or give frames "
-                            "(episodes, steps, height, width, 3) with one length an episode")
+            raise DemoError(f"{path}: frames {frames.shape} of episodes one after another need 'lengths' "
+                            f"that sum to {len(frames)}, got {lengths.shape} summing to {lengths.sum()}; or "
+                            "give frames (episodes, steps, height, width, 3) with one length an episode")
         episodes = np.split(frames, np.cumsum(lengths)[:-1])
         lengths = np.array([len(e) for e in episodes])
         frames = pad_episodes(episodes) if len(episodes) else frames[None]
@@ -514,7 +515,8 @@ def contrast_analysis_rows(e, e0, sigma2):
 def write_reward_analysis(exp_dir, title, setting, rewards, nothing):
     """reward_analysis.md, printed too: what was played (`setting`), then the ranking table of what each
     reward pays (`nothing`: the name of the do-nothing play). Returns `rewards`."""
-    text = f"# {title}: what each internal-model reward pays\n\n{setting}\n\n" + ranking_table(rewards, nothing) + "\n"
+    table = ranking_table(rewards, nothing)
+    text = f"# {title}: what each internal-model reward pays\n\n{setting}\n\n{table}\n"
     atomic_write(Path(exp_dir) / "reward_analysis.md", lambda tmp: Path(tmp).write_text(text))
     print(text)
     return rewards
@@ -608,8 +610,8 @@ class GAIfO:
         transitions before the step, without gradient: what relabel pays them."""
         idx = torch.as_tensor(rng.integers(0, len(self.expert[0]), len(agent[0])), device=self.device)
         expert = tuple(v[idx] for v in self.expert)
-        loss, self.accuracy, agent_logit = discriminator_loss(self.d, expert, agent, rng.random(len(agent[0])),
-                                                              self.gp_weight)
+        mix = rng.random(len(agent[0]))  # where the gradient penalty is taken, between expert and agent
+        loss, self.accuracy, agent_logit = discriminator_loss(self.d, expert, agent, mix, self.gp_weight)
         self.opt.zero_grad()
         loss.backward()
         self.opt.step()

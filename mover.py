@@ -857,7 +857,8 @@ def main(args):
     text = plots.plot_and_summarise(
         exp_dir, finished, LABELS, levels, "success rate",
         "Mover with obstacle: performance of RL with each reward", lower_is_better=False, bounds=(0.0, 1.0),
-        # against the designer's reward, paid at the target, where it ran; doing nothing never reaches the target
+        # against the designer's reward, paid at the target, where it ran; doing nothing never reaches
+        # the target
         compare=("dense_bonus" if "dense_bonus" in finished else "dense", STATE_ONLY, 0.0),
         note=f"Score: fraction of {args.eval_episodes} greedy evaluation episodes (at most "
              f"{args.episode_len} steps) that reach the target, after {args.total_timesteps} training steps; "

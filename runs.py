@@ -91,7 +91,8 @@ def one_line_errors(args):
     except (common.DemoError, OSError) as err:
         raise SystemExit(f"error: {err}") from None
     except MemoryError as err:
-        raise SystemExit(f"error: out of memory ({err}): a smaller --buffer-size, or fewer --workers?") from None
+        raise SystemExit(f"error: out of memory ({err}): a smaller --buffer-size, or fewer "
+                         "--workers?") from None
     except KeyboardInterrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback from the exit itself
         restart = " (BCO's runs keep no checkpoint: they start again)" if "bco" in args.rewards else ""
@@ -115,7 +116,8 @@ def _float_options(options, prefix=""):
 
 def check_ranges(args, at_least_1=(), positive=(), at_least_0=()):
     """Raise ValueError for the first named option out of its range (for Args.__post_init__)."""
-    for names, ok, what in ((at_least_1, lambda v: v >= 1, "at least 1"), (positive, lambda v: v > 0, "positive"),
+    for names, ok, what in ((at_least_1, lambda v: v >= 1, "at least 1"),
+                            (positive, lambda v: v > 0, "positive"),
                             (at_least_0, lambda v: v >= 0, "at least 0")):
         for name in names:
             if not ok(getattr(args, name)):
@@ -225,7 +227,8 @@ class RunOptions:
     """write the reward analysis and its picture (reward_maps.png or reward_series.png), then exit: no RL"""
 
 
-RUN_FLAGS = tyro.conf.arg(name="")  # Annotated[RunOptions, RUN_FLAGS]: --run-dir, --workers, not --job.run-dir
+# Annotated[RunOptions, RUN_FLAGS]: the flags --run-dir, --workers, not --job.run-dir
+RUN_FLAGS = tyro.conf.arg(name="")
 
 
 def settings(args, curve=None):
@@ -625,7 +628,8 @@ class MetricsLog:
             raise OSError(f"{self.dir}: its folder or metrics.partial.csv was removed while the run went; it "
                           "stopped (the same command starts it again)")
         header, *rows = _csv_rows(self.dir / "metrics.partial.csv") or [[]]
-        if header != self.columns or len(rows) != self.rows or not all(plots.whole_row(r, header) for r in rows):
+        if (header != self.columns or len(rows) != self.rows
+                or not all(plots.whole_row(r, header) for r in rows)):
             raise OSError(f"{self.dir}: its metrics.partial.csv lost rows or was changed while the run went "
                           f"({len(rows)} of {self.rows} rows are there); it stopped (the same command starts "
                           "it again)")
@@ -688,7 +692,7 @@ def _replay_files(out):
 
 
 def _run_id(out):
-    """The identity of the run in `out`: its settings' hash (config.partial.json: seed and inputs included)."""
+    """The identity of the run in `out`: its settings' hash (config.partial.json, seed and inputs in it)."""
     return np.frombuffer(hashlib.sha256(_config_text(out).encode()).digest(), np.uint8)
 
 
@@ -1053,7 +1057,8 @@ def sbatch_script(folder, count, params):
     if params["gpus_per_node"]:
         lines.append(f"#SBATCH --gpus-per-node={params['gpus_per_node']}")
     command = f"{shlex.quote(sys.executable)} -u -m submitit.core._submit {shlex.quote(str(folder))}"
-    return "\n".join(lines + ["", "# command", f"srun --unbuffered --output {folder}/%j_%t_log.out {command}"])
+    srun = f"srun --unbuffered --output {folder}/%j_%t_log.out {command}"
+    return "\n".join(lines + ["", "# command", srun])
 
 
 def run_on_cluster(args, runs, fn, exp_name, cpus):
