@@ -63,8 +63,9 @@ class Args:
     """curves to train, or all"""
     seeds: tuple[int, ...] = (1,)
     """seeds; each (reward, seed) is one independent run"""
-    total_timesteps: int = 40000
-    """environment steps per RL run (the paper does not state its budget)"""
+    total_timesteps: int = 200_000
+    """environment steps per RL run (the paper does not state its budget; here the curves have stopped rising,
+    docs/mover.md)"""
     demos: str = ""
     """npz file of states ('states', (episodes, steps, 12), and 'lengths') instead of the generated ones"""
     record_demos: str = ""
@@ -118,7 +119,7 @@ class Args:
     ou_sigma: float = 0.2
     """Ornstein-Uhlenbeck noise scale (DDPG paper)"""
     # evaluation
-    eval_every: int = 2000
+    eval_every: int = 10_000
     """environment steps between greedy evaluations"""
     eval_episodes: int = 20
     """fixed-seed episodes per evaluation"""
@@ -147,7 +148,8 @@ class Args:
 PRESETS = {
     "smoke": dict(total_timesteps=200, learning_starts=150, eval_every=100, eval_episodes=1, n_demos=20,
                   model_epochs=1, episode_len=100),
-    "lab": dict(rewards=("dense", "proposed"), seeds=(1, 2), total_timesteps=20_000, n_demos=400),
+    "lab": dict(rewards=("dense", "proposed"), seeds=(1, 2), total_timesteps=20_000, eval_every=2000,
+                n_demos=400),
     "default": {},
     # the paper's input and end at the target; its sigmas belong to its units (docs/mover.md)
     "paper": dict(model_input="history", target_end="terminal"),
