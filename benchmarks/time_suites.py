@@ -24,9 +24,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = Path(__file__).resolve().parent / "suites.json"
-README = Path(__file__).resolve().parent / "README.md"
 PYTEST_INI = ROOT / "pytest.ini"
-BEGIN, END = "<!-- suites: written by benchmarks/time_suites.py -->", "<!-- /suites -->"
 
 
 def run(root, python, *marks):
@@ -84,19 +82,14 @@ def statement(results):
 
 
 def rewrite(results):
-    """pytest.ini's `# measured ...` line and benchmarks/README.md's block between its markers."""
+    """pytest.ini's `# measured ...` line."""
     text = statement(results)
     # the statement written before: its `# measured` line and the `#   ` lines that continue it
     lines = re.sub(r"^# measured.*\n(?:#   .*\n)*", "", PYTEST_INI.read_text(), flags=re.M).splitlines()
     at = next(i for i, line in enumerate(lines) if line.startswith("addopts"))
     lines[at:at] = textwrap.wrap(text, 108, initial_indent="# ", subsequent_indent="#   ", break_on_hyphens=False,
                                  break_long_words=False)
-    write(PYTEST_INI, "\n".join(lines) + "\n")
-    readme = README.read_text()
-    if BEGIN not in readme:
-        raise SystemExit(f"error: {README} has no {BEGIN} line to write the times after")
-    head, rest = readme.split(BEGIN, 1)
-    write(README, head + BEGIN + "\n" + text[0].upper() + text[1:] + "\n" + END + rest.split(END, 1)[1])
+    write(PYTEST_INI, "\n".join(lines) + "\n")  # benchmarks/README.md: the docs build, from suites.json
 
 
 def write(path, text):

@@ -28,6 +28,7 @@ SOURCES = ROOT / "docs" / "source"
 # source name -> the page it makes: README.md at the top, the others in docs/
 PAGES = {p.name: ROOT / p.name if p.name == "README.md" else ROOT / "docs" / p.name
          for p in sorted(SOURCES.glob("*.md"))}
+PAGES["benchmarks.md"] = ROOT / "benchmarks" / "README.md"  # the machine's facts, beside the benchmarks
 FIELD = re.compile(r"\{\{(.+?)\}\}", flags=re.S)
 PLACES = ["first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth"]
 
@@ -44,6 +45,28 @@ class Data:
         """A test suite's wall time as benchmarks/time_suites.py measured it: '51 s', '12 min 44 s'."""
         seconds = round(json.loads((self.benchmarks / "suites.json").read_text())[name]["seconds"])
         return f"{seconds} s" if seconds < 60 else f"{seconds // 60} min {seconds % 60} s"
+
+    def suites_sentence(self):
+        """The test suites' times as benchmarks/time_suites.py states them (its `statement`), a sentence."""
+        sys.path.insert(0, str(self.benchmarks))
+        text = importlib.import_module("time_suites").statement(
+            json.loads((self.benchmarks / "suites.json").read_text()))
+        return text[0].upper() + text[1:]
+
+    def speeds(self, exp):
+        """A table of each curve's steps/s over its runs' timing.csv rows (docs/runs/<exp>/): lowest, highest."""
+        rows = ["| curve | steps/s, lowest | steps/s, highest | seeds |", "|---|---|---|---|"]
+        for label, curve in self.curves(exp).items():
+            files = sorted((self.docs / "runs" / exp / curve).glob("seed*/timing.csv"))
+            if not files:
+                continue
+            sps = np.concatenate([plots.read_metrics(f)["sps"] for f in files])
+            rows.append(f"| {label} | {sps.min():.0f} | {sps.max():.0f} | {len(files)} |")
+        return "\n".join(rows)
+
+    def lab_times(self):
+        """The lab commands docs/runs/lab_times.json holds, in its order."""
+        return list(json.loads((self.docs / "runs" / "lab_times.json").read_text()))
 
     def penalty(self):
         """GAIfO's gradient-penalty weights as benchmarks/gaifo_penalty.py measured them: a table of each task's
@@ -406,9 +429,10 @@ def build(source, data=None):
     readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "best", "than", "apart",
                "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "solved_by", "mean_at", "paid_below_end", "final", "at_step",
                "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
-               "videos", "state_only", "penalty", "chosen", "paid")
+               "videos", "state_only", "penalty", "chosen", "paid", "suites_sentence", "speeds", "lab_times")
     names = {name: getattr(data, name) for name in readers}
-    names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max, float=float)
+    names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max, float=float,
+                 round=round)
 
     def fill(match):
         value = str(eval(match.group(1), {"__builtins__": {}, **names}))  # our own sources, no user input

@@ -83,8 +83,8 @@ def test_each_scripts_gaifo_penalty_weight_is_the_one_its_measurement_chose(scri
 
 
 def test_pytest_ini_and_the_benchmarks_page_state_the_suite_times_that_time_suites_measured():
-    """benchmarks/time_suites.py writes suites.json and, from it, the sentence of pytest.ini and of
-    benchmarks/README.md: a time typed there by hand, or a suites.json measured again without them, is red."""
+    """benchmarks/time_suites.py writes suites.json and, from it, pytest.ini's sentence; the docs build writes
+    benchmarks/README.md's: a time typed there by hand, or a suites.json measured again without them, is red."""
     spec = importlib.util.spec_from_file_location("time_suites", ROOT / "benchmarks" / "time_suites.py")
     time_suites = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(time_suites)
@@ -92,8 +92,7 @@ def test_pytest_ini_and_the_benchmarks_page_state_the_suite_times_that_time_suit
     ini = " ".join(line.lstrip("# ").strip() for line in time_suites.PYTEST_INI.read_text().splitlines()
                    if line.startswith("#"))
     assert sentence in ini, "run `python benchmarks/time_suites.py --fresh`, then commit pytest.ini"
-    block = time_suites.README.read_text().split(time_suites.BEGIN)[1].split(time_suites.END)[0]
-    assert block.strip() == sentence[0].upper() + sentence[1:]
+    assert sentence[0].upper() + sentence[1:] in (ROOT / "benchmarks" / "README.md").read_text().splitlines()
 
 
 
