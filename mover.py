@@ -324,7 +324,7 @@ def generate_demos(args, seed=12345):
         states, info = demonstrate(env, seed + i, rng, args.episode_len)
         episodes.append(states)
         outcomes.append(info["success"])
-    return pad(episodes), np.array(outcomes)
+    return (common.pad_episodes(episodes), np.array([len(e) for e in episodes])), np.array(outcomes)
 
 
 def demonstrate(env, seed, rng, steps, straight=False):
@@ -356,14 +356,6 @@ def random_play(args, episodes, seed, still=False):
                 break
         out.append(np.stack(states))
     return out
-
-
-def pad(episodes):
-    lengths = np.array([len(e) for e in episodes])
-    states = np.zeros((len(episodes), lengths.max(), episodes[0].shape[1]), np.float32)
-    for i, e in enumerate(episodes):
-        states[i, :len(e)] = e
-    return states, lengths
 
 
 class DemoRecorder:
@@ -416,7 +408,7 @@ class DemoRecorder:
         self.agent.center = tuple(self.env.body.position)
         if done or len(self.states) > self.args.episode_len:
             self.episodes.append(np.stack(self.states))
-            states, lengths = pad(self.episodes)
+            states, lengths = common.pad_episodes(self.episodes), np.array([len(e) for e in self.episodes])
             common.save_npz(self.path, states=states, lengths=lengths)
             print(f"episode {len(self.episodes)}: {'success' if info['success'] else 'failure'}, "
                   f"{len(self.states) - 1} steps; saved {len(self.episodes)} to {self.path}")
@@ -908,8 +900,7 @@ def random_play_file(args, n_transitions, seed=54321):
     episodes = []
     while sum(len(e) - 1 for e in episodes) < n_transitions:
         episodes += random_play(args, 1, seed + len(episodes))
-    states, lengths = pad(episodes)
-    return dict(states=states, lengths=lengths)
+    return dict(states=common.pad_episodes(episodes), lengths=np.array([len(e) for e in episodes]))
 
 
 def analyse_rewards(args, run_inputs, exp_dir, episodes=60, seed=30_000):

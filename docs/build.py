@@ -54,14 +54,17 @@ class Data:
         return text[0].upper() + text[1:]
 
     def speeds(self, exp):
-        """A table of each curve's steps/s over its runs' timing.csv rows (docs/runs/<exp>/): lowest, highest."""
-        rows = ["| curve | steps/s, lowest | steps/s, highest | seeds |", "|---|---|---|---|"]
+        """A table of each curve's runs from their timing.csv (docs/runs/<exp>/): a run's last row is its mean
+        steps/s over the run, and its steps over that its time."""
+        rows = ["| curve | steps/s, each seed's run | minutes a run |", "|---|---|---|"]
         for label, curve in self.curves(exp).items():
-            files = sorted((self.docs / "runs" / exp / curve).glob("seed*/timing.csv"))
-            if not files:
-                continue
-            sps = np.concatenate([plots.read_metrics(f)["sps"] for f in files])
-            rows.append(f"| {label} | {sps.min():.0f} | {sps.max():.0f} | {len(files)} |")
+            files = sorted((self.docs / "runs" / exp / curve).glob("seed*/timing.csv"),
+                           key=lambda f: int(f.parent.name[4:]))
+            if files:
+                last = [{k: v[-1] for k, v in plots.read_metrics(f).items()} for f in files]
+                speeds = ", ".join(f"{t['sps']:.0f}" for t in last)
+                minutes = [t["step"] / t["sps"] / 60 for t in last]
+                rows.append(f"| {label} | {speeds} | {min(minutes):.0f}–{max(minutes):.0f} |")
         return "\n".join(rows)
 
     def lab_times(self):
