@@ -64,7 +64,7 @@ class Args:
     seeds: tuple[int, ...] = (1,)
     """seeds; each (reward, seed) is one independent run"""
     total_timesteps: int = 200_000
-    """environment steps per RL run (not in the paper; here the curves have stopped rising: docs/mover.md)"""
+    """environment steps per RL run (not in the paper; docs/mover.md shows the curves over it)"""
     demos: str = ""
     """npz file of states ('states', (episodes, steps, 12), and 'lengths') instead of the generated ones"""
     record_demos: str = ""

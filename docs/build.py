@@ -133,7 +133,8 @@ class Data:
         'a ± i, above (below, level with) b ± j, the 95 % intervals apart (overlapping)'."""
         exp_b = exp_b or exp
         (mean_a, ci_a), (mean_b, ci_b) = (plots.mean_ci(self.finals(e, c)) for e, c in ((exp, a), (exp_b, b)))
-        side = "above" if mean_a > mean_b else "below" if mean_a < mean_b else "level with"
+        gap = round(mean_a - mean_b, 9)  # means of other seeds' sums: equal ones differ in the last bits
+        side = "above" if gap > 0 else "below" if gap < 0 else "level with"
         apart = "apart" if abs(mean_a - mean_b) > ci_a + ci_b else "overlapping"
         return (f"{self.score(exp, a, digits)}, {side} {self.score(exp_b, b, digits)}, the 95 % intervals "
                 f"{apart}")
@@ -142,7 +143,7 @@ class Data:
         """Whether curve a ends ahead of b, in a word from their runs: yes (the 95 % intervals apart), not
         shown (ahead, the intervals overlapping), or no."""
         (mean_a, ci_a), (mean_b, ci_b) = (plots.mean_ci(self.finals(exp, curve)) for curve in (a, b))
-        ahead = (mean_a - mean_b) * (-1 if lower_is_better else 1)
+        ahead = round(mean_a - mean_b, 9) * (-1 if lower_is_better else 1)
         if ahead <= 0:
             return "no"
         return "yes" if ahead > ci_a + ci_b else "not shown (ahead, inside the intervals)"
@@ -164,7 +165,7 @@ class Data:
         a curve of exp, or a number: a reference level)."""
         mean_a = self.finals(exp, a).mean()
         mean_b = b if isinstance(b, float) else self.finals(exp, b).mean()
-        ahead = (mean_a - mean_b) * (-1 if lower_is_better else 1)
+        ahead = round(mean_a - mean_b, 9) * (-1 if lower_is_better else 1)
         return better if ahead > 0 else worse if ahead < 0 else level
 
     def apart(self, exp, a, b):
@@ -269,6 +270,11 @@ class Data:
         """A curve's mean score across seeds at one evaluation step."""
         steps, scores = plots.gather_runs(self.docs / "runs" / exp, [curve])[curve]
         return f"{scores[:, list(steps).index(step)].mean():.{digits}f}"
+
+    def mean_over(self, exp, curve, first, digits):
+        """A curve's mean score across seeds and its evaluations from step `first` on."""
+        steps, scores = plots.gather_runs(self.docs / "runs" / exp, [curve])[curve]
+        return f"{scores[:, np.asarray(steps) >= first].mean():.{digits}f}"
 
     def at_step(self, exp, curve, step, seed=1, column="score"):
         """A seed's score (or another column of its metrics.csv) at an evaluation step (None: its last)."""
@@ -432,7 +438,8 @@ def build(source, data=None):
     readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "best", "than", "apart",
                "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "solved_by", "mean_at", "paid_below_end", "final", "at_step",
                "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
-               "videos", "state_only", "penalty", "chosen", "paid", "suites_sentence", "speeds", "lab_times")
+               "videos", "state_only", "penalty", "chosen", "paid", "suites_sentence", "speeds", "lab_times",
+               "mean_over")
     names = {name: getattr(data, name) for name in readers}
     names.update(number=number, g=lambda value: f"{value:g}", sum=sum, len=len, min=min, max=max, float=float,
                  round=round)
