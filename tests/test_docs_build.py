@@ -114,5 +114,5 @@ def test_a_ranking_in_words_follows_the_runs(tmp_path):
     now = data.ranked("mover", curves)[0]
     assert row.endswith(f"| {data.label('mover', now)}, {data.score('mover', now, 2)} |"), row
     page = build.build((build.SOURCES / "mover.md").read_text(), data)
-    assert f"What stops the first of them, {data.label('mover', now)}," in page
-    assert f"What stops the first of them, {data.label('mover', best)}," in build.PAGES["mover.md"].read_text()
+    assert f"first of them, {data.label('mover', now)}," in page  # "What stops ...", or "... is at the goal"
+    assert f"first of them, {data.label('mover', best)}," in build.PAGES["mover.md"].read_text()

@@ -112,7 +112,7 @@ def test_a_demos_file_is_described_by_its_arrivals(tmp_path, capsys):
     (states, lengths), outcomes = mover.generate_demos(replace(mover.Args(), n_demos=8), seed=7)
     random = mover.random_play(mover.Args(), 4, seed=3)
     episodes = [s[:n] for s, n in zip(states, lengths)] + random
-    padded, lengths = mover.pad(episodes)
+    padded, lengths = common.pad_episodes(episodes), np.array([len(e) for e in episodes])
     common.save_npz(tmp_path / "mine.npz", states=padded, lengths=lengths)
     mover.expert_data(replace(mover.Args(), demos=str(tmp_path / "mine.npz")), tmp_path)
     assert outcomes.all() and "12 episodes, 66.7% reach the target" in capsys.readouterr().out
