@@ -60,8 +60,8 @@ class Data:
         for label, curve in self.curves(exp).items():
             files = sorted((self.docs / "runs" / exp / curve).glob("seed*/timing.csv"),
                            key=lambda f: int(f.parent.name[4:]))
-            if files:
-                last = [{k: v[-1] for k, v in plots.read_metrics(f).items()} for f in files]
+            last = [{k: v[-1] for k, v in plots.read_metrics(f).items()} for f in files]
+            if last and all(np.isfinite(t["sps"]) for t in last):  # BCO's runs time no steps
                 speeds = ", ".join(f"{t['sps']:.0f}" for t in last)
                 minutes = [t["step"] / t["sps"] / 60 for t in last]
                 rows.append(f"| {label} | {speeds} | {min(minutes):.0f}–{max(minutes):.0f} |")

@@ -27,6 +27,11 @@ def drive(env, command, steps=200):
     return obs, info
 
 
+def padded(episodes):
+    """Episodes of unequal length as a demo file holds them: zero-padded states and their lengths."""
+    return common.pad_episodes(episodes), np.array([len(e) for e in episodes])
+
+
 def test_env_passes_check_env_and_renders():
     env = gym.make("InternalModelMover-v0").unwrapped
     check_env(env, skip_render_check=True)
@@ -112,8 +117,8 @@ def test_a_demos_file_is_described_by_its_arrivals(tmp_path, capsys):
     (states, lengths), outcomes = mover.generate_demos(replace(mover.Args(), n_demos=8), seed=7)
     random = mover.random_play(mover.Args(), 4, seed=3)
     episodes = [s[:n] for s, n in zip(states, lengths)] + random
-    padded, lengths = common.pad_episodes(episodes), np.array([len(e) for e in episodes])
-    common.save_npz(tmp_path / "mine.npz", states=padded, lengths=lengths)
+    states_padded, lengths = padded(episodes)
+    common.save_npz(tmp_path / "mine.npz", states=states_padded, lengths=lengths)
     mover.expert_data(replace(mover.Args(), demos=str(tmp_path / "mine.npz")), tmp_path)
     assert outcomes.all() and "12 episodes, 66.7% reach the target" in capsys.readouterr().out
 
@@ -248,7 +253,7 @@ def test_a_stopped_gaifo_run_resumes_to_the_same_metrics_through_its_absorbing_s
     led to the absorbing state (DAC), and its metrics.csv holds D's accuracy on expert and agent."""
     args = replace(mover.Args(), total_timesteps=900, learning_starts=200, eval_every=300, eval_episodes=1,
                    episode_len=120)
-    states, lengths = mover.pad(demonstrations(5, 1))
+    states, lengths = padded(demonstrations(5, 1))
     common.save_npz(tmp_path / "demos.npz", states=states, lengths=lengths)
     absorbed = []
     step = common.AbsorbingState.step
@@ -323,7 +328,7 @@ def test_gaifo_discriminator_tells_expert_from_random_transitions_it_never_saw(t
     runs (benchmarks/gaifo_penalty.py chose none), barely with DAC's weight, 10."""
     args = mover.Args()
     demos = tmp_path / "demos.npz"
-    states, lengths = mover.pad(demonstrations(100, 1))
+    states, lengths = padded(demonstrations(100, 1))
     common.save_npz(demos, states=states, lengths=lengths)
     agent = [torch.as_tensor(v) for v in transitions(mover.random_play(args, 100, seed=1))]
     expert = transitions(demonstrations(10, 777))
@@ -381,7 +386,7 @@ def test_bco_inverse_model_recovers_the_direction_of_fresh_random_commands():
 @pytest.mark.slow
 def test_bco_clones_a_policy_that_beats_random_play(tmp_path):
     args = replace(mover.Args(), total_timesteps=6000, eval_every=2000, eval_episodes=20)
-    states, lengths = mover.pad(demonstrations(200, 1))
+    states, lengths = padded(demonstrations(200, 1))
     common.save_npz(tmp_path / "demos.npz", states=states, lengths=lengths)
     mover.train_curve(args, runs.Run("bco", 1, str(tmp_path / "bco"), demo_file=str(tmp_path / "demos.npz")))
     metrics = plots.read_metrics(tmp_path / "bco" / "metrics.csv")
