@@ -1,5 +1,5 @@
 """Times the two test suites and writes benchmarks/suites.json, which the docs build reads (the README's "the
-quick tests: ... on 2 cores"), and the lines of pytest.ini and benchmarks/README.md that state the times:
+quick tests: ... on 2 cores", benchmarks/README.md's sentence), and pytest.ini's line that states the times:
 
     python benchmarks/time_suites.py --fresh   # as CI runs them: a fresh clone of this checkout's last
                                                # commit, a new virtual environment, the install timed
