@@ -63,7 +63,7 @@ class Args:
     total_timesteps: int = 100_000
     """environment steps per DQN run (the paper's budget is not stated; see docs/flappy.md)"""
     demos: str = ""
-    """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (docs/engineering.md)"""
+    """gameplay videos instead of the generated ones: .npz, .gif or .mp4 (benchmarks/README.md)"""
     # environment
     episode_len: int = 1000
     """steps per episode at most (paper: 1000)"""

@@ -64,7 +64,7 @@ class Args:
     total_timesteps: int = 40_000
     """agent steps per A3C run, all workers together (paper: millions; see docs/mario.md)"""
     demos: str = ""
-    """gameplay videos of 1-1 instead of the generated ones: .npz, .gif or .mp4 (docs/engineering.md)"""
+    """gameplay videos of 1-1 instead of the generated ones: .npz, .gif or .mp4 (benchmarks/README.md)"""
     # environment
     episode_len: int = 2000
     """agent steps per episode at most (the game's own timer ends 1-1 after about 1600)"""
