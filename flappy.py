@@ -116,18 +116,9 @@ class Args:
 
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
-        if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
-                             "transition")
         at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_epochs",
                       "bc_epochs", "train_frequency", "target_update")
-        runs.check_ranges(self, at_least_1, positive=("learning_rate",))
-        if not 0 <= self.gamma < 1:
-            raise ValueError("--gamma must be in [0, 1)")
-        if self.learning_starts < 0:
-            raise ValueError("--learning-starts must be at least 0")
-        if not self.sigma > 0 or not self.learning_rate > 0:
-            raise ValueError("--sigma and --learning-rate must be positive")
+        runs.check_ranges(self, at_least_1, positive=("learning_rate", "sigma"), at_least_0=("learning_starts",))
         if not (0 <= self.end_e <= 1 and 0 <= self.start_e <= 1 and 0 < self.exploration_fraction <= 1):
             raise ValueError("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
 
@@ -142,7 +133,6 @@ PRESETS = {
     # the printed psi, exp(-e / 2 sigma^2); its batch 256 a step would take 7 hours a run (docs/flappy.md)
     "paper": dict(squared_error=False),
 }
-
 
 
 # ---------------------------------------------------------------------------
@@ -560,14 +550,17 @@ def train_theta(args, frames, heights, name="internal model", stats=None):
     y = (y - init["mean"]) / init["std"]
     return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs, batch_size=64)
 
+
 def load_model(path):
     """theta' (or theta_0) from its file (common.model_file)."""
     return common.load_model(path, InternalModel)
+
 
 def bird_errors(model, frames, heights):
     """e = |y_{t+1} - theta'(s_t)| along each video, in fractions of the screen height."""
     x = np.concatenate([stack(f)[:-1] for f in frames])
     return np.abs(model.predict(x) - np.concatenate([h[1:] for h in heights]))
+
 
 def train_bc(demos, args, seed):
     """Behaviour cloning: the Q-network's layers as a flap/no-flap classifier on the demos' (frames, action)
@@ -660,6 +653,7 @@ class QNetwork(nn.Module):
     def forward(self, obs):  # uint8 (N, 4, 80, 80): frames stay uint8 until here
         return self.net(obs.float() / 255.0)
 
+
 class FrameReplay:
     """Replay memory that stores each 80x80 frame once, uint8 (6.4 kB a step, not 4 x 2 x 6.4):
     slot i holds a frame, its step in the episode, and the transition that leaves it.
@@ -716,9 +710,11 @@ class FrameReplay:
                 for v in (self._stack(idx), self.actions[idx], self.rewards[idx], self._stack(nxt),
                           self.dones[idx])]
 
+
 def epsilon(args, step):
     span = args.exploration_fraction * args.total_timesteps
     return args.start_e + min(step / span, 1.0) * (args.end_e - args.start_e)
+
 
 def q_networks(args, device):
     """The Q-network, its target network (a copy) and the Q-network's Adam: its foreach form, the arithmetic
@@ -734,6 +730,7 @@ def q_networks(args, device):
     kind = {"fused": True} if args.job.fast else {"foreach": True}
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, **kind)
     return q_network, target_network, optimizer
+
 
 METRICS = ["step", "score", "pipes", "train_return", "epsilon", "reward_mean", "td_loss", "q_mean", "sps"]
 
@@ -798,6 +795,7 @@ def train_run(args, run, learnt_reward=None):
 
 
 EVAL_SEED = 10_000  # evaluation episodes use seeds 10000, 10001, ...: never a training seed
+
 
 def evaluate(policy, args, device, episodes=None):
     """Greedy policy on fixed-seed episodes, all stepped together: mean steps survived
@@ -1039,6 +1037,7 @@ def train_theta0(args, cache, n_transitions, theta):
     stats = dict(mean=float(theta.mean), std=float(theta.std))
     return train_theta(args, flapping["frames"], flapping["heights"], "contrast theta_0", stats)
 
+
 def random_play_file(args, n_transitions):
     """Gray frames and the heights found in them, of uniformly random flapping: cached like the demos."""
     videos = random_play(args, n_transitions, seed=54321, flap_probability=0.5)
@@ -1190,6 +1189,7 @@ def transition(obs, next_obs):
     """(N, 5, 80, 80) uint8: the 4 frames of s_t and the newest frame of s_{t+1}, what D and M read."""
     return torch.cat([torch.as_tensor(obs), torch.as_tensor(next_obs)[:, -1:]], 1)
 
+
 class TransitionNet(nn.Module):
     """The FrameEncoder's conv layers over a transition's 5 frames as channels, then 128 ReLU units:
     GAIfO's D (one output, the logit of "an expert transition") or BCO's inverse model M (two, the
@@ -1205,17 +1205,20 @@ class TransitionNet(nn.Module):
         out = self.net(frames.float() / 255.0)
         return out[:, 0] if out.shape[1] == 1 else out
 
+
 class Discriminator(TransitionNet):
     """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition"."""
 
     def __init__(self):
         super().__init__(1)
 
+
 class InverseModel(TransitionNet):
     """BCO's M(s_t, s_{t+1}) -> the logits of no flap and flap."""
 
     def __init__(self):
         super().__init__(2)
+
 
 def expert_transitions(demos):
     """Every transition of the demo videos, as D and M read them (transition)."""
@@ -1296,7 +1299,6 @@ def save_gif(policy, args, device, path):
         if crashed:
             break
     common.save_gif(path, frames, env.metadata["render_fps"] / 2)
-
 
 
 if __name__ == "__main__":

@@ -118,15 +118,10 @@ class Args:
         if self.job.launcher == "slurm" and self.job.slurm.cpus:  # a job's CPUs are its run's A3C workers
             self.job.workers = self.job.slurm.cpus
         runs.check_run_options(self, CURVES)
-        if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
-                             "transition")
         at_least_1 = ("episode_len", "action_repeat", "n_videos", "search_budget", "demo_skip",
                       "model_filters", "model_epochs", "random_episodes", "rollout_len", "eval_patience")
         runs.check_ranges(self, at_least_1, positive=("learning_rate",),
                           at_least_0=("entropy_coef", "icm_eta", "icm_loss_scale", "gaifo_gp"))
-        if not 0 <= self.gamma < 1:
-            raise ValueError("--gamma must be in [0, 1)")
         if not 0 <= self.icm_beta <= 1:
             raise ValueError("--icm-beta must be in [0, 1]")
 
@@ -397,6 +392,7 @@ class InternalModel(nn.Module):
     def forward(self, obs):  # (N, 4, 42, 42) uint8 -> (N, 42, 42) in [0, 1]
         return self.net(obs[:, None].float() / 255.0)[:, 0, 0]
 
+
 def prediction_error(model, obs, next_frame):
     """e = ||s'_{t+1} - theta'(s_t)|| as a root mean square over the 42x42 pixels (intensity 0-1)."""
     device = next(model.parameters()).device
@@ -404,6 +400,7 @@ def prediction_error(model, obs, next_frame):
         pred = model(torch.as_tensor(obs, device=device))
         target = torch.as_tensor(next_frame, device=device).float() / 255.0
         return ((pred - target) ** 2).mean((-2, -1)).sqrt().cpu().numpy()
+
 
 def train_theta(args, episodes, name):
     """theta' (and the contrast curve's theta_0): the 3D-CNN on the transitions of these frame sequences,
@@ -415,6 +412,7 @@ def train_theta(args, episodes, name):
     model = InternalModel(**init)
     return common.fit_model(name, model, init, x, y, args.model_epochs, batch_size=32)
 
+
 def train_internal_model(args, cache, demos, demo_key):
     """theta' (or loaded from the cache), on every video but the last, which measures its error."""
     key = runs.config_hash("internal_model", demo_key, args.demo_skip, args.model_filters,
@@ -422,6 +420,7 @@ def train_internal_model(args, cache, demos, demo_key):
     train = demos[:-1] if len(demos) > 1 else demos
     return runs.cached(cache / f"internal_model_{key}.pt",
                        lambda: train_theta(args, train, "internal model"))
+
 
 def load_model(path):
     """theta' (or theta_0) from its file (common.model_file); one line if it does not read."""
@@ -510,6 +509,7 @@ def conv_head(channels=STACK):
         layers += [nn.Conv2d(c, 32, 3, 2, 1), nn.ELU()]
     return nn.Sequential(*layers, nn.Flatten())
 
+
 class ICM(nn.Module):
     """Pathak et al. (2017): features phi (conv head), an inverse model (phi_t, phi_t+1) -> a_t
     and a forward model (phi_t, a_t) -> phi_t+1; the forward error is the curiosity."""
@@ -529,6 +529,7 @@ class ICM(nn.Module):
         pred = self.forward_model(torch.cat([f1, F.one_hot(actions, len(ACTIONS)).float()], 1))
         return inverse, 0.5 * ((pred - f2) ** 2).sum(1)
 
+
 class ActorCritic(nn.Module):
     """Conv head, an LSTM core of 256 cells, policy logits over the 14 actions and a value; for
     the curiosity curve also the ICM, trained with it."""
@@ -545,10 +546,12 @@ class ActorCritic(nn.Module):
         h, c = self.lstm(self.head(obs.float() / 255.0), hc)
         return self.pi(h), self.v(h)[:, 0], (h, c)
 
+
 def shared_adam_state(model):
     """Adam's state for every parameter, its step counter included, in shared memory."""
     return [{"step": torch.zeros(()).share_memory_(), "exp_avg": torch.zeros_like(p).share_memory_(),
              "exp_avg_sq": torch.zeros_like(p).share_memory_()} for p in model.parameters()]
+
 
 def shared_adam(model, state, lr):
     """An Adam over the shared model whose moments and step counter are the shared tensors:
@@ -557,6 +560,7 @@ def shared_adam(model, state, lr):
     for p, s in zip(model.parameters(), state):
         optimizer.state[p] = s
     return optimizer
+
 
 def a3c_loss(args, rollout, rewards, bootstrap):
     """The A3C loss of one rollout: n-step returns R_t = r_t + gamma R_{t+1} (R_n = the bootstrap value),
@@ -887,6 +891,7 @@ def train_reference(args, cache, demos):
     return runs.cached(cache / f"contrast_theta0_{key}.pt",
                        lambda: train_theta0(args, cache, n_transitions))
 
+
 def train_theta0(args, cache, n_transitions):
     """theta_0 on frames of random play (random_play, cached like the videos)."""
     key = runs.config_hash("random_frames", n_transitions, args.action_repeat, args.episode_len,
@@ -896,6 +901,7 @@ def train_theta0(args, cache, n_transitions):
     frames, lengths = saved["frames"], saved["lengths"]
     episodes = [frames[k, :m].copy() for k, m in enumerate(lengths)]
     return train_theta(args, episodes, "contrast theta_0")
+
 
 def random_play(args, n_transitions, seed=54321):
     """Episodes of uniformly random actions from the start of 1-1 (theta_0's data: no expert), made
@@ -909,6 +915,7 @@ def random_play(args, n_transitions, seed=54321):
         episodes.append(np.stack([common.gray_resize(f, OBS_SIZE) for f in frames[::args.demo_skip]]))
     env.close()
     return dict(lengths=np.array([len(e) for e in episodes]), frames=common.pad_episodes(episodes))
+
 
 def play(env, policy, episodes=1, steps=None, seed=0):
     """The transitions (s_t, next frame) of episodes of `policy` (obs, rng -> action), and the x reached."""
@@ -928,11 +935,13 @@ def play(env, policy, episodes=1, steps=None, seed=0):
         xs.append(info["x_pos"])
     return (np.concatenate(obs_t), np.concatenate(next_frames)), xs
 
+
 def errors_of(model, transitions):
     """prediction_error over many transitions, 256 at a time."""
     obs, next_frames = transitions
     return np.concatenate([prediction_error(model, obs[i:i + 256], next_frames[i:i + 256])
                            for i in range(0, len(obs), 256)])
+
 
 def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=None):
     """zeta from standing still at the start (paper): the smallest error of the first 100 NOOP steps,
@@ -995,6 +1004,7 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
         out["renderer_gap"] = renderer_gap(errors, errors0, zeta, out.get("sigma2"), float(look))
     return out
 
+
 def plot_reward_series(path, per_step):
     """per_step: {reward: (per-step rewards of the held-out expert video, of random play, of standing
     still)}, one panel a reward, the three on one time axis (random play's first steps as many as the
@@ -1016,12 +1026,14 @@ def plot_reward_series(path, per_step):
     common.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=80, format="png"))
     plt.close(fig)
 
+
 RANKED = {"proposed": "proposed (17) max(0, -e + zeta)",
           "naive": "naive -e + 1",
           "contrast": "contrast, as trained: k(e) - k(e_0)",
           "theta_alone": "theta alone: k(e) = exp(-e^2 / 2 sigma^2)",
           "log_likelihood_ratio": "log-likelihood ratio (e_0^2 - e^2) / 2 sigma^2",
           "tanh_log_likelihood_ratio": "tanh of the log-likelihood ratio"}
+
 
 def write_analysis(exp_dir, args, report, r, train_frames):
     lines = [
@@ -1069,6 +1081,7 @@ def write_analysis(exp_dir, args, report, r, train_frames):
         exp_dir / "reward_analysis.json", lambda tmp: Path(tmp).write_text(json.dumps(r, indent=1))
     )
     return text
+
 
 def this_games_expert(args, cache):
     """With --demos: one of this emulator's expert videos, gray 42x42 (renderer_gap): the last generated
@@ -1133,6 +1146,7 @@ def transition(states):
     states = torch.as_tensor(states)
     return torch.cat([states[:-1], states[1:, -1:]], 1)
 
+
 def expert_transitions(demos):
     """Every transition of the expert videos (expert_data's frames), as D and M read them."""
     return torch.cat([transition(stack(d)) for d in demos])
@@ -1150,6 +1164,7 @@ def gaifo_for(args, run):
     d = Discriminator().share_memory()
     return {"d": (d, shared_adam_state(d))}, expert[0].share_memory_()
 
+
 class TransitionNet(nn.Module):
     """The conv head over a transition's 5 frames as channels (or a state's 4), 256 ReLU units: GAIfO's D
     (one output: the logit of "an expert transition"), BCO's inverse model M or policy (14 action logits)."""
@@ -1162,17 +1177,20 @@ class TransitionNet(nn.Module):
         out = self.net(frames.float() / 255.0)
         return out[:, 0] if out.shape[1] == 1 else out
 
+
 class Discriminator(TransitionNet):
     """GAIfO's D(s_t, s_{t+1}): the logit of "an expert transition"."""
 
     def __init__(self):
         super().__init__(1)
 
+
 class InverseModel(TransitionNet):
     """BCO's M(s_t, s_{t+1}) -> the logits of the 14 actions."""
 
     def __init__(self):
         super().__init__(len(ACTIONS))
+
 
 BCO_MEMORY = 20_000  # BCO keeps the agent's last 20 000 transitions (uint8: 8.8 kB each) for M
 
@@ -1238,7 +1256,6 @@ def save_gif(ac, args, path, seconds=60):
     env.close()
     fps = 60 / args.action_repeat
     common.save_gif(path, frames[:int(seconds * fps)], fps)
-
 
 
 if __name__ == "__main__":

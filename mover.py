@@ -128,17 +128,12 @@ class Args:
 
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
-        if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
-                             "transition")
         at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_window",
                       "model_epochs")
         runs.check_ranges(self, at_least_1, positive=("actor_lr", "critic_lr", "tau"),
                           at_least_0=("ou_theta", "ou_sigma"))
         if self.tau > 1:
             raise ValueError("--tau must be at most 1 (the fraction of the way to the network each update)")
-        if not 0 <= self.gamma < 1:
-            raise ValueError("--gamma must be in [0, 1)")
         if not 0 < self.sigma_quantile < 1:
             raise ValueError("--sigma-quantile must be in (0, 1)")
 
@@ -528,6 +523,7 @@ def train_theta(args, episodes, name):
     y = (y[:, OUTPUTS[name]] - mean) / std
     return common.fit_model(name, model, init, x, y.astype(np.float32), args.model_epochs)
 
+
 def held_out_sigma(args, model, test, name):
     """sigma of (10), (11): the Gaussian reward exp(-e / 2 sigma^2) is 0.5 at the --sigma-quantile of the
     model's errors on held-out expert episodes."""
@@ -536,6 +532,7 @@ def held_out_sigma(args, model, test, name):
     sigma = float(np.sqrt(np.quantile(e, args.sigma_quantile) / (2 * np.log(2))))
     print(f"{name}: held-out expert error median {np.median(e):.3f}, sigma {sigma:.3f}")
     return sigma
+
 
 def load_model(path, fast=False):
     """An internal model from its file (common.model_file); fast: for a reward's one window a step,
@@ -633,6 +630,7 @@ class Actor(nn.Module):
     def forward(self, x):
         return self.net(x)
 
+
 class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim):
         super().__init__()
@@ -641,6 +639,7 @@ class Critic(nn.Module):
 
     def forward(self, x, a):
         return self.net(torch.cat([x, a], 1))
+
 
 class OUNoise:
     def __init__(self, size, theta, sigma, rng):
@@ -656,6 +655,7 @@ class OUNoise:
     def __call__(self):
         self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal(self.size)
         return self.x
+
 
 class ReplayBuffer:
     def __init__(self, size, obs_dim, act_dim):
@@ -688,7 +688,6 @@ class ReplayBuffer:
 
 METRICS = ["step", "score", "steps_to_target", "collisions", "train_return", "reward_mean", "critic_loss",
            "actor_loss", "q_mean", "sps"]  # metrics.csv's columns (sps: in timing.csv)
-
 
 
 def train_run(args, run, learnt_reward=None):
@@ -895,6 +894,7 @@ def train_theta0(args, cache, n_transitions, theta):
     y = (y - theta.mean.numpy()) / theta.std.numpy()
     return common.fit_model("contrast theta_0", model, init, x, y.astype(np.float32), args.model_epochs)
 
+
 def random_play_file(args, n_transitions, seed=54321):
     """Episodes of uniformly random position commands, at least n_transitions in all."""
     episodes = []
@@ -1088,7 +1088,6 @@ def save_gif(actor, args, device, path, episodes=3):
             if done:
                 break
     common.save_gif(path, frames, env.metadata["render_fps"])
-
 
 
 if __name__ == "__main__":

@@ -129,17 +129,12 @@ class Args:
 
     def __post_init__(self):
         runs.check_run_options(self, CURVES)
-        if self.episode_len < 2:  # checked first: the demonstrations are made with it too
-            raise ValueError("--episode-len must be at least 2: a demonstration of one step is one "
-                             "transition")
         at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_window",
                       "model_epochs")
         runs.check_ranges(self, at_least_1, positive=("actor_lr", "critic_lr", "tau"),
                           at_least_0=("action_cost", "ou_theta", "ou_sigma"))
         if self.tau > 1:
             raise ValueError("--tau must be at most 1 (the fraction of the way to the network each update)")
-        if not 0 <= self.gamma < 1:
-            raise ValueError("--gamma must be in [0, 1)")
         if not 0 < self.expert_gain <= 1:
             raise ValueError("--expert-gain must be in (0, 1]: the fraction of the joint error closed a step")
 
@@ -154,7 +149,6 @@ PRESETS = {
     # dense stands still (docs/reacher.md, "The paper's settings")
     "paper": dict(gamma=0.99, model_input="history", calibrate=False),
 }
-
 
 
 # ---------------------------------------------------------------------------
@@ -254,6 +248,7 @@ def expert_action(env, gain):
             best = err
     return np.clip(gain * best / SPEED, -1.0, 1.0).astype(np.float32)
 
+
 def generate_demos(args, seed=12345, episodes=None):
     """Expert episodes: states (E, T+1, 7) and, stored apart, actions (E, T, 2)."""
     env = ReacherEnv()
@@ -269,6 +264,7 @@ def generate_demos(args, seed=12345, episodes=None):
         final.append(env.distance())
     return states, actions, np.array(final)
 
+
 def random_play(args, episodes, seed, still=False):
     """Episodes of uniformly random actions (theta_0's data: no expert), or of doing nothing
     (a = 0, `still`); states only (E, T+1, 7)."""
@@ -281,6 +277,7 @@ def random_play(args, episodes, seed, still=False):
             action = np.zeros(2) if still else rng.uniform(-1, 1, 2)
             states[i, t + 1], *_ = env.step(action)
     return states
+
 
 def expert_data(args, cache):
     """Generated (or --demos) expert states, the actions where there are any, the data's key and its file."""
@@ -332,6 +329,7 @@ class InternalModel(nn.Module):
     def forward(self, x):
         return self.head(self.lstm((x - self.in_mean) / self.in_std)[0][:, -1])
 
+
 class GenerativeModel(nn.Module):
     """theta_g: reconstructs a state through a 2-unit code; no temporal order (GM baseline)."""
 
@@ -345,6 +343,7 @@ class GenerativeModel(nn.Module):
     def forward(self, x):  # x: (N, 1, dim), the window of make_windows(window=1)
         return self.net((x[:, -1] - self.mean) / self.std)
 
+
 def prediction_error(model, x, next_state, standardize):
     """e = ||s_{t+1} - theta(x)||, in expert-std units or in raw state units."""
     with torch.no_grad():
@@ -353,6 +352,7 @@ def prediction_error(model, x, next_state, standardize):
         if standardize:
             return torch.linalg.norm((target - model.mean) / model.std - pred, dim=-1).numpy()
         return torch.linalg.norm(target - (pred * model.std + model.mean), dim=-1).numpy()
+
 
 class BCPolicy(nn.Module):
     """Behaviour cloning: the actor network trained on expert state-action pairs, reading
@@ -417,6 +417,7 @@ def train_theta(args, episodes, mean, std, name="proposed"):
     x, y = model_windows(args, episodes)
     return common.fit_model(name, model, init, x, ((y - mean) / std).astype(np.float32), args.model_epochs)
 
+
 def train_pm(args, states, actions, mean, std):
     """theta_{+a}, the state-action model of (6): (s, a)_{t-3..t} -> s_{t+1}."""
     sa = [np.concatenate([s[:-1], a], 1) for s, a in zip(states, actions)]
@@ -427,6 +428,7 @@ def train_pm(args, states, actions, mean, std):
     x, y = common.make_windows(states, args.model_window, inputs=[np.vstack([v, v[-1:]]) for v in sa])
     return common.fit_model("pm", model, init, x, ((y - mean) / std).astype(np.float32), args.model_epochs)
 
+
 def train_gm(args, states, mean, std):
     """theta_g, the generative baseline of (7): s_{t+1} -> s_{t+1}."""
     common.seed_everything(0)
@@ -435,6 +437,7 @@ def train_gm(args, states, mean, std):
     x = common.make_windows([s[1:] for s in states], 1)[0]
     y = (x[:, -1] - mean) / std
     return common.fit_model("gm", model, init, x, y.astype(np.float32), args.model_epochs)
+
 
 def train_bc(args, states, actions, seed):
     """Behaviour cloning: the actor's network trained on the expert's (state, action) pairs."""
@@ -445,14 +448,17 @@ def train_bc(args, states, actions, seed):
     y = np.concatenate(actions)
     return common.fit_model("bc", model, init, x, y.astype(np.float32), args.model_epochs, seed=seed)
 
+
 def model_windows(args, episodes):
     """(inputs, s_{t+1}) of every transition, as theta reads them (--model-input)."""
     if args.model_input == "history":
         return common.make_windows(episodes, args.model_window)
     return common.make_windows(episodes, 1, inputs=[s[:, POSITION] for s in episodes])
 
+
 MODELS = {"proposed": InternalModel, "contrast": InternalModel, "pm": InternalModel, "gm": GenerativeModel,
           "bc": BCPolicy}  # each curve's model class
+
 
 def load_model(name, path, fast=False):
     """Curve `name`'s model from its file (common.model_file). fast: for a reward's one window a step,
@@ -589,6 +595,7 @@ class Actor(nn.Module):
     def forward(self, x):
         return self.net(x)
 
+
 class Critic(nn.Module):
     def __init__(self, obs_dim, act_dim):
         super().__init__()
@@ -597,6 +604,7 @@ class Critic(nn.Module):
 
     def forward(self, x, a):
         return self.net(torch.cat([x, a], 1))
+
 
 class OUNoise:
     def __init__(self, size, theta, sigma, rng):
@@ -612,6 +620,7 @@ class OUNoise:
     def __call__(self):
         self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal(self.size)
         return self.x
+
 
 class ReplayBuffer:
     def __init__(self, size, obs_dim, act_dim):
@@ -1011,7 +1020,6 @@ def save_gif(actor, args, device, path):
         with torch.no_grad():
             obs, *_ = env.step(actor(torch.as_tensor(obs, device=device)[None])[0].cpu().numpy())
     common.save_gif(path, frames, env.metadata["render_fps"] / 2)
-
 
 
 if __name__ == "__main__":

@@ -133,7 +133,11 @@ def check_run_options(args, curves):
         raise ValueError("--rewards and --seeds need at least one value each")
     if not 0 <= min(args.seeds) <= max(args.seeds) < 2 ** 32:
         raise ValueError("--seeds must be integers from 0 to 2^32 - 1 (numpy's seed range)")
+    if args.episode_len < 2:  # before a script's own ranges: the demonstrations are made with it too
+        raise ValueError("--episode-len must be at least 2: a demonstration of one step is one transition")
     check_ranges(args, at_least_1=("total_timesteps", "eval_every"))
+    if not 0 <= args.gamma < 1:
+        raise ValueError("--gamma must be in [0, 1)")
     if args.job.workers < 1:
         raise ValueError("--workers must be at least 1")
     for name, value in _float_options(args):  # nan and inf pass every comparison check: refused here
@@ -217,7 +221,7 @@ class RunOptions:
     force: bool = False
     """rerun runs that already finished with the same settings"""
     launcher: Literal["local", "slurm"] = "local"
-    """local: processes on this machine; slurm: one SLURM job array, via submitit (docs/engineering.md)"""
+    """local: processes on this machine; slurm: one SLURM job array, via submitit (benchmarks/README.md)"""
     wait: bool = False
     """with --launcher slurm: wait for the jobs, then draw the figure"""
     slurm: Slurm = dataclasses.field(default_factory=Slurm)
