@@ -235,6 +235,17 @@ class Data:
         """One seed's score at each evaluation."""
         return plots.read_metrics(self.docs / "runs" / exp / curve / f"seed{seed}" / "metrics.csv")["score"]
 
+    def evaluations_at(self, exp, curves, low, high=float("inf")):
+        """'k of n': the evaluations after the first (step 0, before any training) of every seed of `curves`
+        that score from `low` to `high`."""
+        scores = np.concatenate([s[:, np.asarray(steps) > 0].ravel()
+                                 for steps, s in plots.gather_runs(self.docs / "runs" / exp, curves).values()])
+        return f"{((scores >= low) & (scores <= high)).sum()} of {len(scores)}"
+
+    def highest(self, exp, curves):
+        """The highest score of any evaluation of any seed of `curves`."""
+        return f"{max(s.max() for _, s in plots.gather_runs(self.docs / 'runs' / exp, curves).values()):g}"
+
     def ending_at(self, exp, curves, goal):
         """The labels of the curves of `curves` whose every seed ends at `goal` or above ('none')."""
         return ", ".join(self.label(exp, c) for c in curves if (self.finals(exp, c) >= goal).all()) or "none"
@@ -436,7 +447,7 @@ def build(source, data=None):
     """The page a source makes: each field replaced by its expression's value over `data`."""
     data = data or Data()
     readers = ("score", "versus", "holds", "ranked", "place", "reaching", "label", "best", "than", "apart",
-               "beside_level", "seeds_where", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "solved_by", "mean_at", "paid_below_end", "final", "at_step",
+               "beside_level", "seeds_where", "evaluations_at", "highest", "ahead_from", "place_at", "first_to", "sooner", "analysis_place", "forms_above", "share_at", "ending_at", "lab_time", "agents", "solved_by", "mean_at", "paid_below_end", "final", "at_step",
                "level", "cell", "suite", "iqm", "poi", "verdict", "analysis", "after", "results", "last",
                "videos", "state_only", "penalty", "chosen", "paid", "suites_sentence", "speeds", "lab_times",
                "mean_over")
@@ -485,7 +496,8 @@ def typed_numbers(source):
 # words that rank, order or qualify results: outside a field, only in these phrases, each a statement of the
 # paper, of the method or of a setting (its reason), never of what a run measured
 COMPARING = re.compile(r"\b(?:best|worst|second|beats?|beaten|wins?|faster|slower|sooner|soonest|worse|better|"
-                       r"the only|every seed|in every|every task|highest|lowest|ahead|behind|outperforms?|never|"
+                       r"the only|every seed|in every|every task|both seeds|seeds? of (?:two|three)|most evaluations|not past|"
+                       r"highest|lowest|ahead|behind|outperforms?|never|"
                        r"from (?:its|the|step|\d)[^.,:;|]{0,30}? on)\b", flags=re.I)
 PHRASES = {
     # the paper's claims, quoted as the claims the pages judge

@@ -45,6 +45,8 @@ def test_a_comparison_typed_into_a_sentence_is_red():
     source = (build.SOURCES / "state_only.md").read_text()
     typed = source + "\nBCO is the best curve, faster than GAIfO in every seed and ahead from its first evaluation on.\n"
     assert len(build.typed_comparisons(typed)) == 5  # best, faster, in every seed, ahead, from ... on
+    counted = source + "\nBCO moves Mario in one seed of two; GAIfO, in both seeds, at most evaluations, not past it.\n"
+    assert len(build.typed_comparisons(counted)) == 4  # a count of seeds or evaluations, typed
     assert build.typed_comparisons("A bird that is never flapping, on seeds never used in training.") == []
 
 
