@@ -35,29 +35,15 @@ def seed_everything(seed):
 
 
 # ---------------------------------------------------------------------------
-# The paper's reward r_t = -psi(e), e = ||s_{t+1} - theta(s_t)||, and ours: the contrast of theta with a
+# The paper's reward r_t = -psi(e), e = ||s_{t+1} - theta(s_t)||, with psi Gaussian (the Mover's and Flappy
+# Bird's; the Reacher's tanh and Mario's hinge are in their scripts), and ours: the contrast of theta with a
 # reference theta_0 that predicts the same target from the same input, trained the same way on uniformly
 # random actions. One definition and one calibration for all four scripts.
 # ---------------------------------------------------------------------------
-def linear_reward(e, b=0.0):
-    """psi linear: r = b - e (Mario's naive first try: b = 1)."""
-    return b - e
-
-
-def tanh_reward(e, k=1.0, c=1.0):
-    """psi tanh, the paper's (5)-(8): r = -k tanh(e / c) (paper: c = 1)."""
-    return -k * np.tanh(e / c)
-
-
 def gaussian_reward(e, sigma):
     """psi Gaussian, the paper's (10)-(11), (14): r = exp(-e / 2 sigma^2) (the paper writes the norm, not
     its square)."""
     return np.exp(-e / (2.0 * sigma ** 2))
-
-
-def hinge_reward(e, zeta):
-    """psi the thresholded hinge, the paper's (17) for Mario: r = max(0, zeta - e)."""
-    return np.maximum(0.0, zeta - e)
 
 
 def contrast_sigma2(expert_errors):

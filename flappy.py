@@ -118,7 +118,8 @@ class Args:
         runs.check_run_options(self, CURVES)
         at_least_1 = ("episode_len", "batch_size", "buffer_size", "eval_episodes", "n_demos", "model_epochs",
                       "bc_epochs", "train_frequency", "target_update")
-        runs.check_ranges(self, at_least_1, positive=("learning_rate", "sigma"), at_least_0=("learning_starts",))
+        runs.check_ranges(self, at_least_1, positive=("learning_rate", "sigma"),
+                          at_least_0=("learning_starts",))
         if not (0 <= self.end_e <= 1 and 0 <= self.start_e <= 1 and 0 < self.exploration_fraction <= 1):
             raise ValueError("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
 

@@ -436,6 +436,16 @@ def load_model(path):
 # ---------------------------------------------------------------------------
 # Reward functions; the paper's equation numbers
 # ---------------------------------------------------------------------------
+def hinge_reward(e, zeta):
+    """psi the thresholded hinge, the paper's (17) for Mario: r = max(0, zeta - e)."""
+    return np.maximum(0.0, zeta - e)
+
+
+def linear_reward(e, b=0.0):
+    """psi linear: r = b - e (Mario's naive first try: b = 1)."""
+    return b - e
+
+
 class VideoReward:
     """The internal-model reward of a rollout, one per transition: proposed (17) max(0, zeta - e), or
     ours, the contrast k(e) - k(e_0) of theta' and theta_0 (common.contrast_reward)."""
@@ -455,7 +465,7 @@ class VideoReward:
         with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.bfloat16):
             e = prediction_error(self.theta, obs, next_frames)
             if self.name == "proposed":
-                return common.hinge_reward(e, self.zeta)  # (17) max(0, zeta - e)
+                return hinge_reward(e, self.zeta)  # (17) max(0, zeta - e)
             e0 = prediction_error(self.reference, obs, next_frames)
         return common.contrast_reward(e, e0, self.sigma2)
 
@@ -971,8 +981,8 @@ def analyse_rewards(args, model, demos, reference=None, picture=None, this_game=
            "expert_copy_last_median": float(np.median(copy_last)),
            "random_play_x_mean": float(np.mean(random_x)),
            "random_play_x_max": int(np.max(random_x))}
-    per_step = {"proposed": [common.hinge_reward(e, zeta) for e in (expert, random_errors, still)],
-                "naive": [common.linear_reward(e, 1.0) for e in (expert, random_errors, still)]}  # 1 - e
+    per_step = {"proposed": [hinge_reward(e, zeta) for e in (expert, random_errors, still)],
+                "naive": [linear_reward(e, 1.0) for e in (expert, random_errors, still)]}  # 1 - e
     if reference is not None:
         sigma2 = common.contrast_sigma2(expert)
         out["sigma2"] = sigma2
@@ -1107,7 +1117,7 @@ def renderer_gap(errors, errors0, zeta, sigma2, look):
     "contrast"?}}, "look", "ratio", "flagged"}."""
     rows = {}
     for name, e in errors.items():
-        rows[name] = {"error": float(np.median(e)), "proposed": float(common.hinge_reward(e, zeta).mean())}
+        rows[name] = {"error": float(np.median(e)), "proposed": float(hinge_reward(e, zeta).mean())}
         if errors0 is not None:
             rows[name]["contrast"] = float(common.contrast_reward(e, errors0[name], sigma2).mean())
     ratio = rows["this emulator's expert"]["error"] / rows["the held-out video given"]["error"]

@@ -469,6 +469,11 @@ def load_model(name, path, fast=False):
 # ---------------------------------------------------------------------------
 # Reward functions of the figure, r_t(s_t, a_t, s_{t+1}), as a gymnasium wrapper; the paper's equation numbers
 # ---------------------------------------------------------------------------
+def tanh_reward(e, k=1.0, c=1.0):
+    """psi tanh, the paper's (5)-(8): r = -k tanh(e / c) (paper: c = 1)."""
+    return -k * np.tanh(e / c)
+
+
 class ShapedReward(gym.Wrapper):
     """Replaces the env's reward by one curve's r_t; keeps the agent's own recent states (the model's window).
 
@@ -499,7 +504,7 @@ class ShapedReward(gym.Wrapper):
         if self.name == "dense":  # (4) r = -||p_ee - p_tgt|| + r_env
             reward = -info["distance"] + r_env
         elif self.name == "sparse":  # (5) r = -100 tanh(||p_ee - p_tgt||) + r_env
-            reward = float(common.tanh_reward(info["distance"], 100.0)) + r_env
+            reward = float(tanh_reward(info["distance"], 100.0)) + r_env
         elif self.name == "gaifo":  # GAIfO: r = log D - log(1 - D) of the current D + r_env
             reward = float(self.model.reward(self.obs[None], next_obs[None])[0]) + r_env
         else:
@@ -508,9 +513,9 @@ class ShapedReward(gym.Wrapper):
             if self.name == "contrast":  # ours: r = k(e) - k(e_0), k(e) = exp(-e^2 / 2 sigma^2), + r_env
                 reward = float(common.contrast_reward(*e, self.sigma2)) + r_env
             elif self.name == "gm":  # (7) r = -tanh(||s_{t+1} - theta_g(s_{t+1})||) + r_env
-                reward = float(common.tanh_reward(e, 1.0, self.c)) + r_env
+                reward = float(tanh_reward(e, 1.0, self.c)) + r_env
             else:  # (6) pm and (8) proposed: r = -10 tanh(||s_{t+1} - theta(s_t)||) + r_env
-                reward = float(common.tanh_reward(e, 10.0, self.c)) + r_env
+                reward = float(tanh_reward(e, 10.0, self.c)) + r_env
         self.obs = next_obs
         return next_obs, reward, terminated, truncated, info
 

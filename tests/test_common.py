@@ -17,14 +17,10 @@ import plots
 import runs
 
 
-def test_the_psi_family_returns_the_reward():
+def test_the_gaussian_psi_returns_the_reward():
     e = np.array([0.0, 0.5, 100.0])
     r = common.gaussian_reward(e, sigma=0.5)  # 1 for a perfect prediction, falling towards 0
     assert r[0] == 1.0 and 0 < r[1] < 1 and r[2] < 1e-12
-    assert np.allclose(common.tanh_reward(e, 10.0), [0.0, -10 * np.tanh(0.5), -10.0])  # saturates at -k
-    assert np.allclose(common.tanh_reward(e, 1.0, c=0.5)[1], -np.tanh(1.0))
-    assert np.allclose(common.linear_reward(e, 1.0), [1.0, 0.5, -99.0])
-    assert np.allclose(common.hinge_reward(e, 0.7), [0.7, 0.2, 0.0])  # nothing below the threshold
 
 
 def test_contrast_reward_signs_on_synthetic_transitions():

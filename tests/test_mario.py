@@ -36,12 +36,12 @@ def test_the_workers_channels_last_reward_equals_the_models_own_to_float_roundin
     proposed = mario.VideoReward("proposed", copies[0], zeta=float(np.median(e)))
     contrast = mario.VideoReward("contrast", copies[0], reference=copies[1], sigma2=float(np.median(e) ** 2))
     assert copies[0].net[0].weight.is_contiguous(memory_format=torch.channels_last_3d)
-    assert np.allclose(proposed(obs, next_frames), common.hinge_reward(e, np.median(e)), atol=1e-6)
+    assert np.allclose(proposed(obs, next_frames), mario.hinge_reward(e, np.median(e)), atol=1e-6)
     expected = common.contrast_reward(e, e0, np.median(e) ** 2)
     assert np.allclose(contrast(obs, next_frames), expected, atol=1e-6)
     assert proposed(obs, next_frames).max() > 0  # the hinge is open for half of them
     proposed.bfloat16 = True  # --fast: within 0.1 % of e (e is about 0.3 here)
-    assert np.allclose(proposed(obs, next_frames), common.hinge_reward(e, np.median(e)), atol=3e-4)
+    assert np.allclose(proposed(obs, next_frames), mario.hinge_reward(e, np.median(e)), atol=3e-4)
 
 
 @needs_game
@@ -129,10 +129,13 @@ def test_the_3d_cnn_predicts_a_frame_and_the_rewards_follow_the_paper():
     assert pred.shape == (3, 42, 42) and 0 <= float(pred.min()) and float(pred.max()) <= 1
     e = mario.prediction_error(model, obs, obs[:, -1])
     assert e.shape == (3,) and (e > 0).all() and (e <= 1).all()
-    assert np.allclose(common.hinge_reward(np.array([0.01, 0.03, 0.05]), 0.03), [0.02, 0.0, 0.0])
-    assert np.allclose(common.linear_reward(np.array([0.0, 0.2]), 1.0), [1.0, 0.8])
+    assert np.allclose(mario.hinge_reward(np.array([0.01, 0.03, 0.05]), 0.03), [0.02, 0.0, 0.0])
+    assert np.allclose(mario.linear_reward(np.array([0.0, 0.2]), 1.0), [1.0, 0.8])
+    errors = np.array([0.0, 0.5, 100.0])
+    assert np.allclose(mario.linear_reward(errors, 1.0), [1.0, 0.5, -99.0])
+    assert np.allclose(mario.hinge_reward(errors, 0.7), [0.7, 0.2, 0.0])  # nothing below the threshold
     # hinge: r = max(0, zeta - e)
-    assert np.allclose(common.hinge_reward(np.array([0.01, 0.025, 0.5]), 0.025), [0.015, 0.0, 0.0])
+    assert np.allclose(mario.hinge_reward(np.array([0.01, 0.025, 0.5]), 0.025), [0.015, 0.0, 0.0])
 
 
 @pytest.mark.skipif(sys.version_info >= (3, 13), reason="only an older Python lacks the game")

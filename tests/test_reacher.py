@@ -80,6 +80,12 @@ def model_errors(args, name, model, policy, seeds, steps=60):
     return np.array(errors)
 
 
+def test_the_tanh_psi_returns_the_reward():
+    e = np.array([0.0, 0.5, 100.0])
+    assert np.allclose(reacher.tanh_reward(e, 10.0), [0.0, -10 * np.tanh(0.5), -10.0])  # saturates at -k
+    assert np.allclose(reacher.tanh_reward(e, 1.0, c=0.5)[1], -np.tanh(1.0))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("model_input", ["position", "history"])
 def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
@@ -88,10 +94,10 @@ def test_proposed_reward_ranks_expert_above_random(small_models, model_input):
     c = reacher.calibrate("proposed", model, args, episodes=2)
     rng = np.random.default_rng(0)
     seeds = range(50_000, 50_020)  # held out: the demos use seeds from 12345 on
-    r_expert = common.tanh_reward(
+    r_expert = reacher.tanh_reward(
         model_errors(args, "proposed", model, lambda env: reacher.expert_action(env, 0.3), seeds), 10.0, c
     )
-    r_random = common.tanh_reward(
+    r_random = reacher.tanh_reward(
         model_errors(args, "proposed", model, lambda env: rng.uniform(-1, 1, 2), seeds), 10.0, c
     )
     assert r_expert.mean() > r_random.mean() + 2.0  # rewards lie in [-10, 0]
