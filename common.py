@@ -242,7 +242,7 @@ def load_videos(path):
                             "give frames (episodes, steps, height, width, 3) with one length an episode")
         episodes = np.split(frames, np.cumsum(lengths)[:-1])
         lengths = np.array([len(e) for e in episodes])
-        frames = pad_episodes(episodes) if len(episodes) else frames[None]
+        frames = pad_episodes(episodes)
     if frames.ndim == (4 if rgb else 3):  # one episode
         frames = frames[None]
     if not rgb and frames.ndim == 4:
